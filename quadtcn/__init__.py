@@ -1,0 +1,3 @@
+"""quadtcn: multi-step quadrotor motion prediction in JAX."""
+
+__version__ = "0.1.0"

@@ -1,0 +1,139 @@
+"""The one data model: a uniformly sampled flight record.
+
+State layout used everywhere downstream (12 channels, SI units):
+    0:3   euler      roll, pitch, yaw (rad); body-to-world R = Rz(yaw) Ry(pitch) Rx(roll)
+    3:6   pos        x, y, z (m, world frame)
+    6:9   body_rate  p, q, r (rad/s, body frame)
+    9:12  vel        vx, vy, vz (m/s, world frame)
+Commands: 4 motor commands u (vehicle units, Pelican: 0..200).
+Targets (what models predict): body_rate (0:3) then vel (3:6).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from .errors import DataError
+
+EULER = slice(0, 3)
+POS = slice(3, 6)
+BODY_RATE = slice(6, 9)
+VEL = slice(9, 12)
+STATE_DIM = 12
+COMMAND_DIM = 4
+TARGET_DIM = 6
+# CSV / npz column names, in state order then commands.
+STATE_COLUMNS = ("roll", "pitch", "yaw", "x", "y", "z", "p", "q", "r", "vx", "vy", "vz")
+COMMAND_COLUMNS = ("u1", "u2", "u3", "u4")
+COLUMNS = ("t",) + STATE_COLUMNS + COMMAND_COLUMNS
+# Relative tolerance on the sample interval.
+DT_TOLERANCE = 0.01
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Flight:
+    """One flight, N uniformly spaced samples.
+
+    Attributes:
+        name: identifier (file stem, or ``flight_07``).
+        t: [N] time stamps, s.
+        euler: [N, 3] roll, pitch, yaw, rad.
+        pos: [N, 3] world-frame position, m.
+        body_rate: [N, 3] body-frame rates p, q, r, rad/s.
+        vel: [N, 3] world-frame velocity, m/s.
+        u: [N, 4] motor commands.
+        dt: sample interval, s.
+    """
+
+    name: str
+    t: np.ndarray
+    euler: np.ndarray
+    pos: np.ndarray
+    body_rate: np.ndarray
+    vel: np.ndarray
+    u: np.ndarray
+    dt: float
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+    @property
+    def states(self) -> np.ndarray:
+        """[N, 12] euler, pos, body_rate, vel."""
+        return np.concatenate([self.euler, self.pos, self.body_rate, self.vel], axis=1)
+
+    @property
+    def duration_s(self) -> float:
+        return float(len(self) * self.dt)
+
+    def table(self) -> np.ndarray:
+        """[N, 17] columns in ``COLUMNS`` order."""
+        return np.concatenate([self.t[:, None], self.states, self.u], axis=1)
+
+
+def from_table(name: str, table: np.ndarray, *, source: str | None = None) -> Flight:
+    """Build and validate a flight from an [N, 17] array in ``COLUMNS`` order.
+
+    Raises DataError naming ``source`` (file) and the row or column at fault.
+    """
+    where = source or name
+    table = np.asarray(table, dtype=np.float64)
+    if table.ndim != 2 or table.shape[1] != len(COLUMNS):
+        raise DataError(f"{where}: expected {len(COLUMNS)} columns {','.join(COLUMNS)}, got shape {table.shape}")
+    check_finite(table, COLUMNS, where)
+    t = table[:, 0]
+    dt = check_uniform_time(t, where)
+    return Flight(
+        name=name,
+        t=t,
+        euler=table[:, 1:4],
+        pos=table[:, 4:7],
+        body_rate=table[:, 7:10],
+        vel=table[:, 10:13],
+        u=table[:, 13:17],
+        dt=dt,
+    )
+
+
+def check_finite(table: np.ndarray, columns, where: str) -> None:
+    """Raise DataError naming the first row (1-based data row) and column holding NaN or inf."""
+    bad = ~np.isfinite(table)
+    if bad.any():
+        row, col = np.argwhere(bad)[0]
+        value = table[row, col]
+        raise DataError(f"{where}: row {row + 1}, column '{columns[col]}': {value} is not a finite number")
+
+
+def check_uniform_time(t: np.ndarray, where: str) -> float:
+    """Return the sample interval; raise DataError if t is not increasing or not uniform (1 %)."""
+    if t.shape[0] < 2:
+        raise DataError(f"{where}: a flight needs at least 2 samples, got {t.shape[0]}")
+    steps = np.diff(t)
+    if (steps <= 0).any():
+        row = int(np.argmax(steps <= 0)) + 2
+        raise DataError(f"{where}: row {row}: time stamps not increasing (t={t[row - 1]} after {t[row - 2]})")
+    dt = float(np.median(steps))
+    off = np.abs(steps - dt) > DT_TOLERANCE * dt
+    if off.any():
+        row = int(np.argmax(off)) + 2
+        raise DataError(
+            f"{where}: row {row}: time step {steps[row - 2]:.6g} s differs from the median {dt:.6g} s "
+            f"by more than {DT_TOLERANCE:.0%} (sampling not uniform)"
+        )
+    return dt
+
+
+def check_same_rate(flights: list[Flight]) -> float:
+    """Return the common dt of a dataset; raise DataError naming the flight that differs."""
+    if not flights:
+        raise DataError("no flights")
+    dt = flights[0].dt
+    for f in flights[1:]:
+        if abs(f.dt - dt) > DT_TOLERANCE * dt:
+            raise DataError(
+                f"{f.name}: sample interval {f.dt:.6g} s differs from {flights[0].name}'s {dt:.6g} s "
+                "(one dataset must have one sample rate)"
+            )
+    return dt
