@@ -1,0 +1,188 @@
+"""What every experiment shares: its flags, the dataset, the split, the windows and the output folder."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import datetime as _dt
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Callable, NamedTuple
+
+import numpy as np
+
+from quadtcn import readers, sim, windows
+from quadtcn.errors import ConfigError, QuadtcnError
+
+BUDGETS = ("quick", "paper", "test")
+
+
+@dataclasses.dataclass(frozen=True)
+class Budget:
+    """How much data and compute an experiment spends."""
+
+    name: str
+    train_stride: int  # steps between training window starts
+    max_train_windows: int | None  # cap after striding (None: all)
+    test_stride: int  # steps between test window starts
+    epochs: int  # passes over the (strided) training windows
+    batch_size: int
+    end2end_size: str  # named End2End-TCN size for the comparison
+    max_steps_per_epoch: int | None = None
+    sim_flights: int = 54  # built-in flights generated when --data is not given
+    sim_seconds: float = 60.0
+
+
+BUDGET_SETTINGS = {
+    # A whole Table I in about 15 minutes on a 2-core CPU.
+    "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=8, batch_size=64,
+                    end2end_size="quick"),
+    # The paper's settings, for a GPU: every window, the 5-layer model.
+    "paper": Budget("paper", train_stride=1, max_train_windows=None, test_stride=1, epochs=50, batch_size=64,
+                    end2end_size="5"),
+    # Seconds on a CPU: the end-to-end tests.
+    "test": Budget("test", train_stride=20, max_train_windows=256, test_stride=40, epochs=1, batch_size=16,
+                   end2end_size="tiny", max_steps_per_epoch=4, sim_flights=6, sim_seconds=8.0),
+}
+
+
+class Setup(NamedTuple):
+    """Everything an experiment needs after parsing its flags."""
+
+    args: argparse.Namespace
+    budget: Budget
+    source: str
+    dt: float
+    spec: windows.WindowSpec
+    split: windows.Split
+    train: windows.Windows
+    val: windows.Windows
+    test: windows.Windows
+    test_idx: np.ndarray
+    norm: dict
+    out_dir: Path
+    truth_test: windows.Windows | None  # noise-free test windows (built-in flights only)
+
+
+def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
+    """The shared flags of every experiment."""
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{experiment}", description=doc,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", help="dataset: CSV folder, .npz file/folder or the Pelican .mat (default: built-in synthetic flights)")
+    p.add_argument("--out", help=f"output folder (default runs/{experiment}-<timestamp>/)")
+    p.add_argument("--budget", default="quick", choices=BUDGETS,
+                   help="quick: about 15 min on a 2-core CPU (default); paper: the paper's settings, for a GPU; test: seconds")
+    p.add_argument("--past", default="0.64s", help="past window: steps (64) or seconds with an s suffix (0.64s, the default)")
+    p.add_argument("--future", default="0.90s", help="prediction horizon: steps (90) or seconds (0.90s, the default)")
+    p.add_argument("--seeds", type=int, default=1, help="ensemble members trained together per model (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split, the synthetic flights and the initialisation")
+    p.add_argument("--test-flights", help="comma-separated flight names to hold out as test (default: ~10%% by seed)")
+    p.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    return p
+
+
+def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
+    """Call an experiment's main; a QuadtcnError becomes one line on stderr and exit status 2."""
+    try:
+        return main(argv)
+    except QuadtcnError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print) -> Setup:
+    """Load the data, split by flight, build windows and the output folder."""
+    budget = BUDGET_SETTINGS[args.budget]
+    flights, truth, source = _load(args, budget, log)
+    dt = readers_dt(flights)
+    past = windows.parse_steps(args.past, dt)
+    future = windows.parse_steps(args.future, dt)
+    spec = windows.WindowSpec(past_steps=past, future_steps=future)
+    names = [f.name for f in flights]
+    test_names = args.test_flights.split(",") if args.test_flights else None
+    split = windows.split_flights(names, seed=args.seed, test_names=test_names)
+    by_name = {f.name: f for f in flights}
+    pick = lambda part: [by_name[n] for n in part]  # noqa: E731
+    train_spec = dataclasses.replace(spec, stride=budget.train_stride)
+    train = windows.make_windows(pick(split.train), train_spec)
+    if budget.max_train_windows:
+        train = windows.subsample(train, max_windows=budget.max_train_windows)
+    val = windows.make_windows(pick(split.val), dataclasses.replace(spec, stride=budget.test_stride))
+    test = windows.make_windows(pick(split.test), dataclasses.replace(spec, stride=budget.test_stride))
+    truth_test = None
+    if truth is not None:
+        truth_by_name = {f.name: f for f in truth}
+        truth_test = windows.make_windows([truth_by_name[n] for n in split.test],
+                                          dataclasses.replace(spec, stride=budget.test_stride))
+    norm = windows.fit_normalization(pick(split.train))
+    out_dir = Path(args.out or f"runs/{experiment}-{_dt.datetime.now():%Y%m%d-%H%M%S}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    log(f"data: {source}: {len(flights)} flights at {1 / dt:.0f} Hz; P={past}, F={future}; "
+        f"train {len(split.train)} flights ({len(train)} windows), val {len(split.val)}, test {len(split.test)} "
+        f"({len(test)} windows, stride {budget.test_stride})")
+    return Setup(args, budget, source, dt, spec, split, train, val, test, np.arange(len(test)), norm, out_dir, truth_test)
+
+
+def readers_dt(flights) -> float:
+    from quadtcn.flight import check_same_rate
+
+    return check_same_rate(flights)
+
+
+def _load(args, budget: Budget, log):
+    if args.data:
+        result = readers.load_flights(args.data, skip_bad=args.skip_bad)
+        for name, reason in result.skipped:
+            log(f"skipped {name}: {reason}")
+        return result.flights, None, result.source
+    config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
+    log(f"data: built-in synthetic flights ({config.n_flights} x {config.seconds:.0f} s, seed {config.seed}; cached after the first run)")
+    result = sim.builtin_flights(config)
+    return result.flights, result.truth, f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed})"
+
+
+def dataset_record(setup: Setup) -> dict:
+    """The "dataset" entry of results.json."""
+    return {
+        "source": setup.source,
+        "dt": setup.dt,
+        "train_flights": list(setup.split.train),
+        "val_flights": list(setup.split.val),
+        "test_flights": list(setup.split.test),
+        "n_train_windows": len(setup.train),
+        "n_test_windows": len(setup.test),
+        "test_stride": setup.budget.test_stride,
+    }
+
+
+def machine() -> str:
+    return f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_implementation()} {platform.python_version()}"
+
+
+def write_json(path: Path, obj) -> None:
+    """Atomic JSON write."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    raise TypeError(f"not JSON serialisable: {type(o)}")
+
+
+def parse_models(text: str | None, allowed: tuple[str, ...]) -> tuple[str, ...]:
+    if not text:
+        return allowed
+    names = tuple(n.strip() for n in text.split(",") if n.strip())
+    unknown = [n for n in names if n not in allowed]
+    if unknown:
+        raise ConfigError(f"--models: unknown {', '.join(unknown)}; allowed: {', '.join(allowed)}")
+    return names

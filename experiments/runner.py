@@ -1,0 +1,58 @@
+"""Train one model on an experiment's setup, evaluate it on the test windows, save it."""
+
+from __future__ import annotations
+
+import time
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from quadtcn import ensemble, metrics, models, saving, train
+from quadtcn.evaluate import predict_windows, summarize
+
+from .common import Setup
+
+
+class Outcome(NamedTuple):
+    """One model's results: the results.json entry and its test predictions."""
+
+    entry: dict
+    pred: np.ndarray  # [N, F, 6] ensemble mean, SI
+    std: np.ndarray | None  # [N, F, 6] calibrated ensemble spread (None for one member)
+    target: np.ndarray  # [N, F, 6]
+
+
+def count_params(variables, members: int) -> int:
+    """Trainable parameters of one ensemble member."""
+    return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])) // max(members, 1))
+
+
+def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, *, log=print) -> Outcome:
+    """Fit ``name`` (an ensemble of ``--seeds`` members), evaluate on the test windows, save it."""
+    model = models.build(name, config)
+    seeds = [setup.args.seed * 1000 + i for i in range(setup.args.seeds)]
+    data = train.FitData(train=setup.train, val=setup.val, norm=setup.norm)
+    save_dir = setup.out_dir / "models" / name
+    log(f"{name}: training ({len(setup.train)} windows, {len(seeds)} member(s))")
+    result = train.fit(model, None, data, train_config, seeds, out_dir=save_dir / "checkpoints",
+                       progress=not setup.args.no_progress)
+    saving.save(save_dir, result, split=setup.split.to_dict(),
+                extra={"dt": setup.dt, "past_steps": setup.spec.past_steps, "future_steps": setup.spec.future_steps})
+    predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
+    start = time.perf_counter()
+    pred, target, std = predict_windows(predict, setup.test, setup.test_idx)
+    eval_seconds = time.perf_counter() - start
+    entry = {"params": count_params(result.variables, len(seeds)), "train_seconds": float(result.train_seconds),
+             "eval_seconds": eval_seconds, "members": len(seeds), "best_epoch": result.best_epoch}
+    calibrated = None
+    if len(seeds) > 1:
+        val_pred, val_target, val_std = predict_windows(predict, setup.val)
+        scale = metrics.fit_spread_scale(val_pred, val_std, val_target)
+        calibrated = std * scale[None]
+        entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})
+        entry["spread_scale"] = scale.tolist()
+    entry.update(summarize(pred, target, calibrated))
+    log(f"{name}: {entry['params']:,} params, trained in {entry['train_seconds']:.0f} s; "
+        f"MSE at {setup.spec.future_steps * setup.dt:.2f} s: vel {entry['mse_velocity'][-1]:.4g}, rate {entry['mse_body_rate'][-1]:.4g}")
+    return Outcome(entry, pred, calibrated, target)

@@ -1,0 +1,74 @@
+"""Table I: every model on the same test flights, MSE at 0.01 s, 0.45 s and 0.90 s.
+
+    python -m experiments.table1_comparison [--data PATH] [--budget quick|paper] [--models a,b] [--seeds N]
+
+Trains End2End-TCN, the Motor-, AccelError- and Combined-Hybrid, the LSTM-Hybrid and the fitted
+physics model (system identification), evaluates them with the nominal physics model and
+hold-last-state, prints a markdown table shaped like the paper's Table I and writes
+results.json, table.md, the figures and every trained model (loadable with quadtcn.load) to --out.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from quadtcn import metrics
+
+from . import common, configs, figures
+from .reference import evaluate_untrained, results_record
+from .runner import run_model
+
+MODELS = ("end2end_tcn", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid",
+          "physics", "physics_sysid", "hold")
+UNTRAINED = ("physics", "hold")
+
+
+def main(argv=None) -> int:
+    p = common.parser("table1_comparison", __doc__)
+    p.add_argument("--models", help=f"comma-separated subset of: {', '.join(MODELS)} (default all)")
+    args = p.parse_args(argv)
+    names = common.parse_models(args.models, MODELS)
+    setup = common.prepare(args, "table1_comparison")
+    entries, outcomes = {}, {}
+    for name in names:
+        if name in UNTRAINED:
+            entries[name] = evaluate_untrained(setup, name)
+            continue
+        config, train_config = configs.for_model(name, setup)
+        outcome = run_model(setup, name, config, train_config)
+        entries[name], outcomes[name] = outcome.entry, outcome
+    noise = noise_floor(setup)
+    table = metrics.markdown_table(entries, dt=setup.dt)
+    if noise is not None:
+        table += "\n\n" + noise_line(noise, setup.dt)
+    print(table)
+    (setup.out_dir / "table.md").write_text(table + "\n")
+    record = results_record(setup, "table1_comparison", entries)
+    if noise is not None:
+        record["noise_floor"] = noise
+    common.write_json(setup.out_dir / "results.json", record)
+    figures.make_all(setup, record, outcomes, log=print)
+    print(f"wrote {setup.out_dir}")
+    return 0
+
+
+def noise_floor(setup: common.Setup) -> dict | None:
+    """MSE of the recorded test targets against the simulator's noise-free truth (built-in flights only)."""
+    if setup.truth_test is None:
+        return None
+    from quadtcn.windows import gather
+
+    idx = setup.test_idx
+    recorded = gather(setup.test, idx)["targets"]
+    truth = gather(setup.truth_test, idx)["targets"]
+    mse = metrics.mse_per_step(recorded, truth)
+    return {"mse_velocity": float(mse["velocity"].mean()), "mse_body_rate": float(mse["body_rate"].mean())}
+
+
+def noise_line(noise: dict, dt: float) -> str:
+    return (f"Noise floor of the recorded targets (MSE against the simulator's noise-free truth): "
+            f"velocity {noise['mse_velocity']:.3g} (m/s)^2, body rate {noise['mse_body_rate']:.3g} (rad/s)^2.")
+
+
+if __name__ == "__main__":
+    raise SystemExit(common.run_main(main))

@@ -1,0 +1,133 @@
+"""The ``quadtcn`` command: simulate, inspect, train, evaluate, experiment.
+
+    quadtcn simulate --out flights/ [--flights 54 --seconds 60 --seed 0]
+    quadtcn inspect PATH
+    quadtcn train --model end2end_tcn --data PATH --out DIR
+    quadtcn evaluate DIR --data PATH
+    quadtcn experiment table1_comparison [flags]
+
+Bad input prints one line ``error: ...`` and exits with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from .errors import QuadtcnError
+
+EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures")
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["experiment"]:
+        return _experiment(argv[1:])
+    args = _parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except QuadtcnError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="quadtcn", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="write the built-in synthetic flights as a CSV folder")
+    s.add_argument("--out", required=True, help="output folder (one CSV per flight)")
+    s.add_argument("--flights", type=int, default=54, help="number of flights (default 54)")
+    s.add_argument("--seconds", type=float, default=60.0, help="duration of each flight in s (default 60)")
+    s.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
+    s.add_argument("--truth", help="also write the noise-free states to this folder")
+    s.set_defaults(func=_simulate)
+
+    i = sub.add_parser("inspect", help="summarise a dataset and report every problem found")
+    i.add_argument("path", help="CSV folder, .npz file or folder, or the Pelican .mat")
+    i.set_defaults(func=_inspect)
+
+    t = sub.add_parser("train", help="train one model and save it to a directory")
+    t.add_argument("--model", required=True, help="model name (quadtcn.models.MODEL_NAMES)")
+    t.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
+    t.add_argument("--out", required=True, help="directory for checkpoints and the trained model")
+    t.add_argument("--past", default="0.64s", help="past window: steps or seconds with an s suffix")
+    t.add_argument("--future", default="0.90s", help="horizon: steps or seconds with an s suffix")
+    t.add_argument("--size", help="End2End-TCN named size (tiny, quick, 5, 8, 10, 12)")
+    t.add_argument("--epochs", type=int, default=10, help="training epochs (default 10)")
+    t.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
+    t.add_argument("--stride", type=int, default=1, help="steps between training windows (default 1)")
+    t.add_argument("--seeds", type=int, default=1, help="ensemble members (default 1)")
+    t.add_argument("--seed", type=int, default=0, help="seed of the split and the initialisation")
+    t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
+    t.set_defaults(func=_train)
+
+    e = sub.add_parser("evaluate", help="evaluate a trained model on a dataset")
+    e.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
+    e.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
+    e.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
+    e.add_argument("--stride", type=int, default=10, help="steps between evaluated windows (default 10)")
+    e.set_defaults(func=_evaluate)
+
+    x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")
+    x.add_argument("name", choices=EXPERIMENTS)
+    return p
+
+
+def _experiment(argv: list[str]) -> int:
+    if not argv or argv[0] in ("-h", "--help"):
+        print(f"usage: quadtcn experiment NAME [flags]\n  NAME: {', '.join(EXPERIMENTS)}\n"
+              "  quadtcn experiment NAME --help lists the flags")
+        return 0 if argv else 2
+    name, rest = argv[0], argv[1:]
+    if name not in EXPERIMENTS:
+        print(f"error: unknown experiment {name!r}; allowed: {', '.join(EXPERIMENTS)}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(f"experiments.{name}")
+    from experiments.common import run_main
+
+    return run_main(module.main, rest)
+
+
+def _simulate(args) -> int:
+    from . import readers, sim
+
+    result = sim.simulate_flights(sim.SimConfig(n_flights=args.flights, seconds=args.seconds, seed=args.seed))
+    readers.write_csv(result.flights, args.out)
+    print(f"wrote {len(result.flights)} flights of {args.seconds:g} s to {args.out}")
+    if args.truth:
+        readers.write_csv(result.truth, args.truth)
+        print(f"wrote the noise-free states to {args.truth}")
+    return 0
+
+
+def _inspect(args) -> int:
+    from . import readers
+
+    result = readers.load_flights(args.path, skip_bad=True)
+    print(f"{result.source}: {len(result.flights)} flights at {1 / result.dt:.4g} Hz (dt {result.dt:.6g} s)")
+    for f in result.flights:
+        print(f"  {f.name}: {len(f)} samples, {f.duration_s:.2f} s")
+    print("channel ranges:")
+    for channel, (lo, hi) in readers.channel_ranges(result.flights).items():
+        print(f"  {channel:>6}: {lo:12.5g} .. {hi:12.5g}")
+    for name, reason in result.skipped:
+        print(f"problem: {reason}")
+    return 2 if result.skipped else 0
+
+
+def _train(args) -> int:
+    from .workflows import train_command
+
+    return train_command(args)
+
+
+def _evaluate(args) -> int:
+    from .workflows import evaluate_command
+
+    return evaluate_command(args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,78 @@
+"""An ensemble of K members trained together: stacking, slicing, mean and spread.
+
+Stacked variables are the usual ``{"params", "batch_stats", "consts"}`` pytree with a
+leading member axis K on every leaf (what ``quadtcn.train.fit`` returns).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+
+from .errors import ConfigError
+from .models.base import Batch, Model, Variables
+
+EnsembleFn = Callable[[Variables, Batch], tuple[jax.Array, jax.Array]]
+
+
+def stack(variables: Sequence[Variables]) -> Variables:
+    """Stack K same-structured variable pytrees into one with a leading member axis K."""
+    if len(variables) == 0:
+        raise ConfigError("ensemble.stack: need at least one member, got an empty list")
+    return jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(x) for x in leaves]), *variables)
+
+
+def member(stacked: Variables, i: int) -> Variables:
+    """Member ``i`` of stacked variables (leading axis removed)."""
+    k = num_members(stacked)
+    if not -k <= i < k:
+        raise ConfigError(f"ensemble.member: index {i} out of range for {k} members")
+    return jax.tree.map(lambda x: x[i], stacked)
+
+
+def num_members(stacked: Variables) -> int:
+    """K, the size of the leading member axis (1 for a pytree with no leaves)."""
+    leaves = jax.tree.leaves(stacked)
+    return int(leaves[0].shape[0]) if leaves else 1
+
+
+def make_ensemble_predict(model: Model) -> EnsembleFn:
+    """A jit-compiled ``(stacked_variables, batch) -> (mean, std)`` for ``model``.
+
+    Every member predicts the same batch in eval mode (vmapped over the member axis);
+    mean and std ([B, F, 6], SI units) are taken over members, std with ddof=0, so a
+    single member has std 0.
+    """
+
+    def member_predict(variables: Variables, batch: Batch) -> jax.Array:
+        return model.apply(variables, batch, train=False)[0]
+
+    @jax.jit
+    def predict(stacked: Variables, batch: Batch) -> tuple[jax.Array, jax.Array]:
+        preds = jax.vmap(member_predict, in_axes=(0, None))(stacked, batch)  # [K, B, F, 6]
+        return jnp.mean(preds, axis=0), jnp.std(preds, axis=0)
+
+    return predict
+
+
+_COMPILED: dict[Model, EnsembleFn] = {}
+_MAX_CACHED = 32
+
+
+def ensemble_predict(model: Model, stacked_variables: Variables, batch: Batch) -> tuple[jax.Array, jax.Array]:
+    """Ensemble mean and spread, each [B, F, 6] (body_rate rad/s, vel m/s).
+
+    The compiled function is cached per model (models with unhashable configs are
+    recompiled on each call; hold ``make_ensemble_predict(model)`` to avoid that).
+    """
+    try:
+        fn = _COMPILED.get(model)
+    except TypeError:  # unhashable config
+        return make_ensemble_predict(model)(stacked_variables, batch)
+    if fn is None:
+        if len(_COMPILED) >= _MAX_CACHED:
+            _COMPILED.clear()
+        fn = _COMPILED[model] = make_ensemble_predict(model)
+    return fn(stacked_variables, batch)

@@ -1,0 +1,153 @@
+"""End2End-TCN: one causal TCN over the augmented sequence, the last F positions are the prediction.
+
+Input (paper, Methodology): x~_k = [state_k, u_k] for past positions and [0, u_k] for future ones,
+normalised per channel (future state slots are zero in normalised units). The ``sg`` variant
+(ablation "SG") feeds only past states and commands to the first block and joins the future
+commands at an intermediate block.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .. import tcn
+from ..errors import ConfigError
+from . import common
+from .base import Model
+
+IN_DIM = 16
+OUT_DIM = 6
+
+
+@dataclasses.dataclass(frozen=True)
+class End2EndConfig:
+    """End2End-TCN hyper-parameters."""
+
+    # Output channels of each TCN block (Table II's "layers" = number of blocks).
+    widths: tuple[int, ...] = (86,) * 8
+    # Taps per causal convolution.
+    kernel_size: int = 5
+    # Dilations of the convolutions inside each block.
+    dilations: tuple[int, ...] = (1, 2, 4, 8)
+    # Batch norm between blocks (False = ablation "plain").
+    batch_norm: bool = True
+    # Dropout after each block in training (ablation "Drop"); 0 disables.
+    dropout: float = 0.0
+    # Extra skip connection on every skip_every-th block (authors' design); 0 disables.
+    skip_every: int = 2
+    # Shortened gradient path: future commands join at block ``sg_join`` instead of the input.
+    sg: bool = False
+    # Block index where future commands join when sg (0 = the middle block, len(widths) // 2).
+    sg_join: int = 0
+    # Predict relative to the last measured state (normalised units): pred = last + net.
+    anchored: bool = False
+
+    def __post_init__(self):
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
+        if self.sg:
+            join = self.join_block
+            if not 1 <= join < len(self.widths):
+                raise ConfigError(f"End2EndConfig.sg_join: must be in 1..{len(self.widths) - 1} "
+                                  f"for {len(self.widths)} blocks, got {join}")
+
+    @property
+    def join_block(self) -> int:
+        return self.sg_join or len(self.widths) // 2
+
+    def tcn_config(self, widths) -> tcn.TCNConfig:
+        return tcn.TCNConfig(widths=tuple(widths), kernel_size=self.kernel_size, dilations=self.dilations,
+                             batch_norm=self.batch_norm, dropout=self.dropout, skip_every=self.skip_every)
+
+
+# Named sizes. "5" .. "12" follow Table II (blocks, parameter count within 5 %:
+# 298,346 / 1,166,794 / 4,640,266 / 18,517,706); "quick" (~80 k) and "tiny" are for CPU budgets and tests.
+SIZE_WIDTHS = {
+    "tiny": (8, 8),
+    "quick": (28,) * 5,
+    "5": (55,) * 5,
+    "8": (86,) * 8,
+    "10": (154,) * 10,
+    "12": (280,) * 12,
+}
+PAPER_PARAMS = {"5": 298_346, "8": 1_166_794, "10": 4_640_266, "12": 18_517_706}
+
+
+def sized_config(size: str = "8", **overrides) -> End2EndConfig:
+    """The End2EndConfig of a named size (``SIZE_WIDTHS``) with field overrides."""
+    if size not in SIZE_WIDTHS:
+        raise ConfigError(f"unknown end2end_tcn size '{size}'; allowed: {', '.join(SIZE_WIDTHS)}")
+    return End2EndConfig(**{"widths": SIZE_WIDTHS[size], **overrides})
+
+
+def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
+    """The TCN stages: one full network, or (before join, after join) when sg."""
+    if not config.sg:
+        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM),)
+    j = config.join_block
+    first = tcn.TCN(config.tcn_config(config.widths[:j]), IN_DIM)
+    second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM)
+    return first, second
+
+
+def param_count(config: End2EndConfig) -> int:
+    """Trainable parameters (no allocation)."""
+    return sum(net.param_count() for net in networks(config))
+
+
+def normalized_inputs(batch: dict, norm: dict) -> jax.Array:
+    """[B, P+F, 16] normalised augmented sequence, future state slots exactly zero."""
+    inputs = jnp.asarray(batch["inputs"], jnp.float32)
+    horizon = batch["future_commands"].shape[1]
+    past = inputs.shape[1] - horizon
+    states = common.normalize_states(inputs[..., :12], norm)
+    is_past = (jnp.arange(inputs.shape[1]) < past)[None, :, None]
+    states = jnp.where(is_past, states, 0.0)
+    return jnp.concatenate([states, common.normalize_commands(inputs[..., 12:], norm)], axis=-1)
+
+
+def make_model(config: End2EndConfig | None = None) -> Model:
+    """The End2End-TCN predictor for ``config`` (default: Table II's 8-block size)."""
+    config = config or End2EndConfig()
+    nets = networks(config)
+
+    def init(key, example_batch, *, norm=None):
+        norm = common.as_norm(norm, example_batch)
+        keys = jax.random.split(key, len(nets))
+        parts = [net.init(k) for net, k in zip(nets, keys)]
+        params = {f"stage_{i}": v["params"] for i, v in enumerate(parts)}
+        stats = {f"stage_{i}": v["batch_stats"] for i, v in enumerate(parts)}
+        return common.make_variables(params, stats, {"norm": norm})
+
+    def apply(variables, batch, *, train=False, rng=None):
+        common.require_keys(batch, ("inputs", "future_commands", "last_state"), "end2end_tcn")
+        norm = variables["consts"]["norm"]
+        x = normalized_inputs(batch, norm)
+        horizon = batch["future_commands"].shape[1]
+        rngs = jax.random.split(rng, len(nets)) if rng is not None else [None] * len(nets)
+        stage = lambda i, h: nets[i].apply(  # noqa: E731
+            {"params": variables["params"][f"stage_{i}"], "batch_stats": variables["batch_stats"][f"stage_{i}"]},
+            h, train=train, rng=rngs[i])
+        if config.sg:
+            past = x.shape[1] - horizon
+            is_future = (jnp.arange(x.shape[1]) >= past)[None, :, None]
+            first_in = jnp.where(is_future, 0.0, x)
+            h, stats0 = stage(0, first_in)
+            future_commands = jnp.where(is_future, x[..., 12:], 0.0)
+            out, stats1 = stage(1, jnp.concatenate([h, future_commands], axis=-1))
+            new_stats = {"stage_0": stats0, "stage_1": stats1}
+        else:
+            out, stats0 = stage(0, x)
+            new_stats = {"stage_0": stats0}
+        pred = out[:, -horizon:]
+        if config.anchored:
+            last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
+            pred = pred + last[:, None, :]
+        if not train:
+            new_stats = variables["batch_stats"]
+        return common.denormalize_targets(pred, norm), new_stats
+
+    return Model("end2end_tcn", config, init, apply)

@@ -1,0 +1,208 @@
+"""Motor-, AccelError- and Combined-Hybrid: TCN components inside the rigid-body model.
+
+Each learned component is a causal TCN reading, at position j, ``[norm state_j, norm u_{j+1}]``
+(16 channels), so its output at j drives the transition j -> j+1:
+    motor        4 rotor-thrust corrections: T = motor_thrusts(u_{j+1}) + thrust_scale_n * net
+    accel_error  6 additive accelerations (angular rad/s^2, linear m/s^2) in the state derivative
+    combined     both, each component with half the parameter budget.
+``physics.step`` integrates one sample interval. Prediction rolls forward freely with
+``lax.scan``: the TCN cache is warmed on the past window and every step evaluates ONE position
+(``quadtcn.tcn.TCN.step``) on the predicted state. Training either teacher-forces (one causal
+pass over the true sequence, one physics step per position from the TRUE state, all in
+parallel; the paper's way) or backpropagates through the free rollout. The heads start at zero,
+so an untrained hybrid predicts exactly like the nominal physics model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from .. import params as nominal
+from .. import physics, tcn
+from ..errors import ConfigError
+from . import common
+from .base import Model
+
+IN_DIM = 16
+KINDS = ("motor", "accel_error", "combined")
+TRAIN_MODES = ("single_step", "multi_step")
+COMPONENT_OUT = {"motor": 4, "accel_error": 6}
+
+
+@dataclasses.dataclass(frozen=True)
+class HybridConfig:
+    """Hyper-parameters shared by the three TCN hybrids."""
+
+    # Total trainable parameters of the learned component(s); a constant width is chosen to match
+    # (ignored when widths is given). Default: the 8-block End2End-TCN of Table II.
+    target_params: int = 1_166_794
+    # Blocks per TCN component when the widths come from target_params.
+    blocks: int = 8
+    # Explicit block widths of each component (overrides target_params); () = derive.
+    widths: tuple[int, ...] = ()
+    # Taps per causal convolution.
+    kernel_size: int = 5
+    # Dilations of the convolutions inside each block.
+    dilations: tuple[int, ...] = (1, 2, 4, 8)
+    # Batch norm between blocks.
+    batch_norm: bool = True
+    # Dropout after each block (full passes in training only); 0 disables.
+    dropout: float = 0.0
+    # Extra skip connection on every skip_every-th block; 0 disables.
+    skip_every: int = 2
+    # "single_step": teacher forcing from true states (parallel); "multi_step": through the free rollout.
+    train_mode: str = "single_step"
+    # Newtons per unit of the motor component's output.
+    thrust_scale_n: float = 0.5
+    # rad/s^2 per unit of the accel-error component's angular outputs.
+    angular_accel_scale: float = 1.0
+    # m/s^2 per unit of the accel-error component's linear outputs.
+    linear_accel_scale: float = 1.0
+    # Sample interval integrated per step, s (the paper's data: 100 Hz).
+    dt_s: float = 0.01
+    # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
+    solver: str = "rk4"
+    # Fixed solver steps per interval.
+    substeps: int = 1
+
+    def __post_init__(self):
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
+        common.check_choice(self.train_mode, TRAIN_MODES, "HybridConfig.train_mode")
+        common.check_choice(self.solver, tuple(physics.SOLVERS), "HybridConfig.solver")
+        if not self.widths and (self.target_params < 1 or self.blocks < 1):
+            raise ConfigError("HybridConfig: need widths, or target_params >= 1 and blocks >= 1")
+        if self.substeps < 1 or self.dt_s <= 0:
+            raise ConfigError(f"HybridConfig: substeps must be >= 1 and dt_s > 0, got {self.substeps}, {self.dt_s}")
+
+    def tcn_config(self, widths) -> tcn.TCNConfig:
+        return tcn.TCNConfig(widths=tuple(widths), kernel_size=self.kernel_size, dilations=self.dilations,
+                             batch_norm=self.batch_norm, dropout=self.dropout, skip_every=self.skip_every)
+
+
+def component_names(kind: str) -> tuple[str, ...]:
+    common.check_choice(kind, KINDS, "hybrid kind")
+    return ("motor", "accel_error") if kind == "combined" else (kind,)
+
+
+@functools.lru_cache(maxsize=128)
+def component_widths(config: HybridConfig, kind: str, name: str) -> tuple[int, ...]:
+    """Block widths of one component: explicit, or a constant width fitting its share of the budget."""
+    if config.widths:
+        return config.widths
+    share = config.target_params // len(component_names(kind))
+    make = lambda w: tcn.TCN(config.tcn_config((w,) * config.blocks), IN_DIM, COMPONENT_OUT[name])  # noqa: E731
+    width = tcn.width_for_budget(share, make)
+    return (width,) * config.blocks
+
+
+def networks(config: HybridConfig, kind: str) -> dict[str, tcn.TCN]:
+    return {name: tcn.TCN(config.tcn_config(component_widths(config, kind, name)), IN_DIM,
+                          COMPONENT_OUT[name], zero_head=True)
+            for name in component_names(kind)}
+
+
+def param_count(config: HybridConfig, kind: str) -> int:
+    return sum(net.param_count() for net in networks(config, kind).values())
+
+
+def batched_step(physics_params: dict, states, thrusts, accel_error, config) -> jax.Array:
+    """physics.step over any leading dimensions: states [..., 12], thrusts [..., 4], accel [..., 6] or None."""
+    lead = states.shape[:-1]
+    flat = lambda a: None if a is None else a.reshape((-1, a.shape[-1]))  # noqa: E731
+    one = lambda s, t, a: physics.step(physics_params, s, t, config.dt_s, accel_error=a,  # noqa: E731
+                                       solver=config.solver, substeps=config.substeps)
+    nxt = jax.vmap(one)(flat(states), flat(thrusts), flat(accel_error))
+    return nxt.reshape(lead + (12,))
+
+
+def actuation(outputs: dict, physics_params: dict, commands, config: HybridConfig):
+    """(rotor thrusts [..., 4] N, accel_error [..., 6] or None) from the components' outputs."""
+    thrusts = physics.motor_thrusts(physics_params, commands)
+    if "motor" in outputs:
+        thrusts = thrusts + config.thrust_scale_n * outputs["motor"]
+    accel = None
+    if "accel_error" in outputs:
+        scale = jnp.array([config.angular_accel_scale] * 3 + [config.linear_accel_scale] * 3)
+        accel = outputs["accel_error"] * scale
+    return thrusts, accel
+
+
+def hybrid_functions(kind: str, config: HybridConfig) -> dict:
+    """init, teacher-forced and free-rollout functions of one hybrid (make_model wraps them)."""
+    nets = networks(config, kind)
+    sub = lambda variables, name: {"params": variables["params"][name],  # noqa: E731
+                                   "batch_stats": variables["batch_stats"][name]}
+
+    def init(key, example_batch, *, norm=None):
+        norm = common.as_norm(norm, example_batch)
+        keys = jax.random.split(key, len(nets))
+        parts = {name: net.init(k) for (name, net), k in zip(nets.items(), keys)}
+        return common.make_variables({n: v["params"] for n, v in parts.items()},
+                                     {n: v["batch_stats"] for n, v in parts.items()},
+                                     {"norm": norm, "physics": common.physics_consts(nominal.nominal_params())})
+
+    def teacher(variables, batch, *, train=False, rng=None):
+        """One-step predictions from the TRUE states: [B, F, 6] SI, new batch stats."""
+        common.require_keys(batch, ("past_states", "past_commands", "future_commands", "future_states"), kind)
+        norm, phys = variables["consts"]["norm"], variables["consts"]["physics"]
+        states, commands = common.teacher_sequence(batch)
+        x = common.step_inputs(states, commands, norm)
+        start = batch["past_states"].shape[1] - 1
+        rngs = dict(zip(nets, jax.random.split(rng, len(nets)))) if rng is not None else {}
+        outputs, new_stats = {}, {}
+        for name, net in nets.items():
+            out, new_stats[name] = net.apply(sub(variables, name), x, train=train, rng=rngs.get(name))
+            outputs[name] = out[:, start:]
+        thrusts, accel = actuation(outputs, phys, commands[:, start:], config)
+        nxt = batched_step(phys, states[:, start:], thrusts, accel, config)
+        return common.state_targets(nxt), new_stats
+
+    def rollout(variables, batch, *, train=False, rng=None):
+        """Free F-step rollout from last_state: [B, F, 6] SI, new batch stats (from the warm-up)."""
+        common.require_keys(batch, ("past_states", "past_commands", "future_commands", "last_state"), kind)
+        norm, phys = variables["consts"]["norm"], variables["consts"]["physics"]
+        past_states, past_commands = batch["past_states"], batch["past_commands"]
+        caches, new_stats = {}, {}
+        rngs = dict(zip(nets, jax.random.split(rng, len(nets)))) if rng is not None else {}
+        for name, net in nets.items():
+            v = sub(variables, name)
+            if past_states.shape[1] > 1:
+                x_past = common.step_inputs(past_states[:, :-1], past_commands[:, 1:], norm)
+                _, new_stats[name], caches[name] = net.warm(v, x_past, train=train, rng=rngs.get(name))
+            else:
+                caches[name], new_stats[name] = net.init_cache(v, past_states.shape[0]), v["batch_stats"]
+
+        def one_step(carry, command):
+            state, caches = carry
+            x_t = common.step_inputs(state, command, norm)
+            outputs, new_caches = {}, {}
+            for name, net in nets.items():
+                outputs[name], new_caches[name] = net.step(sub(variables, name), caches[name], x_t)
+            thrusts, accel = actuation(outputs, phys, command, config)
+            nxt = batched_step(phys, state, thrusts, accel, config)
+            return (nxt, new_caches), common.state_targets(nxt)
+
+        commands = jnp.swapaxes(batch["future_commands"], 0, 1)
+        _, preds = jax.lax.scan(one_step, (batch["last_state"], caches), commands)
+        return jnp.swapaxes(preds, 0, 1), new_stats
+
+    return {"init": init, "teacher": teacher, "rollout": rollout}
+
+
+def make_model(kind: str, config: HybridConfig | None = None) -> Model:
+    """The ``{kind}_hybrid`` predictor; kind in ``KINDS``."""
+    config = config or HybridConfig()
+    fns = hybrid_functions(kind, config)
+
+    def apply(variables, batch, *, train=False, rng=None):
+        if train and config.train_mode == "single_step":
+            return fns["teacher"](variables, batch, train=True, rng=rng)
+        pred, new_stats = fns["rollout"](variables, batch, train=train, rng=rng)
+        return pred, (new_stats if train else variables["batch_stats"])
+
+    return Model(f"{kind}_hybrid", config, fns["init"], apply)

@@ -1,0 +1,279 @@
+"""Differentiable rigid-body quadrotor model (paper eqs. 2-7), integrated with diffrax.
+
+State (12): euler (roll, pitch, yaw) 0:3, pos 3:6, body_rate 6:9, vel 9:12 (``quadtcn.flight``).
+World z points up; gravity is -g e_z. Everything here is pure JAX: jit, vmap and grad work,
+float32 by default and float64 under ``jax.enable_x64``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .errors import ConfigError, DivergenceError
+from .params import COMMAND_MAX
+
+Params = dict[str, jax.Array]
+
+
+# ----------------------------------------------------------------------------- kinematics
+def rotation_matrix(euler: jax.Array) -> jax.Array:
+    """[..., 3, 3] body-to-world R = Rz(yaw) Ry(pitch) Rx(roll) from [..., 3] euler (rad)."""
+    cr, cp, cy = (jnp.cos(euler[..., i]) for i in range(3))
+    sr, sp, sy = (jnp.sin(euler[..., i]) for i in range(3))
+    rows = [
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ]
+    return jnp.stack([jnp.stack(row, axis=-1) for row in rows], axis=-2)
+
+
+def euler_rates(euler: jax.Array, body_rate: jax.Array) -> jax.Array:
+    """[..., 3] d(roll, pitch, yaw)/dt from body rates: eta_dot = W^-1 omega (paper eq. 5).
+
+    omega = W eta_dot with W = [[1, 0, -s_theta], [0, c_phi, s_phi c_theta], [0, -s_phi, c_phi c_theta]];
+    the closed-form inverse below is singular at pitch = +-90 deg (gimbal lock).
+    """
+    roll, pitch = euler[..., 0], euler[..., 1]
+    p, q, r = body_rate[..., 0], body_rate[..., 1], body_rate[..., 2]
+    sr, cr = jnp.sin(roll), jnp.cos(roll)
+    cp, tp = jnp.cos(pitch), jnp.tan(pitch)
+    yaw_part = sr * q + cr * r
+    return jnp.stack([p + tp * yaw_part, cr * q - sr * r, yaw_part / cp], axis=-1)
+
+
+# ----------------------------------------------------------------------------- actuation
+def motor_thrusts(params: Params, u: jax.Array) -> jax.Array:
+    """[..., 4] rotor thrusts (N) from [..., 4] commands: T_i = a_i u_i^2 + b_i u_i + c_i.
+
+    Commands are clipped to the Pelican's 0..200 range (the motor controllers saturate there)
+    and the thrust to >= 0, so a learned or extrapolated command never pulls the vehicle down.
+    """
+    u = jnp.clip(u, 0.0, COMMAND_MAX)
+    thrust = params["thrust_quad"] * u * u + params["thrust_lin"] * u + params["thrust_const"]
+    return jnp.maximum(thrust, 0.0)
+
+
+def mixer(params: Params) -> jax.Array:
+    """[4, 4] map from rotor thrusts (N) to (T_total N, tau_roll, tau_pitch, tau_yaw N m).
+
+    X configuration, rotors at (+a, +a), (+a, -a), (-a, -a), (-a, +a) in body x-y with
+    a = d / sqrt 2, rotors 1 and 3 spinning the same way. The paper's eq. 4 prints the roll row
+    as (T1 - T2 + T3 - T4), which makes it minus the yaw row times a constant (a singular
+    mixer: roll and yaw could not be told apart); the geometry the paper describes, with its
+    pitch and yaw rows, gives the roll row used here, (T1 - T2 - T3 + T4).
+    """
+    a = params["arm_length"] / math.sqrt(2.0)
+    k = params["cq_ct"]
+    one = jnp.ones_like(a)
+    return jnp.stack(
+        [
+            jnp.stack([one, one, one, one]),
+            jnp.stack([a, -a, -a, a]),
+            jnp.stack([-a, -a, a, a]),
+            jnp.stack([-k, k, -k, k]),
+        ]
+    )
+
+
+# ----------------------------------------------------------------------------- dynamics
+def rigid_body_derivative(
+    state: jax.Array, thrust_total: jax.Array, torque: jax.Array, params: Params
+) -> jax.Array:
+    """[..., 12] state derivative for total thrust [...] (N) and body torque [..., 3] (N m)."""
+    euler, omega, vel = state[..., 0:3], state[..., 6:9], state[..., 9:12]
+    # R f_T with f_T = (0, 0, T) body is T times R's third column (XLA drops the unused entries).
+    body_z = rotation_matrix(euler)[..., :, 2]
+    gravity = jnp.zeros(3, dtype=state.dtype).at[2].set(params["g"])
+    d_vel = body_z * (thrust_total / params["mass"])[..., None] - gravity - params["k_t"] * vel
+    inertia = params["inertia"]
+    d_omega = (torque - jnp.cross(omega, inertia * omega) - params["k_r"] * omega) / inertia
+    return jnp.concatenate([euler_rates(euler, omega), vel, d_omega, d_vel], axis=-1)
+
+
+def state_derivative(
+    state: jax.Array, thrusts: jax.Array, params: Params, accel_error: jax.Array | None = None
+) -> jax.Array:
+    """[12] dx/dt of the nominal model (paper eqs. 5-7) for rotor thrusts [4] (N).
+
+    accel_error: optional [6] additive (angular accel rad/s^2 (3), linear accel m/s^2 (3)),
+    the learned term of the AccelError-Hybrid. Leading batch dimensions broadcast.
+    """
+    wrench = jnp.einsum("ij,...j->...i", mixer(params), thrusts)
+    deriv = rigid_body_derivative(state, wrench[..., 0], wrench[..., 1:4], params)
+    if accel_error is None:
+        return deriv
+    zeros = jnp.zeros_like(accel_error[..., :3])
+    return deriv + jnp.concatenate([zeros, zeros, accel_error[..., :3], accel_error[..., 3:6]], axis=-1)
+
+
+def vector_field(t, y: jax.Array, args) -> jax.Array:
+    """diffrax vector field; args = (params, thrusts [4], accel_error [6] or None), constant in t."""
+    del t
+    params, thrusts, accel_error = args
+    return state_derivative(y, thrusts, params, accel_error)
+
+
+# ----------------------------------------------------------------------------- integration
+class FixedStepRK(diffrax.AbstractSolver):
+    """An explicit Runge-Kutta method with its stages written out straight-line.
+
+    diffrax's own ERKs evaluate stages inside a while loop, which costs ~3x the arithmetic
+    when one small step sits inside ``lax.scan`` (as in a rollout); this solver unrolls them
+    so XLA fuses the whole step. Fixed steps only (no error estimate); it plugs into
+    ``diffrax.diffeqsolve`` like any solver.
+    """
+
+    a_lower: tuple[tuple[float, ...], ...] = eqx.field(static=True)  # rows 2.. of the Butcher matrix
+    b_sol: tuple[float, ...] = eqx.field(static=True)  # weights
+    c: tuple[float, ...] = eqx.field(static=True)  # nodes of stages 2..
+    method_order: int = eqx.field(static=True)
+
+    term_structure: ClassVar = diffrax.AbstractTerm
+    interpolation_cls: ClassVar = diffrax.LocalLinearInterpolation
+
+    def order(self, terms):
+        del terms
+        return self.method_order
+
+    def init(self, terms, t0, t1, y0, args):
+        return None
+
+    def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        del solver_state, made_jump
+        control = terms.contr(t0, t1)
+        h = t1 - t0
+        stages = [terms.vf_prod(t0, y0, args, control)]
+        for c_i, a_i in zip(self.c, self.a_lower):
+            y_i = _combine(y0, a_i, stages)
+            stages.append(terms.vf_prod(t0 + c_i * h, y_i, args, control))
+        y1 = _combine(y0, self.b_sol, stages)
+        return y1, None, dict(y0=y0, y1=y1), None, diffrax.RESULTS.successful
+
+    def func(self, terms, t0, y0, args):
+        return terms.vf(t0, y0, args)
+
+
+def _combine(y0, weights, stages):
+    """y0 + sum_j w_j k_j over pytrees, skipping zero weights."""
+    out = y0
+    for w, k in zip(weights, stages):
+        if w != 0.0:
+            out = jax.tree.map(lambda o, kk: o + w * kk, out, k)
+    return out
+
+
+SOLVERS: dict[str, Callable[[], diffrax.AbstractSolver]] = {
+    "euler": diffrax.Euler,
+    "midpoint": lambda: FixedStepRK(a_lower=((0.5,),), b_sol=(0.0, 1.0), c=(0.5,), method_order=2),
+    "heun": lambda: FixedStepRK(a_lower=((1.0,),), b_sol=(0.5, 0.5), c=(1.0,), method_order=2),
+    "ralston": lambda: FixedStepRK(a_lower=((2 / 3,),), b_sol=(0.25, 0.75), c=(2 / 3,), method_order=2),
+    "rk4": lambda: FixedStepRK(
+        a_lower=((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)), b_sol=(1 / 6, 1 / 3, 1 / 3, 1 / 6), c=(0.5, 0.5, 1.0), method_order=4
+    ),
+    # diffrax's adaptive-capable ERKs, here on fixed steps (slower: stages run in a loop).
+    "bosh3": diffrax.Bosh3,
+    "tsit5": diffrax.Tsit5,
+    "dopri5": diffrax.Dopri5,
+}
+
+
+def get_solver(name: str) -> diffrax.AbstractSolver:
+    """The diffrax solver for a name in ``SOLVERS``; ConfigError otherwise."""
+    if name not in SOLVERS:
+        raise ConfigError(f"unknown solver '{name}'; allowed: {', '.join(SOLVERS)}")
+    return SOLVERS[name]()
+
+
+def integrate_interval(field, y0, args, dt: float, *, solver: str = "rk4", substeps: int = 1):
+    """y(dt) for dy/dt = field(t, y, args) from y(0) = y0 (any pytree): `substeps` fixed steps.
+
+    One cheap ``diffeqsolve`` per sample interval: constant step dt/substeps, save at t1 only,
+    max_steps = substeps, no error checking (``throw=False``: a fixed-step solve cannot fail,
+    and non-finite states are reported by ``check_finite_rollout``).
+    """
+    if not isinstance(substeps, int) or substeps < 1:
+        raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
+    solution = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        get_solver(solver),
+        0.0,
+        dt,
+        dt / substeps,
+        y0,
+        args=args,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        max_steps=substeps,
+        throw=False,
+    )
+    return jax.tree.map(lambda y: y[-1], solution.ys)
+
+
+def step(
+    params: Params,
+    state: jax.Array,
+    thrusts: jax.Array,
+    dt: float,
+    *,
+    accel_error: jax.Array | None = None,
+    solver: str = "rk4",
+    substeps: int = 1,
+) -> jax.Array:
+    """[12] state one sample interval dt (s) later, thrusts [4] (N) and accel_error held constant."""
+    return integrate_interval(vector_field, state, (params, thrusts, accel_error), dt, solver=solver, substeps=substeps)
+
+
+def rollout(
+    params: Params,
+    last_state: jax.Array,
+    future_commands: jax.Array,
+    dt: float,
+    *,
+    solver: str = "rk4",
+    substeps: int = 1,
+) -> jax.Array:
+    """[F, 12] states at t0+1 .. t0+F from last_state [12] (t0) and future_commands [F, 4].
+
+    future_commands[k] is held over the interval from t0+k to t0+k+1 (base.py's convention).
+    vmap for batches; differentiable w.r.t. params and last_state.
+    """
+
+    def one_interval(state, command):
+        nxt = step(params, state, motor_thrusts(params, command), dt, solver=solver, substeps=substeps)
+        return nxt, nxt
+
+    _, states = jax.lax.scan(one_interval, last_state, future_commands)
+    return states
+
+
+# ----------------------------------------------------------------------------- divergence
+def first_divergence(states) -> tuple[int, int] | None:
+    """(window, step) of the first non-finite value in [B, F, C] (or [F, C]) states, else None.
+
+    window is the first window in batch order holding one; step its first bad step (0-based,
+    i.e. the state at t0+step+1).
+    """
+    values = np.asarray(states)
+    if values.ndim == 2:
+        values = values[None]
+    bad = ~np.isfinite(values).reshape(values.shape[0], values.shape[1], -1).all(axis=-1)
+    if not bad.any():
+        return None
+    window = int(np.argmax(bad.any(axis=1)))
+    return window, int(np.argmax(bad[window]))
+
+
+def check_finite_rollout(states, where: str) -> None:
+    """Raise DivergenceError naming window and step if [B, F, C] states hold NaN or inf."""
+    found = first_divergence(states)
+    if found is not None:
+        window, k = found
+        raise DivergenceError(f"{where}: rollout diverged at window {window}, step {k} (t0+{k + 1})")

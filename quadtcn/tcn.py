@@ -1,0 +1,379 @@
+"""Temporal convolutional network: causal dilated convolutions, residual blocks, stepped inference.
+
+Channels-last throughout: a sequence is ``[batch, steps, channels]``. Plain pytrees of parameters
+(no module classes) so that the full (parallel) evaluation and the one-position-per-call stepped
+evaluation share the same weights and the same code path.
+
+Architecture (after Bai et al. 2018 and the End2End-TCN paper):
+    block  = causal convs with dilations ``1, 2, 4, 8`` (kernel 5), ReLU between them, plus a residual
+             connection (1x1 projection only where the width changes);
+    blocks are joined by batch norm and ReLU (batch norm optional: the ablation's "plain" model);
+    every ``skip_every``-th block also receives the input of the block ``skip_every - 1`` before it
+    (the authors' extra skip connection); optional dropout after each block.
+The task head (a 1x1 convolution to the outputs) is separate from the trunk.
+
+Stepped inference (fast-WaveNet style): ``TCN.warm`` runs the full network over a window and keeps,
+for every convolution, a ring buffer of its last ``(kernel - 1) * dilation`` inputs; ``TCN.step``
+then evaluates one new position per call in O(layers) work.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from .errors import ConfigError
+
+Params = dict[str, Any]
+
+
+@dataclasses.dataclass(frozen=True)
+class TCNConfig:
+    """Shape of a TCN trunk (JSON-serialisable via ``dataclasses.asdict``)."""
+
+    # Output channels of each block; the number of blocks is ``len(widths)``.
+    widths: tuple[int, ...] = (32, 32)
+    # Taps per causal convolution.
+    kernel_size: int = 5
+    # Dilation of each causal convolution inside a block (the block's depth is their count).
+    dilations: tuple[int, ...] = (1, 2, 4, 8)
+    # Batch norm where blocks join; False gives the ablation's "plain" network.
+    batch_norm: bool = True
+    # Dropout rate after each block (full evaluation in train mode only; 0 disables).
+    dropout: float = 0.0
+    # Every skip_every-th block adds the input of block (i - skip_every + 1); 0 disables.
+    skip_every: int = 2
+    # Running-average momentum of batch norm statistics (flax convention: new = m * old + (1-m) * batch).
+    bn_momentum: float = 0.99
+    # Added to the variance in batch norm.
+    bn_epsilon: float = 1e-5
+
+    def __post_init__(self):
+        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
+        if not self.widths or min(self.widths) < 1:
+            raise ConfigError(f"TCNConfig.widths: need at least one block of positive width, got {self.widths}")
+        if self.kernel_size < 1:
+            raise ConfigError(f"TCNConfig.kernel_size: must be >= 1, got {self.kernel_size}")
+        if not self.dilations or min(self.dilations) < 1:
+            raise ConfigError(f"TCNConfig.dilations: need positive dilations, got {self.dilations}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"TCNConfig.dropout: must be in [0, 1), got {self.dropout}")
+        if self.skip_every < 0:
+            raise ConfigError(f"TCNConfig.skip_every: must be >= 0, got {self.skip_every}")
+
+
+def receptive_field(config: TCNConfig) -> int:
+    """Number of positions (the current one included) an output can see."""
+    per_block = sum((config.kernel_size - 1) * d for d in config.dilations)
+    return 1 + len(config.widths) * per_block
+
+
+def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int) -> jax.Array:
+    """Causal dilated 1-D convolution.
+
+    Args:
+        x: [batch, steps, c_in].
+        kernel: [k, c_in, c_out]; tap ``k-1`` multiplies the current position, tap ``j`` the
+            position ``(k-1-j) * dilation`` steps back.
+        bias: [c_out].
+    Returns [batch, steps, c_out]; output at step t depends on x[:, :t+1] only (left padding
+    ``(k-1) * dilation``).
+    """
+    pad = (kernel.shape[0] - 1) * dilation
+    y = jax.lax.conv_general_dilated(
+        x, kernel, window_strides=(1,), padding=[(pad, 0)], rhs_dilation=(dilation,),
+        dimension_numbers=("NWC", "WIO", "NWC"),
+    )
+    return y + bias
+
+
+def init_dense(key: jax.Array, c_in: int, c_out: int, *, zero: bool = False) -> Params:
+    """A 1x1 convolution (position-wise dense layer): kernel [c_in, c_out], bias [c_out]."""
+    if zero:
+        return {"kernel": jnp.zeros((c_in, c_out)), "bias": jnp.zeros((c_out,))}
+    return {"kernel": _uniform(key, (c_in, c_out), c_in), "bias": jnp.zeros((c_out,))}
+
+
+def dense(p: Params, x: jax.Array) -> jax.Array:
+    """[..., c_in] -> [..., c_out]."""
+    return x @ p["kernel"] + p["bias"]
+
+
+def _uniform(key, shape, fan_in):
+    # PyTorch's default conv/linear initialisation: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+    bound = 1.0 / math.sqrt(fan_in)
+    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
+
+
+def _skip_source(config: TCNConfig, i: int) -> int | None:
+    """Index of the block whose input is added to block i's output, or None."""
+    s = config.skip_every
+    if s and (i + 1) % s == 0 and i - s + 1 >= 0 and s > 1:
+        return i - s + 1
+    return None
+
+
+def _block_in_widths(config: TCNConfig, in_dim: int) -> list[int]:
+    return [in_dim] + list(config.widths[:-1])
+
+
+def init_trunk(key: jax.Array, config: TCNConfig, in_dim: int) -> tuple[Params, Params]:
+    """(params, batch_stats) of a TCN trunk reading ``in_dim`` channels."""
+    params, stats = {}, {}
+    ins = _block_in_widths(config, in_dim)
+    keys = jax.random.split(key, len(config.widths))
+    for i, (c_in, width) in enumerate(zip(ins, config.widths)):
+        ks = jax.random.split(keys[i], len(config.dilations) + 2)
+        block = {}
+        c = c_in
+        for j in range(len(config.dilations)):
+            fan_in = config.kernel_size * c
+            block[f"conv_{j}"] = {
+                "kernel": _uniform(ks[j], (config.kernel_size, c, width), fan_in),
+                "bias": jnp.zeros((width,)),
+            }
+            c = width
+        if c_in != width:
+            block["proj"] = init_dense(ks[-2], c_in, width)
+        src = _skip_source(config, i)
+        if src is not None and ins[src] != width:
+            block["skip"] = init_dense(ks[-1], ins[src], width)
+        if config.batch_norm:
+            block["bn"] = {"scale": jnp.ones((width,)), "bias": jnp.zeros((width,))}
+            stats[f"block_{i}"] = {"mean": jnp.zeros((width,)), "var": jnp.ones((width,))}
+        params[f"block_{i}"] = block
+    return params, stats
+
+
+def _forward(config: TCNConfig, params: Params, x: jax.Array, conv, norm, post) -> jax.Array:
+    """The trunk's computation with pluggable convolution, normalisation and post-block ops.
+
+    conv(name, p, z, dilation) -> z'; norm(name, p, z) -> z'; post(i, z) -> z'.
+    """
+    h = x
+    block_inputs = []
+    for i in range(len(config.widths)):
+        bp = params[f"block_{i}"]
+        block_inputs.append(h)
+        z = h
+        for j, d in enumerate(config.dilations):
+            if j:
+                z = jax.nn.relu(z)
+            z = conv(f"block_{i}/conv_{j}", bp[f"conv_{j}"], z, d)
+        out = z + (dense(bp["proj"], h) if "proj" in bp else h)
+        src = _skip_source(config, i)
+        if src is not None:
+            out = out + (dense(bp["skip"], block_inputs[src]) if "skip" in bp else block_inputs[src])
+        if config.batch_norm:
+            out = norm(f"block_{i}", bp["bn"], out)
+        h = post(i, jax.nn.relu(out))
+    return h
+
+
+def _bn(p: Params, z: jax.Array, mean: jax.Array, var: jax.Array, eps: float) -> jax.Array:
+    return (z - mean) * jax.lax.rsqrt(var + eps) * p["scale"] + p["bias"]
+
+
+def apply_trunk(config: TCNConfig, params: Params, batch_stats: Params, x: jax.Array, *,
+                train: bool = False, rng: jax.Array | None = None, record: bool = False):
+    """Full causal evaluation of the trunk.
+
+    Args:
+        x: [batch, steps, in_dim].
+        train: batch norm uses (and updates running averages from) batch statistics; dropout on.
+        rng: dropout key (needed only when train and config.dropout > 0).
+        record: also return a stepped-inference cache positioned after the last step.
+    Returns (h [batch, steps, widths[-1]], new_batch_stats) or, with record,
+    (h, new_batch_stats, cache).
+    """
+    new_stats, used_stats, buffers = {}, {}, {}
+    steps = x.shape[1]
+
+    def conv(name, p, z, d):
+        if record:
+            buffers[name] = _tail_buffer(z, (config.kernel_size - 1) * d, steps)
+        return causal_conv(z, p["kernel"], p["bias"], d)
+
+    def norm(name, p, z):
+        if train:
+            mean = jnp.mean(z, axis=(0, 1))
+            var = jnp.var(z, axis=(0, 1))
+            old, m = batch_stats[name], config.bn_momentum
+            new_stats[name] = {"mean": m * old["mean"] + (1 - m) * jax.lax.stop_gradient(mean),
+                               "var": m * old["var"] + (1 - m) * jax.lax.stop_gradient(var)}
+        else:
+            mean, var = batch_stats[name]["mean"], batch_stats[name]["var"]
+            new_stats[name] = batch_stats[name]
+        used_stats[name] = {"mean": mean, "var": var}
+        return _bn(p, z, mean, var, config.bn_epsilon)
+
+    drop_keys = None
+    if train and config.dropout > 0:
+        if rng is None:
+            raise ConfigError("TCN dropout in train mode needs an rng key (apply(..., train=True, rng=key))")
+        drop_keys = jax.random.split(rng, len(config.widths))
+
+    def post(i, z):
+        if drop_keys is None:
+            return z
+        keep = jax.random.bernoulli(drop_keys[i], 1.0 - config.dropout, z.shape)
+        return jnp.where(keep, z / (1.0 - config.dropout), 0.0)
+
+    h = _forward(config, params, x, conv, norm, post)
+    if not record:
+        return h, new_stats
+    cache = {"t": jnp.asarray(steps, jnp.int32), "buffers": buffers, "stats": used_stats}
+    return h, new_stats, cache
+
+
+def _tail_buffer(z: jax.Array, length: int, steps: int) -> jax.Array:
+    """Ring buffer holding the last ``length`` positions of z (zeros before the start).
+
+    The input of time s lives in slot ``s % length``.
+    """
+    if length == 0:
+        return jnp.zeros((z.shape[0], 0, z.shape[2]), z.dtype)
+    tail = jnp.pad(z, ((0, 0), (length, 0), (0, 0)))[:, -length:]
+    return jnp.roll(tail, steps % length, axis=1)
+
+
+def init_cache(config: TCNConfig, params: Params, batch_stats: Params, batch_size: int) -> Params:
+    """An empty stepped-inference cache (zeros == the full evaluation's left padding), eval-mode stats."""
+    buffers = {}
+    for i in range(len(config.widths)):
+        bp = params[f"block_{i}"]
+        for j, d in enumerate(config.dilations):
+            c_in = bp[f"conv_{j}"]["kernel"].shape[1]
+            buffers[f"block_{i}/conv_{j}"] = jnp.zeros((batch_size, (config.kernel_size - 1) * d, c_in))
+    stats = {k: {"mean": v["mean"], "var": v["var"]} for k, v in batch_stats.items()}
+    return {"t": jnp.asarray(0, jnp.int32), "buffers": buffers, "stats": stats}
+
+
+def step_trunk(config: TCNConfig, params: Params, cache: Params, x_t: jax.Array):
+    """Evaluate ONE new position.
+
+    Args:
+        cache: from ``init_cache`` or ``apply_trunk(..., record=True)``; batch norm uses the
+            statistics stored in it (running averages, or the warm-up window's batch statistics).
+        x_t: [batch, in_dim], the input at position ``cache["t"]``.
+    Returns (h_t [batch, widths[-1]], new cache).
+    """
+    t = cache["t"]
+    new_buffers = {}
+    k = config.kernel_size
+
+    def conv(name, p, z, d):
+        length = (k - 1) * d
+        cur = z[:, 0]
+        if length == 0:
+            return (cur @ p["kernel"][0] + p["bias"])[:, None]
+        buf = cache["buffers"][name]
+        # tap j reads time t - (k-1-j)*d, stored in slot (t - (k-1-j)*d) % length
+        idx = jnp.mod(t - (k - 1 - jnp.arange(k - 1)) * d, length)
+        taps = jnp.concatenate([jnp.take(buf, idx, axis=1), z], axis=1)  # [batch, k, c_in]
+        new_buffers[name] = jax.lax.dynamic_update_index_in_dim(buf, cur, jnp.mod(t, length), axis=1)
+        return (jnp.einsum("bkc,kco->bo", taps, p["kernel"]) + p["bias"])[:, None]
+
+    def norm(name, p, z):
+        s = cache["stats"][name]
+        return _bn(p, z, s["mean"], s["var"], config.bn_epsilon)
+
+    h = _forward(config, params, x_t[:, None], conv, norm, lambda i, z: z)
+    return h[:, 0], {"t": t + 1, "buffers": new_buffers, "stats": cache["stats"]}
+
+
+@dataclasses.dataclass(frozen=True)
+class TCN:
+    """A TCN trunk plus an optional task head bound to one config.
+
+    Variables: {"params": {"trunk": ..., "head": ...}, "batch_stats": {"trunk": ...}}.
+    """
+
+    config: TCNConfig
+    # Input channels.
+    in_dim: int
+    # Output channels of the 1x1 head; None for a trunk without head (outputs are features).
+    out_dim: int | None = None
+    # Start the head at zero (a hybrid then starts as its physics prior).
+    zero_head: bool = False
+
+    @property
+    def features(self) -> int:
+        return self.config.widths[-1]
+
+    def init(self, key: jax.Array) -> dict:
+        k_trunk, k_head = jax.random.split(key)
+        trunk, stats = init_trunk(k_trunk, self.config, self.in_dim)
+        params = {"trunk": trunk}
+        if self.out_dim is not None:
+            params["head"] = init_dense(k_head, self.features, self.out_dim, zero=self.zero_head)
+        return {"params": params, "batch_stats": {"trunk": stats}}
+
+    def _head(self, params, h):
+        return dense(params["head"], h) if self.out_dim is not None else h
+
+    def apply(self, variables: dict, x: jax.Array, *, train: bool = False, rng=None):
+        """x [batch, steps, in_dim] -> (y [batch, steps, out], new_batch_stats)."""
+        p = variables["params"]
+        h, stats = apply_trunk(self.config, p["trunk"], variables["batch_stats"]["trunk"], x,
+                               train=train, rng=rng)
+        return self._head(p, h), {"trunk": stats}
+
+    def warm(self, variables: dict, x: jax.Array, *, train: bool = False, rng=None):
+        """Full evaluation over a window that also returns the cache to step on from.
+
+        Returns (y [batch, steps, out], new_batch_stats, cache). In train mode batch norm uses the
+        window's batch statistics, and the cache keeps them for the steps that follow (stepped
+        positions get no dropout).
+        """
+        p = variables["params"]
+        h, stats, cache = apply_trunk(self.config, p["trunk"], variables["batch_stats"]["trunk"], x,
+                                      train=train, rng=rng, record=True)
+        return self._head(p, h), {"trunk": stats}, cache
+
+    def init_cache(self, variables: dict, batch_size: int) -> dict:
+        """Empty cache positioned at step 0 (eval-mode statistics)."""
+        return init_cache(self.config, variables["params"]["trunk"], variables["batch_stats"]["trunk"],
+                          batch_size)
+
+    def step(self, variables: dict, cache: dict, x_t: jax.Array):
+        """x_t [batch, in_dim] -> (y_t [batch, out], cache)."""
+        p = variables["params"]
+        h, cache = step_trunk(self.config, p["trunk"], cache, x_t)
+        return self._head(p, h), cache
+
+    def param_count(self) -> int:
+        """Trainable parameters, counted without allocating them."""
+        shapes = jax.eval_shape(self.init, jax.random.PRNGKey(0))
+        return count_params(shapes["params"])
+
+
+def count_params(tree) -> int:
+    """Total number of scalars in a pytree of arrays or ShapeDtypeStructs."""
+    return int(sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(tree)))
+
+
+def width_for_budget(target_params: int, make_tcn, *, lo: int = 1, hi: int = 4096) -> int:
+    """The constant width whose parameter count is closest to ``target_params``.
+
+    make_tcn(width) -> object with ``param_count()`` (or an int count); counts grow with width.
+    """
+    def count(w):
+        c = make_tcn(w)
+        return c if isinstance(c, int) else c.param_count()
+
+    while lo < hi:  # smallest width with count >= target
+        mid = (lo + hi) // 2
+        if count(mid) < target_params:
+            lo = mid + 1
+        else:
+            hi = mid
+    best = lo
+    if lo > 1 and abs(count(lo - 1) - target_params) <= abs(count(lo) - target_params):
+        best = lo - 1
+    return best

@@ -1,0 +1,315 @@
+"""Windows over flights, batches, train/val/test splits and normalisation statistics.
+
+A window is anchored at t0, the last past sample: past = t0-P+1 .. t0, future = t0+1 .. t0+F,
+all inside one flight. ``Windows`` stores the flights once, concatenated, plus the t0 of every
+window; ``gather`` builds a batch by fancy indexing, so memory stays O(samples), not O(windows * (P+F)).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from .errors import ConfigError, DataError
+from .flight import BODY_RATE, STATE_DIM, VEL, Flight, check_same_rate
+
+# Smallest std a normalisation statistic may have; a channel at or below it (relative to its
+# mean) is treated as constant and gets std 1, so it is only centred, never blown up.
+STD_FLOOR = 1e-6
+_SECONDS = re.compile(r"^\s*([0-9]*\.?[0-9]+(?:[eE][-+]?[0-9]+)?)\s*s\s*$")
+_STEPS = re.compile(r"^\s*\+?([0-9]+)\s*$")
+
+
+@dataclasses.dataclass(frozen=True)
+class WindowSpec:
+    """Window geometry in samples."""
+
+    past_steps: int  # P: samples t0-P+1 .. t0 given to the model (history, incl. t0)
+    future_steps: int  # F: samples t0+1 .. t0+F to predict
+    stride: int = 1  # step between consecutive window anchors t0 within a flight
+
+    def __post_init__(self):
+        for field in ("past_steps", "future_steps", "stride"):
+            value = getattr(self, field)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ConfigError(f"WindowSpec.{field} must be a positive integer, got {value!r}")
+
+    @property
+    def window_steps(self) -> int:
+        """P + F, the fewest samples a flight needs for one window."""
+        return self.past_steps + self.future_steps
+
+
+def parse_steps(text: str | int, dt: float, *, what: str = "steps") -> int:
+    """Number of samples from ``64`` / ``"64"`` (steps) or ``"0.64s"`` (seconds at interval ``dt``).
+
+    Seconds are rounded to the nearest step. Raises ConfigError if unparsable or not positive.
+    """
+    if isinstance(text, (int, np.integer)) and not isinstance(text, bool):
+        steps = int(text)
+    elif isinstance(text, str) and _STEPS.match(text):
+        steps = int(_STEPS.match(text).group(1))
+    elif isinstance(text, str) and _SECONDS.match(text):
+        if not dt > 0:
+            raise ConfigError(f"{what}: cannot convert {text!r} to steps without a positive sample interval")
+        steps = int(round(float(_SECONDS.match(text).group(1)) / dt))
+    else:
+        raise ConfigError(f"{what}: {text!r} is not a step count like '64' or a duration like '0.64s'")
+    if steps < 1:
+        raise ConfigError(f"{what}: {text!r} gives {steps} steps at dt={dt:g} s; must be at least 1")
+    return steps
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Windows:
+    """All windows of a set of flights, as anchors into the concatenated flight arrays.
+
+    Attributes:
+        states: [T, 12] float32, all flights' states back to back.
+        commands: [T, 4] float32, all flights' commands.
+        offsets: [n_flights + 1] int64, flight k occupies rows offsets[k] .. offsets[k+1]-1.
+        names: flight names, one per flight.
+        starts: [W] int64 global row of each window's t0 (the last past sample).
+        flight_ids: [W] int32 index into ``names`` of each window's flight.
+        spec: the window geometry.
+        dt: sample interval, s.
+    """
+
+    states: np.ndarray
+    commands: np.ndarray
+    offsets: np.ndarray
+    names: tuple[str, ...]
+    starts: np.ndarray
+    flight_ids: np.ndarray
+    spec: WindowSpec
+    dt: float
+
+    def __len__(self) -> int:
+        return int(self.starts.shape[0])
+
+    def flight_names(self, idx) -> list[str]:
+        """Names of the flights of windows ``idx``."""
+        return [self.names[i] for i in self.flight_ids[np.asarray(idx)].tolist()]
+
+
+def evaluation_starts(length: int, past_steps: int, future_steps: int, stride: int = 1) -> np.ndarray:
+    """[W] int64 local t0 of the windows of one flight of ``length`` samples, every ``stride`` steps."""
+    return np.arange(past_steps - 1, length - future_steps, stride, dtype=np.int64)
+
+
+def make_windows(flights: Sequence[Flight], spec: WindowSpec) -> Windows:
+    """Concatenate ``flights`` and enumerate every window of ``spec``.
+
+    Raises DataError if there are no flights, rates differ, or a flight is shorter than P + F.
+    """
+    if not flights:
+        raise DataError("no flights to cut into windows")
+    dt = check_same_rate(list(flights))
+    for flight in flights:
+        if len(flight) < spec.window_steps:
+            raise DataError(
+                f"{flight.name}: {len(flight)} samples, shorter than the window "
+                f"({spec.past_steps} past + {spec.future_steps} future = {spec.window_steps})"
+            )
+    lengths = np.array([len(f) for f in flights], dtype=np.int64)
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+    local = [evaluation_starts(n, spec.past_steps, spec.future_steps, spec.stride) for n in lengths]
+    starts = np.concatenate([s + o for s, o in zip(local, offsets[:-1])])
+    flight_ids = np.concatenate([np.full(len(s), k, dtype=np.int32) for k, s in enumerate(local)])
+    return Windows(
+        states=np.concatenate([f.states for f in flights]).astype(np.float32),
+        commands=np.concatenate([f.u for f in flights]).astype(np.float32),
+        offsets=offsets,
+        names=tuple(f.name for f in flights),
+        starts=starts,
+        flight_ids=flight_ids,
+        spec=spec,
+        dt=dt,
+    )
+
+
+def evaluation_windows(flights: Sequence[Flight], spec: WindowSpec, test_stride: int) -> Windows:
+    """Windows of ``spec`` geometry with anchors every ``test_stride`` steps (for test metrics)."""
+    return make_windows(flights, dataclasses.replace(spec, stride=test_stride))
+
+
+def gather(windows: Windows, idx) -> dict[str, np.ndarray]:
+    """Build the batch of windows ``idx`` ([B] ints) with the keys of ``quadtcn.models.base``.
+
+    Returns float32 arrays: inputs [B, P+F, 16] (future state slots zero), past_states [B, P, 12],
+    past_commands [B, P, 4], future_commands [B, F, 4], last_state [B, 12],
+    future_states [B, F, 12], targets [B, F, 6] (body_rate, vel at t0+1 .. t0+F).
+    """
+    idx = np.asarray(idx)
+    if idx.ndim != 1 or not np.issubdtype(idx.dtype, np.integer):
+        raise DataError(f"gather: idx must be a 1-D integer array, got {idx.dtype} {idx.shape}")
+    if idx.size and (idx.min() < -len(windows) or idx.max() >= len(windows)):
+        raise DataError(f"gather: window index out of range for {len(windows)} windows")
+    p, f = windows.spec.past_steps, windows.spec.future_steps
+    t0 = windows.starts[idx]
+    rows = t0[:, None] + np.arange(-p + 1, f + 1)  # [B, P+F]
+    states = windows.states[rows]
+    commands = windows.commands[rows]
+    past_states, future_states = states[:, :p], states[:, p:]
+    inputs = np.concatenate([states, commands], axis=2)
+    inputs[:, p:, :STATE_DIM] = 0.0
+    targets = np.concatenate([future_states[..., BODY_RATE], future_states[..., VEL]], axis=2)
+    return {
+        "inputs": inputs,
+        "past_states": past_states,
+        "past_commands": commands[:, :p],
+        "future_commands": commands[:, p:],
+        "last_state": past_states[:, -1],
+        "future_states": future_states,
+        "targets": targets,
+    }
+
+
+def epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:
+    """[n] int64 permutation of 0..n-1, a pure function of (seed, epoch)."""
+    return np.random.default_rng([int(seed), int(epoch)]).permutation(n).astype(np.int64)
+
+
+def iterate_batches(
+    windows: Windows | int,
+    batch_size: int,
+    *,
+    seed: int,
+    epoch: int,
+    shuffle: bool = True,
+    drop_last: bool = True,
+) -> Iterator[np.ndarray]:
+    """Yield [batch_size] int64 window indices covering one epoch (deterministic in seed, epoch).
+
+    With ``drop_last`` the final partial batch is left out (so fewer windows than
+    ``batch_size`` give no batch at all); otherwise it is yielded shorter.
+    """
+    if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+        raise ConfigError(f"batch_size must be a positive integer, got {batch_size!r}")
+    n = windows if isinstance(windows, (int, np.integer)) else len(windows)
+    order = epoch_permutation(n, seed, epoch) if shuffle else np.arange(n, dtype=np.int64)
+    stop = n - n % batch_size if drop_last else n
+    for begin in range(0, stop, batch_size):
+        yield order[begin : begin + batch_size]
+
+
+def subsample(windows: Windows, *, every: int = 1, max_windows: int | None = None) -> Windows:
+    """Thin windows deterministically: keep every ``every``-th, then at most ``max_windows`` evenly spaced.
+
+    The flight arrays are shared with ``windows``, not copied.
+    """
+    for label, value in (("every", every), ("max_windows", max_windows)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise ConfigError(f"subsample: {label} must be a positive integer, got {value!r}")
+    keep = np.arange(0, len(windows), every)
+    if max_windows is not None and len(keep) > max_windows:
+        keep = keep[np.linspace(0, len(keep) - 1, max_windows).round().astype(np.int64)]
+    return dataclasses.replace(windows, starts=windows.starts[keep], flight_ids=windows.flight_ids[keep])
+
+
+@dataclasses.dataclass(frozen=True)
+class Split:
+    """Flight names in each part; no flight is in two parts."""
+
+    train: tuple[str, ...]  # flights the model is fit on (and normalisation computed from)
+    val: tuple[str, ...]  # flights for early stopping / model selection
+    test: tuple[str, ...]  # held-out flights for the reported metrics
+
+    def to_dict(self) -> dict[str, list[str]]:
+        return {"train": list(self.train), "val": list(self.val), "test": list(self.test)}
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "Split":
+        try:
+            return cls(**{part: tuple(str(n) for n in data[part]) for part in ("train", "val", "test")})
+        except (KeyError, TypeError) as error:
+            raise DataError(f"split: expected lists 'train', 'val', 'test' ({error})") from None
+
+
+def split_flights(
+    names: Sequence[str],
+    *,
+    seed: int = 0,
+    test_fraction: float = 0.1,
+    val_fraction: float = 0.1,
+    test_names: Sequence[str] | None = None,
+    val_names: Sequence[str] | None = None,
+) -> Split:
+    """Split flights by name into train / val / test.
+
+    By default test is ``round(test_fraction * n)`` flights (at least 1) drawn with ``seed``, and
+    val is ``round(val_fraction * rest)`` of the rest (at least 1 when there are >= 3 flights).
+    ``test_names`` / ``val_names`` fix a part explicitly. Parts keep the order of ``names``.
+    """
+    names = [str(n) for n in names]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise DataError(f"split: flight name(s) appear more than once: {', '.join(duplicates)}")
+    for label, fraction in (("test_fraction", test_fraction), ("val_fraction", val_fraction)):
+        if not 0.0 <= fraction < 1.0:
+            raise ConfigError(f"split: {label} must be in [0, 1), got {fraction}")
+    rng = np.random.default_rng(int(seed))
+    test = _explicit(test_names, names, "test")
+    val = _explicit(val_names, names, "val")
+    if test is not None and val is not None and set(test) & set(val):
+        raise DataError(f"split: flight(s) in both test and val: {', '.join(sorted(set(test) & set(val)))}")
+    if test is None and test_fraction > 0 and len(names) < 2:
+        raise DataError(f"split: need at least 2 flights to hold one out for test, got {len(names)}")
+    if test is None:
+        pool = [n for n in sorted(names) if n not in set(val or ())]
+        count = max(1, round(test_fraction * len(names))) if test_fraction > 0 else 0
+        test = _draw(pool, min(count, len(pool)), rng)
+    if val is None:
+        pool = [n for n in sorted(names) if n not in set(test)]
+        count = max(1 if len(names) >= 3 else 0, round(val_fraction * len(pool))) if val_fraction > 0 else 0
+        val = _draw(pool, min(count, len(pool) - 1), rng)
+    held = set(test) | set(val)
+    train = [n for n in names if n not in held]
+    if not train:
+        raise DataError(f"split: no flights left for training ({len(names)} flights, {len(held)} held out)")
+    return Split(
+        train=tuple(train),
+        val=tuple(n for n in names if n in set(val)),
+        test=tuple(n for n in names if n in set(test)),
+    )
+
+
+def _explicit(chosen: Sequence[str] | None, names: list[str], part: str) -> list[str] | None:
+    if chosen is None:
+        return None
+    chosen = [str(n) for n in chosen]
+    unknown = [n for n in chosen if n not in set(names)]
+    if unknown:
+        raise DataError(
+            f"split: unknown {part} flight(s) {', '.join(unknown)} (available: {', '.join(names)})"
+        )
+    return chosen
+
+
+def _draw(pool: list[str], count: int, rng: np.random.Generator) -> list[str]:
+    if count <= 0:
+        return []
+    return [pool[i] for i in rng.permutation(len(pool))[:count]]
+
+
+def fit_normalization(flights: Sequence[Flight]) -> dict[str, np.ndarray]:
+    """Per-channel mean and std of states, commands and targets over ``flights`` (train only).
+
+    Returns float32 arrays state_mean/state_std [12], command_mean/command_std [4],
+    target_mean/target_std [6] (targets = body_rate, vel). A (near-)constant channel gets std 1.
+    """
+    if not flights:
+        raise DataError("fit_normalization: no flights")
+    states = np.concatenate([f.states for f in flights]).astype(np.float64)
+    commands = np.concatenate([f.u for f in flights]).astype(np.float64)
+    targets = np.concatenate([states[:, BODY_RATE], states[:, VEL]], axis=1)
+    stats = {}
+    for key, values in (("state", states), ("command", commands), ("target", targets)):
+        mean, std = values.mean(axis=0), values.std(axis=0)
+        constant = std <= STD_FLOOR * np.maximum(1.0, np.abs(mean))
+        stats[f"{key}_mean"] = mean.astype(np.float32)
+        stats[f"{key}_std"] = np.where(constant, 1.0, std).astype(np.float32)
+    return stats

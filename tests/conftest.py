@@ -1,0 +1,36 @@
+"""Shared fixtures: small synthetic flights."""
+
+import numpy as np
+import pytest
+
+from quadtcn.flight import COLUMNS, Flight, from_table
+
+
+def random_table(n: int = 200, dt: float = 0.01, seed: int = 0, t_start: float = 0.0) -> np.ndarray:
+    """[n, 17] smooth random flight table in ``COLUMNS`` order (sums of sinusoids)."""
+    rng = np.random.default_rng(seed)
+    t = t_start + np.arange(n) * dt
+    channels = len(COLUMNS) - 1
+    freq = rng.uniform(0.1, 2.0, size=(3, channels))
+    phase = rng.uniform(0, 2 * np.pi, size=(3, channels))
+    amp = rng.uniform(0.1, 1.0, size=(3, channels))
+    signal = (amp[None] * np.sin(2 * np.pi * freq[None] * t[:, None, None] + phase[None])).sum(axis=1)
+    signal[:, -4:] = 100.0 + 30.0 * signal[:, -4:]  # motor commands around mid-range of 0..200
+    return np.concatenate([t[:, None], signal], axis=1)
+
+
+def build_flight(n: int = 200, dt: float = 0.01, seed: int = 0, name: str = "flight") -> Flight:
+    """A valid, smooth random Flight of ``n`` samples at interval ``dt``."""
+    return from_table(name, random_table(n, dt, seed))
+
+
+@pytest.fixture
+def make_flight():
+    """Factory fixture: ``make_flight(n=200, dt=0.01, seed=0, name="flight") -> Flight``."""
+    return build_flight
+
+
+@pytest.fixture
+def flights(make_flight):
+    """Three flights of different lengths at 100 Hz."""
+    return [make_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((150, 230, 310))]

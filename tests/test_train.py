@@ -1,0 +1,237 @@
+"""The vmapped training loop: learning, member equivalence, resume, divergence, best-on-val, configs."""
+
+import dataclasses
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+import pytest
+
+from conftest import build_flight
+from quadtcn import ensemble, train, windows
+from quadtcn.errors import ConfigError, DivergenceError
+from quadtcn.models.base import Model
+
+P, F = 6, 4
+
+
+# ----------------------------------------------------------------------------- stand-in model
+
+
+class _Net(nn.Module):
+    width: int
+    future_steps: int
+    dropout: float
+
+    @nn.compact
+    def __call__(self, x, train):
+        h = nn.Dense(self.width, use_bias=False)(x)  # a bias before batch norm only feeds Adam float noise
+        h = nn.BatchNorm(use_running_average=not train, momentum=0.8)(h)
+        h = nn.Dropout(self.dropout, deterministic=not train)(nn.tanh(h))
+        return nn.Dense(self.future_steps * 6)(h).reshape(x.shape[0], self.future_steps, 6)
+
+
+@dataclasses.dataclass(frozen=True)
+class TinyConfig:
+    width: int = 16  # hidden units
+    dropout: float = 0.1  # dropout rate after batch norm
+
+
+def tiny_model(config: TinyConfig = TinyConfig()) -> Model:
+    """A small MLP with batch norm and dropout, normalising with consts["norm"], SI output."""
+    net = _Net(config.width, F, config.dropout)
+
+    def features(batch, norm):
+        states = (batch["past_states"] - norm["state_mean"]) / norm["state_std"]
+        commands = (batch["inputs"][..., 12:] - norm["command_mean"]) / norm["command_std"]
+        return jnp.concatenate([states.reshape(states.shape[0], -1), commands.reshape(commands.shape[0], -1)], axis=1)
+
+    def init(key, batch, *, norm=None):
+        norm = {k: jnp.asarray(v) for k, v in norm.items()}
+        variables = net.init({"params": key}, features(batch, norm), False)
+        return {"params": variables["params"], "batch_stats": variables["batch_stats"], "consts": {"norm": norm}}
+
+    def apply(variables, batch, *, train=False, rng=None):
+        norm = variables["consts"]["norm"]
+        inner = {"params": variables["params"], "batch_stats": variables["batch_stats"]}
+        x = features(batch, norm)
+        if train:
+            out, updates = net.apply(inner, x, True, rngs={"dropout": rng}, mutable=["batch_stats"])
+            stats = updates["batch_stats"]
+        else:
+            out, stats = net.apply(inner, x, False), variables["batch_stats"]
+        return out * norm["target_std"] + norm["target_mean"], stats
+
+    return Model("tiny", config, init, apply)
+
+
+# ----------------------------------------------------------------------------- data
+
+
+def make_data(n_train=(120, 140), n_val=(90,), val_sign=1.0):
+    train_flights = [build_flight(n, 0.01, 10 + i, f"train{i}") for i, n in enumerate(n_train)]
+    val_flights = [build_flight(n, 0.01, 20 + i, f"val{i}") for i, n in enumerate(n_val)]
+    spec = windows.WindowSpec(P, F)
+    val = windows.make_windows(val_flights, spec)
+    if val_sign != 1.0:  # a validation set the training data misleads about
+        val = dataclasses.replace(val, states=val.states * val_sign)
+    return train.FitData(windows.make_windows(train_flights, spec), val, windows.fit_normalization(train_flights))
+
+
+@pytest.fixture(scope="module")
+def data():
+    return make_data()
+
+
+FAST = dict(batch_size=16, learning_rate=3e-3, max_steps_per_epoch=6, checkpoint_every=4, patience=None)
+
+
+def run(data, seeds=(0,), **overrides):
+    options = dict(FAST, epochs=2)
+    fit_kwargs = {k: overrides.pop(k) for k in ("out_dir", "resume", "callback") if k in overrides}
+    options.update(overrides)
+    return train.fit(tiny_model(), None, data, train.TrainConfig(**options), seeds, progress=False, **fit_kwargs)
+
+
+def assert_trees_close(a, b, atol=1e-6):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-5, atol=atol)
+
+
+# ----------------------------------------------------------------------------- tests
+
+
+def test_loss_falls(data):
+    result = run(data, epochs=6, max_steps_per_epoch=None, learning_rate=1e-2, loss="l2")
+    losses = [h["train_loss"] for h in result.history]
+    assert len(losses) == 6 and result.history[-1]["step"] == 6 * (len(data.train) // 16)
+    assert losses[-1] < 0.6 * losses[0]
+    assert all(h["val_loss"] is not None and h["samples_per_s"] > 0 for h in result.history)
+    assert result.variables["params"]["Dense_0"]["kernel"].shape[0] == 1  # K = 1 leading axis
+
+
+def test_vmapped_members_equal_separate_runs(data):
+    together = run(data, seeds=(3, 7))
+    for k, seed in enumerate((3, 7)):
+        alone = run(data, seeds=(seed,))
+        assert_trees_close(ensemble.member(together.variables, k), ensemble.member(alone.variables, 0), atol=1e-5)
+        np.testing.assert_allclose(
+            [h["train_loss_members"][k] for h in together.history], [h["train_loss"] for h in alone.history], rtol=1e-5
+        )
+    # each member carries its own batch statistics (different inits see the same batches differently)
+    stats = together.variables["batch_stats"]["BatchNorm_0"]["mean"]
+    assert not np.allclose(stats[0], stats[1])
+
+
+def test_resume_equals_uninterrupted(data, tmp_path):
+    options = dict(epochs=3, checkpoint_every=4)
+    reference = run(data, seeds=(0, 1), **options)
+
+    def interrupt(info):
+        if info["step"] == 10:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        run(data, seeds=(0, 1), out_dir=tmp_path, callback=interrupt, **options)
+    manager = ocp.CheckpointManager(tmp_path / train.CHECKPOINT_DIR)
+    assert manager.latest_step() == 8  # the step-10 interrupt lost steps 9 and 10
+    assert not [p for p in (tmp_path / train.CHECKPOINT_DIR).iterdir() if "tmp" in p.name]  # only committed steps
+    with pytest.raises(ConfigError, match="resume=True"):
+        run(data, seeds=(0, 1), out_dir=tmp_path, **options)
+    with pytest.raises(ConfigError, match="different seeds"):
+        run(data, seeds=(0, 2), out_dir=tmp_path, resume=True, **options)
+    resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
+    assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
+    strip = lambda history: [{k: v for k, v in h.items() if k != "samples_per_s"} for h in history]
+    assert strip(resumed.history) == strip(reference.history)
+    assert resumed.best_epoch == reference.best_epoch
+    again = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)  # finished: nothing left to do
+    assert_trees_close(again.variables, reference.variables, atol=0)
+
+
+def first_nan_step(train_windows, batch_size, steps_per_epoch, epochs, seed=0):
+    """1-based step whose batch first contains a NaN, or None."""
+    for epoch in range(epochs):
+        batches = windows.iterate_batches(train_windows, batch_size, seed=seed, epoch=epoch)
+        for i, idx in zip(range(steps_per_epoch), batches):
+            if np.isnan(windows.gather(train_windows, idx)["inputs"]).any():
+                return epoch * steps_per_epoch + i + 1
+    return None
+
+
+def test_nan_batch_stops_naming_step(data, tmp_path):
+    for row in range(0, len(data.train.states), 7):  # a poisoned row first met after a checkpoint
+        states = data.train.states.copy()
+        states[row] = np.nan
+        poisoned = data._replace(train=dataclasses.replace(data.train, states=states))
+        expected = first_nan_step(poisoned.train, 16, 6, 3)
+        if expected is not None and expected > 4:
+            break
+    assert expected is not None and expected > 4
+    with pytest.raises(DivergenceError, match=rf"at step {expected} .*member 0") as info:
+        run(poisoned, epochs=3, out_dir=tmp_path, checkpoint_every=2)
+    assert f"last good checkpoint at step {2 * ((expected - 1) // 2)}" in str(info.value)
+    manager = ocp.CheckpointManager(tmp_path / train.CHECKPOINT_DIR)
+    assert manager.latest_step() == 2 * ((expected - 1) // 2)
+
+
+def test_best_on_validation_kept_and_early_stopping():
+    misleading = make_data(val_sign=-1.0)
+    result = run(misleading, seeds=(0, 1), epochs=8, patience=2, learning_rate=1e-2)
+    val = np.array([h["val_loss_members"] for h in result.history])  # [epochs, K]
+    assert result.best_epoch == tuple(int(e) + 1 for e in val.argmin(axis=0))
+    assert result.stopped_early and len(result.history) == max(result.best_epoch) + 2 < 8
+    for k, best in enumerate(result.best_epoch):
+        shorter = run(misleading, seeds=((0, 1)[k],), epochs=best, learning_rate=1e-2)
+        assert_trees_close(ensemble.member(result.variables, k), ensemble.member(shorter.variables, 0), atol=1e-5)
+
+
+def test_model_without_params_is_returned_untrained(data):
+    def init(key, batch, *, norm=None):
+        return {"params": {}, "batch_stats": {}, "consts": {"scale": jnp.ones(())}}
+
+    def apply(variables, batch, *, train=False, rng=None):
+        return jnp.zeros(batch["targets"].shape), {}
+
+    hold = Model("zero", None, init, apply)
+    result = train.fit(hold, None, data, train.TrainConfig(epochs=3), seeds=(0, 1), progress=False)
+    assert result.history == [] and result.train_seconds == 0.0
+    assert result.variables["consts"]["scale"].shape == (2,)
+
+
+@pytest.mark.parametrize(
+    "field, value, allowed",
+    [("schedule", "linear", "constant, cosine, warmup_cosine"), ("loss", "huber", "l1, l2, wl2"),
+     ("horizon_weighting", "exp", "uniform, linear")],
+)
+def test_unknown_option_names_allowed(field, value, allowed):
+    with pytest.raises(ConfigError, match=allowed):
+        train.TrainConfig(**{field: value})
+
+
+def test_config_round_trip_and_checks():
+    config = train.TrainConfig(loss="wl2", output_weights=(1, 1, 1, 2, 2, 2), horizon_weighting="linear", schedule="warmup_cosine")
+    assert train.TrainConfig.from_dict(config.to_dict()) == config
+    with pytest.raises(ConfigError, match="output_weights"):
+        train.TrainConfig(output_weights=(1.0, 1.0))
+    with pytest.raises(ConfigError, match="unknown field"):
+        train.TrainConfig.from_dict({"epoch": 3})
+    with pytest.raises(ConfigError, match="batch_size"):
+        train.TrainConfig(batch_size=0)
+
+
+def test_wl2_weights_and_schedules(data):
+    weights = train.loss_weights(train.TrainConfig(loss="wl2", output_weights=(0, 0, 0, 1, 1, 1), horizon_weighting="linear"), 4)
+    assert weights.shape == (4, 6) and np.isclose(weights.mean(), 1.0)
+    assert np.all(weights[:, :3] == 0) and np.all(np.diff(weights[:, 3]) > 0)
+    pred, target = jnp.zeros((2, 4, 6)), jnp.ones((2, 4, 6))
+    std = jnp.full((6,), 2.0)
+    np.testing.assert_allclose(train.per_window_loss(pred, target, std, "l1", weights), 0.5)
+    np.testing.assert_allclose(train.per_window_loss(pred, target, std, "wl2", weights), 0.25, rtol=1e-6)
+    schedule = train.make_schedule(train.TrainConfig(schedule="warmup_cosine", warmup_fraction=0.1), 100)
+    assert schedule(0) == 0 and np.isclose(schedule(10), 1e-3) and schedule(100) < 1e-6
+    result = run(data, loss="wl2", schedule="cosine", grad_clip=1.0, epochs=1, output_weights=(1, 1, 1, 3, 3, 3))
+    assert np.isfinite(result.history[0]["train_loss"])
