@@ -81,6 +81,7 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the synthetic flights and the initialisation")
     p.add_argument("--test-flights", help="comma-separated flight names to hold out as test (default: ~10%% by seed)")
     p.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
+    p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out from its checkpoints")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 

@@ -18,14 +18,14 @@ from quadtcn import metrics, models
 from quadtcn.evaluate import predict_windows, summarize
 from quadtcn.windows import gather
 
-from . import common
+from . import common, configs
 
 MODELS = ("hold", "physics")
 
 
 def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     """Evaluate a predictor with no trainable parameters on the test windows."""
-    model = models.build(name)
+    model = models.build(name, configs.model_config(name, setup.budget, setup.dt))
     example = gather(setup.test, np.arange(2))
     variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
     predict = jax.jit(lambda b: model.predict(variables, b))

@@ -34,17 +34,19 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     seeds = [setup.args.seed * 1000 + i for i in range(setup.args.seeds)]
     data = train.FitData(train=setup.train, val=setup.val, norm=setup.norm)
     save_dir = setup.out_dir / "models" / name
-    log(f"{name}: training ({len(setup.train)} windows, {len(seeds)} member(s))")
-    result = train.fit(model, None, data, train_config, seeds, out_dir=save_dir / "checkpoints",
+    ckpt_dir = setup.out_dir / "checkpoints" / name
+    resume = bool(setup.args.resume) and ckpt_dir.exists()
+    log(f"{name}: {'resuming' if resume else 'training'} ({len(setup.train)} windows, {len(seeds)} member(s))")
+    result = train.fit(model, None, data, train_config, seeds, out_dir=ckpt_dir, resume=resume,
                        progress=not setup.args.no_progress)
-    saving.save(save_dir, result, split=setup.split.to_dict(),
+    saving.save(save_dir, result, split=setup.split.to_dict(), overwrite=True,
                 extra={"dt": setup.dt, "past_steps": setup.spec.past_steps, "future_steps": setup.spec.future_steps})
     predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
     start = time.perf_counter()
     pred, target, std = predict_windows(predict, setup.test, setup.test_idx)
     eval_seconds = time.perf_counter() - start
     entry = {"params": count_params(result.variables, len(seeds)), "train_seconds": float(result.train_seconds),
-             "eval_seconds": eval_seconds, "members": len(seeds), "best_epoch": result.best_epoch}
+             "eval_seconds": eval_seconds, "members": len(seeds), "best_epoch": list(result.best_epoch)}
     calibrated = None
     if len(seeds) > 1:
         val_pred, val_target, val_std = predict_windows(predict, setup.val)

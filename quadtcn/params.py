@@ -65,9 +65,12 @@ def nominal_params(dtype=jnp.float32) -> dict[str, jax.Array]:
     return {k: jnp.asarray(v, dtype=dtype) for k, v in values.items()}
 
 
-def hover_command(params: dict) -> float:
-    """The equal command u on all motors whose total thrust balances m g (Pelican units)."""
-    a = float(jnp.sum(params["thrust_quad"]))
-    b = float(jnp.sum(params["thrust_lin"]))
-    c = float(jnp.sum(params["thrust_const"])) - float(params["mass"]) * float(params["g"])
-    return (-b + math.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+def hover_command(params: dict) -> jax.Array:
+    """The equal command u on all motors whose total thrust balances m g (Pelican units).
+
+    A scalar array (traceable under jit); ``float(hover_command(p))`` for a Python number.
+    """
+    a = jnp.sum(params["thrust_quad"])
+    b = jnp.sum(params["thrust_lin"])
+    c = jnp.sum(params["thrust_const"]) - params["mass"] * params["g"]
+    return (-b + jnp.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)

@@ -8,6 +8,7 @@ float32 by default and float64 under ``jax.enable_x64``.
 from __future__ import annotations
 
 import math
+import numbers
 from typing import Callable, ClassVar
 
 import diffrax
@@ -47,6 +48,14 @@ def euler_rates(euler: jax.Array, body_rate: jax.Array) -> jax.Array:
     cp, tp = jnp.cos(pitch), jnp.tan(pitch)
     yaw_part = sr * q + cr * r
     return jnp.stack([p + tp * yaw_part, cr * q - sr * r, yaw_part / cp], axis=-1)
+
+
+def body_rates(euler: jax.Array, euler_rate: jax.Array) -> jax.Array:
+    """[..., 3] body rates omega = W(phi, theta) eta_dot, the inverse of ``euler_rates``."""
+    roll, pitch = euler[..., 0], euler[..., 1]
+    sr, cr, sp, cp = jnp.sin(roll), jnp.cos(roll), jnp.sin(pitch), jnp.cos(pitch)
+    d_roll, d_pitch, d_yaw = euler_rate[..., 0], euler_rate[..., 1], euler_rate[..., 2]
+    return jnp.stack([d_roll - sp * d_yaw, cr * d_pitch + sr * cp * d_yaw, -sr * d_pitch + cr * cp * d_yaw], axis=-1)
 
 
 # ----------------------------------------------------------------------------- actuation
@@ -199,8 +208,9 @@ def integrate_interval(field, y0, args, dt: float, *, solver: str = "rk4", subst
     max_steps = substeps, no error checking (``throw=False``: a fixed-step solve cannot fail,
     and non-finite states are reported by ``check_finite_rollout``).
     """
-    if not isinstance(substeps, int) or substeps < 1:
+    if not isinstance(substeps, numbers.Integral) or substeps < 1:
         raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
+    substeps = int(substeps)
     solution = diffrax.diffeqsolve(
         diffrax.ODETerm(field),
         get_solver(solver),

@@ -92,22 +92,50 @@ def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int)
     return y + bias
 
 
+@dataclasses.dataclass(frozen=True)
+class Uniform:
+    """Placeholder leaf: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) (PyTorch's conv/linear default).
+
+    Parameter trees are built with placeholders and filled by ``materialize`` from ONE random
+    draw, which keeps the compiled initialiser small (one threefry call, not one per leaf).
+    """
+
+    shape: tuple[int, ...]
+    fan_in: int
+
+
+def materialize(key: jax.Array, tree):
+    """Replace every ``Uniform`` leaf of ``tree`` by random values drawn from ``key``."""
+    is_spec = lambda x: isinstance(x, Uniform)  # noqa: E731
+    leaves, treedef = jax.tree_util.tree_flatten(tree, is_leaf=is_spec)
+    specs = [leaf for leaf in leaves if is_spec(leaf)]
+    total = sum(math.prod(s.shape) for s in specs)
+    draw = jax.random.uniform(key, (max(total, 1),), jnp.float32, -1.0, 1.0)
+    out, offset = [], 0
+    for leaf in leaves:
+        if is_spec(leaf):
+            size = math.prod(leaf.shape)
+            out.append(draw[offset:offset + size].reshape(leaf.shape) / math.sqrt(leaf.fan_in))
+            offset += size
+        else:
+            out.append(leaf)
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def dense_spec(c_in: int, c_out: int, *, zero: bool = False) -> Params:
+    """Parameter spec of a 1x1 convolution (position-wise dense layer): kernel [c_in, c_out], bias [c_out]."""
+    kernel = jnp.zeros((c_in, c_out)) if zero else Uniform((c_in, c_out), c_in)
+    return {"kernel": kernel, "bias": jnp.zeros((c_out,))}
+
+
 def init_dense(key: jax.Array, c_in: int, c_out: int, *, zero: bool = False) -> Params:
-    """A 1x1 convolution (position-wise dense layer): kernel [c_in, c_out], bias [c_out]."""
-    if zero:
-        return {"kernel": jnp.zeros((c_in, c_out)), "bias": jnp.zeros((c_out,))}
-    return {"kernel": _uniform(key, (c_in, c_out), c_in), "bias": jnp.zeros((c_out,))}
+    """A 1x1 convolution's parameters."""
+    return materialize(key, dense_spec(c_in, c_out, zero=zero))
 
 
 def dense(p: Params, x: jax.Array) -> jax.Array:
     """[..., c_in] -> [..., c_out]."""
     return x @ p["kernel"] + p["bias"]
-
-
-def _uniform(key, shape, fan_in):
-    # PyTorch's default conv/linear initialisation: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-    bound = 1.0 / math.sqrt(fan_in)
-    return jax.random.uniform(key, shape, jnp.float32, -bound, bound)
 
 
 def _skip_source(config: TCNConfig, i: int) -> int | None:
@@ -122,32 +150,33 @@ def _block_in_widths(config: TCNConfig, in_dim: int) -> list[int]:
     return [in_dim] + list(config.widths[:-1])
 
 
-def init_trunk(key: jax.Array, config: TCNConfig, in_dim: int) -> tuple[Params, Params]:
-    """(params, batch_stats) of a TCN trunk reading ``in_dim`` channels."""
+def trunk_spec(config: TCNConfig, in_dim: int) -> tuple[Params, Params]:
+    """(params spec with ``Uniform`` placeholders, batch_stats) of a trunk reading ``in_dim`` channels."""
     params, stats = {}, {}
     ins = _block_in_widths(config, in_dim)
-    keys = jax.random.split(key, len(config.widths))
     for i, (c_in, width) in enumerate(zip(ins, config.widths)):
-        ks = jax.random.split(keys[i], len(config.dilations) + 2)
         block = {}
         c = c_in
         for j in range(len(config.dilations)):
-            fan_in = config.kernel_size * c
-            block[f"conv_{j}"] = {
-                "kernel": _uniform(ks[j], (config.kernel_size, c, width), fan_in),
-                "bias": jnp.zeros((width,)),
-            }
+            block[f"conv_{j}"] = {"kernel": Uniform((config.kernel_size, c, width), config.kernel_size * c),
+                                  "bias": jnp.zeros((width,))}
             c = width
         if c_in != width:
-            block["proj"] = init_dense(ks[-2], c_in, width)
+            block["proj"] = dense_spec(c_in, width)
         src = _skip_source(config, i)
         if src is not None and ins[src] != width:
-            block["skip"] = init_dense(ks[-1], ins[src], width)
+            block["skip"] = dense_spec(ins[src], width)
         if config.batch_norm:
             block["bn"] = {"scale": jnp.ones((width,)), "bias": jnp.zeros((width,))}
             stats[f"block_{i}"] = {"mean": jnp.zeros((width,)), "var": jnp.ones((width,))}
         params[f"block_{i}"] = block
     return params, stats
+
+
+def init_trunk(key: jax.Array, config: TCNConfig, in_dim: int) -> tuple[Params, Params]:
+    """(params, batch_stats) of a TCN trunk reading ``in_dim`` channels."""
+    spec, stats = trunk_spec(config, in_dim)
+    return materialize(key, spec), stats
 
 
 def _forward(config: TCNConfig, params: Params, x: jax.Array, conv, norm, post) -> jax.Array:
@@ -307,12 +336,11 @@ class TCN:
         return self.config.widths[-1]
 
     def init(self, key: jax.Array) -> dict:
-        k_trunk, k_head = jax.random.split(key)
-        trunk, stats = init_trunk(k_trunk, self.config, self.in_dim)
+        trunk, stats = trunk_spec(self.config, self.in_dim)
         params = {"trunk": trunk}
         if self.out_dim is not None:
-            params["head"] = init_dense(k_head, self.features, self.out_dim, zero=self.zero_head)
-        return {"params": params, "batch_stats": {"trunk": stats}}
+            params["head"] = dense_spec(self.features, self.out_dim, zero=self.zero_head)
+        return {"params": materialize(key, params), "batch_stats": {"trunk": stats}}
 
     def _head(self, params, h):
         return dense(params["head"], h) if self.out_dim is not None else h

@@ -13,6 +13,7 @@ needed to resume a killed run and finish with exactly the parameters of an unint
 from __future__ import annotations
 
 import dataclasses
+import functools
 import itertools
 import json
 import math
@@ -93,19 +94,23 @@ class TrainConfig:
         weights = tuple(float(w) for w in self.output_weights)
         if len(weights) != TARGET_DIM or min(weights) < 0 or sum(weights) <= 0:
             raise ConfigError(
-                f"TrainConfig.output_weights must be {TARGET_DIM} non-negative numbers, not all zero; got {self.output_weights!r}"
+                f"TrainConfig.output_weights must be {TARGET_DIM} non-negative numbers, not all zero; "
+                f"got {self.output_weights!r}"
             )
         object.__setattr__(self, "output_weights", weights)
 
     def to_dict(self) -> dict[str, Any]:
-        return {f.name: (list(v) if isinstance(v := getattr(self, f.name), tuple) else v) for f in dataclasses.fields(self)}
+        values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
+        return {name: list(v) if isinstance(v, tuple) else v for name, v in values.items()}
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ConfigError(f"TrainConfig: unknown field(s) {', '.join(unknown)} (allowed: {', '.join(sorted(known))})")
+            raise ConfigError(
+                f"TrainConfig: unknown field(s) {', '.join(unknown)} (allowed: {', '.join(sorted(known))})"
+            )
         values = dict(data)
         if "output_weights" in values:
             values["output_weights"] = tuple(values["output_weights"])
@@ -128,7 +133,8 @@ class FitResult(NamedTuple):
         best-on-validation variables (its last ones when there was no validation).
     history: one dict per completed epoch: epoch (1-based), step, train_loss, val_loss (means over
         members; val_loss None on epochs without validation), train_loss_members, val_loss_members,
-        samples_per_s (training windows per second through the whole K-member step).
+        samples_per_s (training windows per second through the whole K-member step, leaving out
+        each epoch's first step, which may include compiling; None for a one-step epoch).
     best_epoch: per member, the epoch (1-based) whose variables were kept; 0 = as initialised.
     window: {"past_steps", "future_steps", "dt"} of the training windows.
     """
@@ -168,7 +174,8 @@ def loss_weights(train_config: TrainConfig, future_steps: int) -> np.ndarray:
     return (weights / weights.mean()).astype(np.float32)
 
 
-def per_window_loss(pred: jax.Array, targets: jax.Array, target_std: jax.Array, kind: str, weights: jax.Array) -> jax.Array:
+def per_window_loss(pred: jax.Array, targets: jax.Array, target_std: jax.Array, kind: str,
+                    weights: jax.Array) -> jax.Array:
     """[B] loss of each window: pred, targets [B, F, 6] SI; target_std [6]; weights [F, 6] (wl2)."""
     error = (pred - targets) / target_std
     if kind == "l1":
@@ -200,10 +207,14 @@ def make_optimizer(train_config: TrainConfig, total_steps: int) -> optax.Gradien
 # ----------------------------------------------------------------------------- compiled steps
 
 
-def _make_train_step(model: Model, tx: optax.GradientTransformation, target_std, kind: str, weights) -> Callable:
-    """jit(vmap(member step)): (state, batch) -> (state, loss [K]); the batch is shared by members."""
+def _make_train_step(model: Model, tx: optax.GradientTransformation, kind: str) -> Callable:
+    """jit(vmap(member step)): (state, batch, target_std [6], weights [F, 6]) -> (state, loss [K]).
 
-    def member_step(params, batch_stats, consts, opt_state, dropout_key, step, batch):
+    The batch is shared by all members; dropout keys are fold_in(member key, step), so a resumed
+    run draws the same masks.
+    """
+
+    def member_step(params, batch_stats, consts, opt_state, dropout_key, step, batch, target_std, weights):
         rng = jax.random.fold_in(dropout_key, step)
 
         def loss_fn(p):
@@ -216,12 +227,12 @@ def _make_train_step(model: Model, tx: optax.GradientTransformation, target_std,
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), new_stats, opt_state, loss
 
-    vmapped = jax.vmap(member_step, in_axes=(0, 0, 0, 0, 0, None, None))
+    vmapped = jax.vmap(member_step, in_axes=(0, 0, 0, 0, 0, None, None, None, None))
 
-    def train_step(state, batch):
+    def train_step(state, batch, target_std, weights):
         params, stats, opt_state, loss = vmapped(
             state["params"], state["batch_stats"], state["consts"], state["opt_state"],
-            state["dropout_key"], state["step"], batch,
+            state["dropout_key"], state["step"], batch, target_std, weights,
         )
         new = dict(state, params=params, batch_stats=stats, opt_state=opt_state, step=state["step"] + 1)
         return new, loss
@@ -230,14 +241,40 @@ def _make_train_step(model: Model, tx: optax.GradientTransformation, target_std,
     return jax.jit(train_step, donate_argnums=donate)
 
 
-def _make_eval_step(model: Model, target_std, kind: str, weights) -> Callable:
-    """jit(vmap(member loss)): (variables, batch, mask [B]) -> summed loss over unmasked windows [K]."""
+def _make_eval_step(model: Model, kind: str) -> Callable:
+    """jit(vmap(member loss)): (variables, batch, mask [B], target_std, weights) -> summed loss [K]."""
 
-    def member_loss(variables, batch, mask):
+    def member_loss(variables, batch, mask, target_std, weights):
         pred = model.apply(variables, batch, train=False)[0]
         return jnp.sum(per_window_loss(pred, batch["targets"], target_std, kind, weights) * mask)
 
-    return jax.jit(jax.vmap(member_loss, in_axes=(0, None, None)))
+    return jax.jit(jax.vmap(member_loss, in_axes=(0, None, None, None, None)))
+
+
+def _build_steps(model: Model, train_config: TrainConfig, total_steps: int) -> tuple[Any, Callable, Callable]:
+    tx = make_optimizer(train_config, total_steps)
+    return tx, _make_train_step(model, tx, train_config.loss), _make_eval_step(model, train_config.loss)
+
+
+_STEPS: dict[tuple, tuple[Any, Callable, Callable]] = {}
+_MAX_CACHED = 8
+
+
+def _steps(model: Model, train_config: TrainConfig, total_steps: int) -> tuple[Any, Callable, Callable]:
+    """(optimiser, train_step, eval_step), cached per model and the settings they depend on, so
+    repeated fits in one process reuse the compiled programs."""
+    fields = ("learning_rate", "weight_decay", "schedule", "warmup_fraction", "loss", "grad_clip")
+    key = (model, tuple(getattr(train_config, f) for f in fields),
+           total_steps if train_config.schedule != "constant" else None)
+    try:
+        cached = _STEPS.get(key)
+    except TypeError:  # an unhashable model config
+        return _build_steps(model, train_config, total_steps)
+    if cached is None:
+        if len(_STEPS) >= _MAX_CACHED:
+            _STEPS.clear()
+        cached = _STEPS[key] = _build_steps(model, train_config, total_steps)
+    return cached
 
 
 @jax.jit
@@ -272,10 +309,21 @@ def _resolve_model(model: str | Model, config: Any) -> Model:
             raise ConfigError(f"fit: model {model.name!r} is already built; pass config=None")
         return model
     if isinstance(model, str):
-        from . import models as models_lib
+        try:
+            return _build_cached(model, config)
+        except TypeError:  # an unhashable config (e.g. a dict)
+            from . import models as models_lib
 
-        return models_lib.build(model, config)
+            return models_lib.build(model, config)
     raise ConfigError(f"fit: model must be a model name or a quadtcn Model, got {type(model).__name__}")
+
+
+@functools.lru_cache(maxsize=16)
+def _build_cached(name: str, config: Any) -> Model:
+    """One Model object per (name, config), so compiled train steps are reused across fits."""
+    from . import models as models_lib
+
+    return models_lib.build(name, config)
 
 
 def _check_seeds(seeds: Sequence[int]) -> tuple[int, ...]:
@@ -352,8 +400,10 @@ def _identity(model: Model, train_config: TrainConfig, seeds, steps_per_epoch: i
 
 
 def _manager(out_dir: Path, train_config: TrainConfig) -> ocp.CheckpointManager:
+    out_dir.mkdir(parents=True, exist_ok=True)
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=train_config.keep_checkpoints, enable_async_checkpointing=False, create=True
+        max_to_keep=train_config.keep_checkpoints, enable_async_checkpointing=False, create=True,
+        cleanup_tmp_directories=True,  # a save cut short by a crash leaves only a *.orbax-checkpoint-tmp dir
     )
     return ocp.CheckpointManager((out_dir / CHECKPOINT_DIR).absolute(), options=options)
 
@@ -363,7 +413,8 @@ def _save(manager, state, run: _Run, identity: dict) -> None:
     if manager.latest_step() == step:
         return
     meta = {"identity": identity, "run": run._asdict()}
-    manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(to_jsonable(meta))))
+    items = ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(to_jsonable(meta)))
+    manager.save(step, args=items)
     manager.wait_until_finished()
 
 
@@ -407,7 +458,10 @@ def fit(
         train_config: optimiser, loss, schedule, stopping and checkpointing.
         seeds: one int per member (its init and dropout keys).
         out_dir: where checkpoints (``checkpoints/``) and ``run.json`` go; None = no checkpoints.
-        resume: continue from the latest checkpoint in ``out_dir`` (a fresh start if there is none).
+        resume: continue from the latest checkpoint in ``out_dir`` (a fresh start if there is none);
+            the model, its config, the train config, the seeds and the number of training windows
+            must match the checkpoint's (ConfigError otherwise). Without it, an ``out_dir`` that
+            already holds checkpoints is a ConfigError.
         progress: show a tqdm bar per epoch (loss, validation loss, samples/s).
         callback: called after every step (and after that step's checkpoint) with
             {"step", "epoch", "loss": [K]}; an exception it raises aborts the run.
@@ -421,57 +475,48 @@ def fit(
     if "target_std" not in norm:
         raise DataError("fit: normalisation statistics lack 'target_std'")
     n_train = len(data.train)
+    if n_train == 0:
+        raise DataError("fit: no training windows")
     val = data.val if data.val is not None and len(data.val) > 0 else None
-    steps_per_epoch = n_train // train_config.batch_size
-    if train_config.max_steps_per_epoch is not None:
-        steps_per_epoch = min(steps_per_epoch, train_config.max_steps_per_epoch)
-    example = windows_lib.gather(data.train, np.arange(min(train_config.batch_size, max(n_train, 1))))
+    example = windows_lib.gather(data.train, np.arange(min(train_config.batch_size, n_train)))
     variables, dropout_keys = _init_members(model, seeds, example, norm)
     common = dict(model_name=model.name, config=model.config, train_config=train_config, norm=norm, seeds=seeds,
                   window=_window_info(data.train))
-    if not jax.tree.leaves(variables["params"]):
-        return FitResult(variables=variables, history=[], best_epoch=(0,) * len(seeds), train_seconds=0.0,
+    k = len(seeds)
+    if not jax.tree.leaves(variables["params"]):  # hold, physics: nothing to train
+        return FitResult(variables=variables, history=[], best_epoch=(0,) * k, train_seconds=0.0,
                          stopped_early=False, **common)
+    steps_per_epoch = min(n_train // train_config.batch_size, train_config.max_steps_per_epoch or n_train)
     if steps_per_epoch < 1:
         raise DataError(f"fit: {n_train} training windows give no full batch of {train_config.batch_size}")
 
-    total_steps = train_config.epochs * steps_per_epoch
-    tx = make_optimizer(train_config, total_steps)
-    state = {
-        "params": variables["params"],
-        "batch_stats": variables["batch_stats"],
-        "consts": variables["consts"],
-        "opt_state": jax.vmap(tx.init)(variables["params"]),
-        "dropout_key": dropout_keys,
-        "step": jnp.zeros((), jnp.int32),
-        "best": {"params": variables["params"], "batch_stats": variables["batch_stats"]},
-        "best_val": jnp.full((len(seeds),), jnp.inf, jnp.float32),
-    }
-    k = len(seeds)
+    tx, train_step, eval_step = _steps(model, train_config, train_config.epochs * steps_per_epoch)
+    state = _initial_state(variables, dropout_keys, tx)
     run = _Run(0, 0, [0.0] * k, [], [0] * k, [0] * k, 0.0, False, False)
     identity = _identity(model, train_config, seeds, steps_per_epoch, n_train)
     manager = None
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        manager = _manager(out_dir, train_config)
-        if manager.latest_step() is not None:
-            if not resume:
-                raise ConfigError(f"fit: {out_dir / CHECKPOINT_DIR} already holds checkpoints; pass resume=True or use a new out_dir")
-            state, run = _restore(manager, state, identity)
-        write_json_atomic(out_dir / RUN_FILE, dict(identity, norm=norm, window=common["window"]))
+        manager = _manager(Path(out_dir), train_config)
     elif resume:
         raise ConfigError("fit: resume=True needs out_dir")
-
-    if not run.done:
-        target_std = jnp.asarray(norm["target_std"])
-        weights = jnp.asarray(loss_weights(train_config, example["targets"].shape[1]))
-        train_step = _make_train_step(model, tx, target_std, train_config.loss, weights)
-        eval_step = _make_eval_step(model, target_std, train_config.loss, weights)
-        state, run = _loop(state, run, data.train, val, train_step, eval_step, train_config, steps_per_epoch,
-                           manager, identity, progress, callback)
-    if manager is not None:
-        manager.close()
+    try:
+        if manager is not None:
+            if manager.latest_step() is not None:
+                if not resume:
+                    raise ConfigError(f"fit: {manager.directory} already holds checkpoints; "
+                                      "pass resume=True or use a new out_dir")
+                state, run = _restore(manager, state, identity)
+            write_json_atomic(Path(out_dir) / RUN_FILE, dict(identity, norm=norm, window=common["window"]))
+        if not run.done:
+            target_std = jnp.asarray(norm["target_std"])
+            weights = jnp.asarray(loss_weights(train_config, example["targets"].shape[1]))
+            state, run = _loop(state, run, data.train, val,
+                               lambda state, batch: train_step(state, batch, target_std, weights),
+                               lambda variables, batch, mask: eval_step(variables, batch, mask, target_std, weights),
+                               train_config, steps_per_epoch, manager, identity, progress, callback)
+    finally:
+        if manager is not None:
+            manager.close()
     final = state["best"] if val is not None else {"params": state["params"], "batch_stats": state["batch_stats"]}
     return FitResult(
         variables={"params": final["params"], "batch_stats": final["batch_stats"], "consts": state["consts"]},
@@ -481,6 +526,21 @@ def fit(
         stopped_early=run.stopped_early,
         **common,
     )
+
+
+def _initial_state(variables: Variables, dropout_keys: jax.Array, tx: optax.GradientTransformation) -> dict:
+    """The stacked training state of a fresh run (every leaf has the leading member axis but step)."""
+    return {
+        "params": variables["params"],
+        "batch_stats": variables["batch_stats"],
+        "consts": variables["consts"],
+        "opt_state": jax.vmap(tx.init)(variables["params"]),
+        "dropout_key": dropout_keys,
+        "step": jnp.zeros((), jnp.int32),
+        # copies: the train step donates its input buffers on accelerators
+        "best": jax.tree.map(jnp.copy, {"params": variables["params"], "batch_stats": variables["batch_stats"]}),
+        "best_val": jnp.full((dropout_keys.shape[0],), jnp.inf, jnp.float32),
+    }
 
 
 def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: TrainConfig, steps_per_epoch: int,
@@ -494,7 +554,7 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
         batches = windows_lib.iterate_batches(train, train_config.batch_size, seed=train_config.seed, epoch=epoch)
         batches = itertools.islice(batches, run.step_in_epoch, steps_per_epoch)
         loss_sum = np.asarray(run.epoch_loss_sum, np.float64)
-        epoch_start, epoch_steps = time.perf_counter(), 0
+        epoch_start, epoch_steps, rate = time.perf_counter(), 0, float("nan")
         bar = tqdm(total=steps_per_epoch, initial=run.step_in_epoch, desc=f"epoch {epoch + 1}/{train_config.epochs}",
                    disable=not progress, leave=True, dynamic_ncols=True)
         with bar:
@@ -502,15 +562,14 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
                 step = int(state["step"])
                 state, loss = train_step(state, windows_lib.gather(train, idx))
                 loss = np.asarray(loss, np.float64)
-                bad = np.flatnonzero(~np.isfinite(loss))
-                if bad.size:
-                    raise DivergenceError(
-                        f"training diverged at step {step} (epoch {epoch + 1}): loss {loss[bad[0]]} for member "
-                        f"{int(bad[0])}" + (f"; last good checkpoint at step {manager.latest_step()}" if manager else "")
-                    )
+                _check_finite(loss, step + 1, epoch + 1, manager)
                 loss_sum += loss
                 epoch_steps += 1
-                rate = epoch_steps * train_config.batch_size / max(time.perf_counter() - epoch_start, 1e-9)
+                if epoch_steps == 1:  # the rate leaves out the first step (it may include compiling)
+                    epoch_start = time.perf_counter()
+                    rate = float("nan")
+                else:
+                    rate = (epoch_steps - 1) * train_config.batch_size / max(time.perf_counter() - epoch_start, 1e-9)
                 bar.update(1)
                 bar.set_postfix(loss=f"{loss.mean():.4g}", samples_s=f"{rate:.0f}")
                 run = run._replace(step_in_epoch=run.step_in_epoch + 1, epoch_loss_sum=loss_sum.tolist(),
@@ -525,6 +584,16 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
                 if callback is not None:
                     callback({"step": int(state["step"]), "epoch": epoch + 1, "loss": loss.tolist()})
     return state, run
+
+
+def _check_finite(loss: np.ndarray, step: int, epoch: int, manager) -> None:
+    """DivergenceError naming the (1-based) step and the first member whose loss is NaN or inf."""
+    bad = np.flatnonzero(~np.isfinite(loss))
+    if bad.size:
+        kept = f"; last good checkpoint at step {manager.latest_step()}" if manager is not None else ""
+        raise DivergenceError(
+            f"training diverged at step {step} (epoch {epoch}): loss {loss[bad[0]]} for member {int(bad[0])}{kept}"
+        )
 
 
 def _end_epoch(state, run: _Run, val, eval_step, eval_batch: int, train_config: TrainConfig,
@@ -556,7 +625,7 @@ def _end_epoch(state, run: _Run, val, eval_step, eval_batch: int, train_config: 
         "val_loss": None if val_members is None else float(np.mean(val_members)),
         "train_loss_members": train_members,
         "val_loss_members": val_members,
-        "samples_per_s": float(rate),
+        "samples_per_s": float(rate) if math.isfinite(rate) else None,
     }
     patience = train_config.patience
     stop = val is not None and patience is not None and epoch - max(last_improved) >= patience

@@ -8,10 +8,12 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 import pytest
+from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpointHandler
 
 from conftest import build_flight
 from quadtcn import ensemble, train, windows
 from quadtcn.errors import ConfigError, DivergenceError
+from quadtcn.models import end2end
 from quadtcn.models.base import Model
 
 P, F = 6, 4
@@ -67,16 +69,19 @@ def tiny_model(config: TinyConfig = TinyConfig()) -> Model:
     return Model("tiny", config, init, apply)
 
 
+TINY = tiny_model()  # one Model object: fits reuse its compiled train step
+
+
 # ----------------------------------------------------------------------------- data
 
 
-def make_data(n_train=(120, 140), n_val=(90,), val_sign=1.0):
+def make_data(n_train=(120, 140), n_val=(90,), shuffled_val=False):
     train_flights = [build_flight(n, 0.01, 10 + i, f"train{i}") for i, n in enumerate(n_train)]
     val_flights = [build_flight(n, 0.01, 20 + i, f"val{i}") for i, n in enumerate(n_val)]
     spec = windows.WindowSpec(P, F)
     val = windows.make_windows(val_flights, spec)
-    if val_sign != 1.0:  # a validation set the training data misleads about
-        val = dataclasses.replace(val, states=val.states * val_sign)
+    if shuffled_val:  # samples in random order: unpredictable, so fitting train makes val worse
+        val = dataclasses.replace(val, states=np.random.default_rng(0).permutation(val.states))
     return train.FitData(windows.make_windows(train_flights, spec), val, windows.fit_normalization(train_flights))
 
 
@@ -85,14 +90,14 @@ def data():
     return make_data()
 
 
-FAST = dict(batch_size=16, learning_rate=3e-3, max_steps_per_epoch=6, checkpoint_every=4, patience=None)
+FAST = dict(batch_size=16, learning_rate=1e-2, max_steps_per_epoch=6, checkpoint_every=4, patience=None)
 
 
 def run(data, seeds=(0,), **overrides):
     options = dict(FAST, epochs=2)
     fit_kwargs = {k: overrides.pop(k) for k in ("out_dir", "resume", "callback") if k in overrides}
     options.update(overrides)
-    return train.fit(tiny_model(), None, data, train.TrainConfig(**options), seeds, progress=False, **fit_kwargs)
+    return train.fit(TINY, None, data, train.TrainConfig(**options), seeds, progress=False, **fit_kwargs)
 
 
 def assert_trees_close(a, b, atol=1e-6):
@@ -105,12 +110,20 @@ def assert_trees_close(a, b, atol=1e-6):
 
 
 def test_loss_falls(data):
-    result = run(data, epochs=6, max_steps_per_epoch=None, learning_rate=1e-2, loss="l2")
+    result = run(data, epochs=6, max_steps_per_epoch=None)
     losses = [h["train_loss"] for h in result.history]
     assert len(losses) == 6 and result.history[-1]["step"] == 6 * (len(data.train) // 16)
     assert losses[-1] < 0.6 * losses[0]
     assert all(h["val_loss"] is not None and h["samples_per_s"] > 0 for h in result.history)
     assert result.variables["params"]["Dense_0"]["kernel"].shape[0] == 1  # K = 1 leading axis
+
+
+def test_progress_bar_only_when_asked(data, capfd):
+    run(data)
+    assert capfd.readouterr() == ("", "")  # progress=False: nothing printed, no logging noise
+    train.fit(TINY, None, data, train.TrainConfig(**dict(FAST, epochs=2)), (0,), progress=True)
+    err = capfd.readouterr().err
+    assert "epoch 2/2" in err and "val=" in err and "samples_s=" in err
 
 
 def test_vmapped_members_equal_separate_runs(data):
@@ -126,7 +139,7 @@ def test_vmapped_members_equal_separate_runs(data):
     assert not np.allclose(stats[0], stats[1])
 
 
-def test_resume_equals_uninterrupted(data, tmp_path):
+def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
     options = dict(epochs=3, checkpoint_every=4)
     reference = run(data, seeds=(0, 1), **options)
 
@@ -143,6 +156,16 @@ def test_resume_equals_uninterrupted(data, tmp_path):
         run(data, seeds=(0, 1), out_dir=tmp_path, **options)
     with pytest.raises(ConfigError, match="different seeds"):
         run(data, seeds=(0, 2), out_dir=tmp_path, resume=True, **options)
+    def crash(*args, **kwargs):
+        raise OSError("disk gone")
+
+    with monkeypatch.context() as patch:  # a crash in the middle of writing the step-12 checkpoint
+        patch.setattr(JsonCheckpointHandler, "async_save", crash)
+        with pytest.raises(OSError, match="disk gone"):
+            run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
+    leftovers = [p.name for p in (tmp_path / train.CHECKPOINT_DIR).iterdir()]
+    assert "12" not in leftovers and any(name.startswith("12.orbax-checkpoint-tmp") for name in leftovers), leftovers
+    assert ocp.CheckpointManager(tmp_path / train.CHECKPOINT_DIR).latest_step() == 8  # step 12 never committed
     resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
     assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
     strip = lambda history: [{k: v for k, v in h.items() if k != "samples_per_s"} for h in history]
@@ -179,27 +202,39 @@ def test_nan_batch_stops_naming_step(data, tmp_path):
 
 
 def test_best_on_validation_kept_and_early_stopping():
-    misleading = make_data(val_sign=-1.0)
-    result = run(misleading, seeds=(0, 1), epochs=8, patience=2, learning_rate=1e-2)
+    misleading = make_data(shuffled_val=True)
+    result = run(misleading, seeds=(0, 1), epochs=10, patience=2)
     val = np.array([h["val_loss_members"] for h in result.history])  # [epochs, K]
     assert result.best_epoch == tuple(int(e) + 1 for e in val.argmin(axis=0))
-    assert result.stopped_early and len(result.history) == max(result.best_epoch) + 2 < 8
-    for k, best in enumerate(result.best_epoch):
-        shorter = run(misleading, seeds=((0, 1)[k],), epochs=best, learning_rate=1e-2)
-        assert_trees_close(ensemble.member(result.variables, k), ensemble.member(shorter.variables, 0), atol=1e-5)
+    assert result.stopped_early and len(result.history) == max(result.best_epoch) + 2 < 10
+    for best in set(result.best_epoch):  # the kept variables are those after epoch `best`
+        shorter = run(misleading, seeds=(0, 1), epochs=best)
+        for k in np.flatnonzero(np.array(result.best_epoch) == best):
+            assert_trees_close(ensemble.member(result.variables, k), ensemble.member(shorter.variables, k), atol=1e-5)
 
 
 def test_model_without_params_is_returned_untrained(data):
-    def init(key, batch, *, norm=None):
-        return {"params": {}, "batch_stats": {}, "consts": {"scale": jnp.ones(())}}
+    result = train.fit("hold", None, data, train.TrainConfig(epochs=3), seeds=(0, 1), progress=False)
+    assert result.history == [] and result.train_seconds == 0.0 and result.variables["params"] == {}
+    assert result.variables["consts"]["norm"]["target_std"].shape == (2, 6)
 
-    def apply(variables, batch, *, train=False, rng=None):
-        return jnp.zeros(batch["targets"].shape), {}
 
-    hold = Model("zero", None, init, apply)
-    result = train.fit(hold, None, data, train.TrainConfig(epochs=3), seeds=(0, 1), progress=False)
-    assert result.history == [] and result.train_seconds == 0.0
-    assert result.variables["consts"]["scale"].shape == (2,)
+def test_real_tcn_with_dropout_resumes_exactly(data, tmp_path):
+    config = end2end.sized_config("tiny", dropout=0.1)
+    options = train.TrainConfig(**dict(FAST, epochs=2, max_steps_per_epoch=3, checkpoint_every=2))
+    fit = lambda **kw: train.fit("end2end_tcn", config, data, options, (0, 1), progress=False, **kw)  # noqa: E731
+    reference = fit()
+
+    def interrupt(info):
+        if info["step"] == 5:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit(out_dir=tmp_path, callback=interrupt)
+    resumed = fit(out_dir=tmp_path, resume=True)
+    assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
+    assert np.all(np.isfinite([h["train_loss"] for h in resumed.history]))
+    assert resumed.model_name == "end2end_tcn" and resumed.config == config
 
 
 @pytest.mark.parametrize(
@@ -213,7 +248,8 @@ def test_unknown_option_names_allowed(field, value, allowed):
 
 
 def test_config_round_trip_and_checks():
-    config = train.TrainConfig(loss="wl2", output_weights=(1, 1, 1, 2, 2, 2), horizon_weighting="linear", schedule="warmup_cosine")
+    config = train.TrainConfig(loss="wl2", output_weights=(1, 1, 1, 2, 2, 2), horizon_weighting="linear",
+                               schedule="warmup_cosine")
     assert train.TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ConfigError, match="output_weights"):
         train.TrainConfig(output_weights=(1.0, 1.0))
@@ -224,7 +260,8 @@ def test_config_round_trip_and_checks():
 
 
 def test_wl2_weights_and_schedules(data):
-    weights = train.loss_weights(train.TrainConfig(loss="wl2", output_weights=(0, 0, 0, 1, 1, 1), horizon_weighting="linear"), 4)
+    wl2 = train.TrainConfig(loss="wl2", output_weights=(0, 0, 0, 1, 1, 1), horizon_weighting="linear")
+    weights = train.loss_weights(wl2, 4)
     assert weights.shape == (4, 6) and np.isclose(weights.mean(), 1.0)
     assert np.all(weights[:, :3] == 0) and np.all(np.diff(weights[:, 3]) > 0)
     pred, target = jnp.zeros((2, 4, 6)), jnp.ones((2, 4, 6))

@@ -8,7 +8,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from ..errors import ConfigError
+from ..errors import ConfigError, DataError
 from ..flight import BODY_RATE, VEL
 
 NORM_KEYS = ("state_mean", "state_std", "command_mean", "command_std", "target_mean", "target_std")
@@ -97,9 +97,10 @@ def teacher_sequence(batch: dict) -> tuple[jax.Array, jax.Array]:
 
 
 def require_keys(batch: dict, keys, model: str) -> None:
+    """Raise DataError naming the batch keys ``model`` needs but ``batch`` lacks."""
     missing = [k for k in keys if k not in batch]
     if missing:
-        raise ConfigError(f"{model}: batch lacks {', '.join(missing)} (see quadtcn.models.base)")
+        raise DataError(f"{model}: batch lacks {', '.join(missing)} (keys in quadtcn.models.base)")
 
 
 # ----------------------------------------------------------------------------- variables

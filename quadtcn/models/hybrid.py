@@ -94,9 +94,14 @@ def component_widths(config: HybridConfig, kind: str, name: str) -> tuple[int, .
     """Block widths of one component: explicit, or a constant width fitting its share of the budget."""
     if config.widths:
         return config.widths
-    share = config.target_params // len(component_names(kind))
-    make = lambda w: tcn.TCN(config.tcn_config((w,) * config.blocks), IN_DIM, COMPONENT_OUT[name])  # noqa: E731
-    width = tcn.width_for_budget(share, make)
+    names = component_names(kind)
+    make = lambda n, w: tcn.TCN(config.tcn_config((w,) * config.blocks), IN_DIM, COMPONENT_OUT[n])  # noqa: E731
+    if name == names[0]:
+        share = config.target_params // len(names)
+    else:  # the second component takes what the first left, so the total lands on the target
+        first = component_widths(config, kind, names[0])
+        share = config.target_params - make(names[0], first[0]).param_count()
+    width = tcn.width_for_budget(share, lambda w: make(name, w))
     return (width,) * config.blocks
 
 

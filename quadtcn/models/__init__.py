@@ -1,0 +1,105 @@
+"""Model registry: every predictor by name, with its config class and named sizes.
+
+    model = build("end2end_tcn", default_config("end2end_tcn", size="quick"))
+    variables = model.init(key, batch, norm=norm)
+    pred, _ = model.apply(variables, batch)       # [B, F, 6] SI body_rate, vel
+"""
+
+from __future__ import annotations
+
+from ..errors import ConfigError
+from . import common, end2end, hybrid, lstm, reference
+from .base import Model
+
+MODEL_NAMES = ("hold", "physics", "physics_sysid", "end2end_tcn", "motor_hybrid", "accel_error_hybrid",
+               "combined_hybrid", "lstm_hybrid")
+# Named sizes: "tiny" (tests), "quick" (CPU budgets, ~80 k parameters), and Table II's block counts.
+SIZES = tuple(end2end.SIZE_WIDTHS)
+HYBRID_KINDS = {"motor_hybrid": "motor", "accel_error_hybrid": "accel_error", "combined_hybrid": "combined"}
+CONFIG_CLASSES = {
+    "hold": reference.HoldConfig,
+    "physics": reference.PhysicsConfig,
+    "physics_sysid": reference.PhysicsConfig,
+    "end2end_tcn": end2end.End2EndConfig,
+    "motor_hybrid": hybrid.HybridConfig,
+    "accel_error_hybrid": hybrid.HybridConfig,
+    "combined_hybrid": hybrid.HybridConfig,
+    "lstm_hybrid": lstm.LSTMConfig,
+}
+LSTM_SIZES = {
+    "tiny": dict(hidden=8, context_steps=4, encoder_hidden=16),
+    "quick": dict(hidden=64, context_steps=10, encoder_hidden=128),
+}
+
+
+def _check_name(name: str) -> None:
+    if name not in CONFIG_CLASSES:
+        raise ConfigError(f"unknown model '{name}'; allowed: {', '.join(MODEL_NAMES)}")
+
+
+def default_config(name: str, size: str | None = None):
+    """The default config of ``name``; ``size`` in ``SIZES`` picks a named size (TCN models and LSTM).
+
+    Hybrids of a size get the parameter budget and block count of the End2End-TCN of that size.
+    Sizeless models (hold, physics, physics_sysid) accept any size and ignore it.
+    """
+    _check_name(name)
+    cls = CONFIG_CLASSES[name]
+    if size is None or cls in (reference.HoldConfig, reference.PhysicsConfig):
+        return cls()
+    if size not in SIZES:
+        raise ConfigError(f"unknown size '{size}' for {name}; allowed: {', '.join(SIZES)}")
+    e2e = end2end.sized_config(size)
+    if name == "end2end_tcn":
+        return e2e
+    if name in HYBRID_KINDS:
+        return hybrid.HybridConfig(target_params=end2end.param_count(e2e), blocks=len(e2e.widths))
+    return lstm.LSTMConfig(**LSTM_SIZES.get(size, {}))
+
+
+def config_from_dict(name: str, data: dict):
+    """Rebuild ``name``'s config from a JSON dict (``common.config_to_dict``)."""
+    _check_name(name)
+    return common.config_from_dict(CONFIG_CLASSES[name], data, where=f"{name} config")
+
+
+def config_to_dict(config) -> dict:
+    return common.config_to_dict(config)
+
+
+def build(name: str, config=None) -> Model:
+    """The predictor ``name`` bound to ``config`` (a config instance, its dict, or None = default)."""
+    _check_name(name)
+    cls = CONFIG_CLASSES[name]
+    if config is None:
+        config = cls()
+    elif isinstance(config, dict):
+        config = config_from_dict(name, config)
+    elif not isinstance(config, cls):
+        raise ConfigError(f"{name}: config must be a {cls.__name__}, got {type(config).__name__}")
+    if name == "hold":
+        return reference.make_hold(config)
+    if name == "physics":
+        return reference.make_physics(config)
+    if name == "physics_sysid":
+        return reference.make_physics_sysid(config)
+    if name == "end2end_tcn":
+        return end2end.make_model(config)
+    if name in HYBRID_KINDS:
+        return hybrid.make_model(HYBRID_KINDS[name], config)
+    return lstm.make_model(config)
+
+
+def param_count(name: str, config=None) -> int:
+    """Trainable parameters of ``name`` with ``config`` (no allocation for the TCN models)."""
+    _check_name(name)
+    config = config if config is not None else CONFIG_CLASSES[name]()
+    if name == "end2end_tcn":
+        return end2end.param_count(config)
+    if name in HYBRID_KINDS:
+        return hybrid.param_count(config, HYBRID_KINDS[name])
+    raise ConfigError(f"param_count: only end2end_tcn and the TCN hybrids are counted without a batch; got {name}")
+
+
+__all__ = ["MODEL_NAMES", "SIZES", "Model", "build", "default_config", "config_from_dict", "config_to_dict",
+           "param_count"]

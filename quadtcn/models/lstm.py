@@ -1,0 +1,121 @@
+"""LSTM-Hybrid after Mohajerin & Waslander (2019, arXiv 1806.00526).
+
+A small encoder maps the last ``context_steps`` normalised past states and commands to the LSTM's
+initial (h, c); the LSTM then steps over the future, reading [norm predicted state_j, norm u_{j+1}],
+and emits per-step rotor-thrust corrections (or additive accelerations) that drive the same
+rigid-body ``physics.step`` as the TCN hybrids. Always trained through the multi-step rollout.
+The output layer starts at zero, so an untrained model predicts like the nominal physics model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from .. import params as nominal
+from .. import physics, tcn
+from ..errors import ConfigError
+from . import common
+from .base import Model
+from .hybrid import actuation, batched_step
+
+IN_DIM = 16
+OUTPUTS = {"thrust": 4, "accel_error": 6}
+
+
+@dataclasses.dataclass(frozen=True)
+class LSTMConfig:
+    """LSTM-Hybrid hyper-parameters."""
+
+    # LSTM hidden (and cell) size.
+    hidden: int = 128
+    # Past steps (states + commands) the initial-state encoder reads; shorter windows are zero-padded.
+    context_steps: int = 10
+    # Width of the encoder's hidden layer.
+    encoder_hidden: int = 256
+    # What the LSTM outputs per step: "thrust" (rotor-thrust corrections) or "accel_error".
+    output: str = "thrust"
+    # Newtons per unit of thrust output.
+    thrust_scale_n: float = 0.5
+    # rad/s^2 per unit of angular accel output.
+    angular_accel_scale: float = 1.0
+    # m/s^2 per unit of linear accel output.
+    linear_accel_scale: float = 1.0
+    # Sample interval integrated per step, s.
+    dt_s: float = 0.01
+    # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
+    solver: str = "rk4"
+    # Fixed solver steps per interval.
+    substeps: int = 1
+
+    def __post_init__(self):
+        common.check_choice(self.output, tuple(OUTPUTS), "LSTMConfig.output")
+        common.check_choice(self.solver, tuple(physics.SOLVERS), "LSTMConfig.solver")
+        if min(self.hidden, self.context_steps, self.encoder_hidden, self.substeps) < 1 or self.dt_s <= 0:
+            raise ConfigError("LSTMConfig: hidden, context_steps, encoder_hidden, substeps must be >= 1 and dt_s > 0")
+
+
+def init_lstm_params(key, config: LSTMConfig) -> dict:
+    """Encoder, LSTM cell and output layer parameters."""
+    h = config.hidden
+    cell = tcn.dense_spec(IN_DIM + h, 4 * h)
+    # forget-gate bias 1 (Jozefowicz et al. 2015): remember by default
+    cell["bias"] = jnp.zeros(4 * h).at[h:2 * h].set(1.0)
+    return tcn.materialize(key, {
+        "encoder_0": tcn.dense_spec(config.context_steps * IN_DIM, config.encoder_hidden),
+        "encoder_1": tcn.dense_spec(config.encoder_hidden, 2 * h),
+        "cell": cell,
+        "out": tcn.dense_spec(h, OUTPUTS[config.output], zero=True),
+    })
+
+
+def lstm_cell(p: dict, carry, x):
+    """One LSTM step: carry (h, c) [B, H] each, x [B, in] -> new carry."""
+    h, c = carry
+    gates = tcn.dense(p, jnp.concatenate([x, h], axis=-1))
+    i, f, g, o = jnp.split(gates, 4, axis=-1)
+    c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
+    return jax.nn.sigmoid(o) * jnp.tanh(c), c
+
+
+def initial_carry(p: dict, batch: dict, norm: dict, config: LSTMConfig):
+    """(h0, c0) [B, H] from the last context_steps normalised past states and commands."""
+    x = common.step_inputs(batch["past_states"], batch["past_commands"], norm)  # [B, P, 16]
+    missing = config.context_steps - x.shape[1]
+    if missing > 0:
+        x = jnp.pad(x, ((0, 0), (missing, 0), (0, 0)))
+    flat = x[:, -config.context_steps:].reshape(x.shape[0], -1)
+    z = jnp.tanh(tcn.dense(p["encoder_0"], flat))
+    h0, c0 = jnp.split(tcn.dense(p["encoder_1"], z), 2, axis=-1)
+    return jnp.tanh(h0), c0
+
+
+def make_model(config: LSTMConfig | None = None) -> Model:
+    """The lstm_hybrid predictor."""
+    config = config or LSTMConfig()
+    component = "motor" if config.output == "thrust" else "accel_error"
+
+    def init(key, example_batch, *, norm=None):
+        norm = common.as_norm(norm, example_batch)
+        return common.make_variables(init_lstm_params(key, config), {},
+                                     {"norm": norm, "physics": common.physics_consts(nominal.nominal_params())})
+
+    def apply(variables, batch, *, train=False, rng=None):
+        del train, rng  # no batch norm, no dropout
+        common.require_keys(batch, ("past_states", "past_commands", "future_commands", "last_state"), "lstm_hybrid")
+        p, norm, phys = variables["params"], variables["consts"]["norm"], variables["consts"]["physics"]
+
+        def one_step(carry, command):
+            state, lstm_carry = carry
+            lstm_carry = lstm_cell(p["cell"], lstm_carry, common.step_inputs(state, command, norm))
+            thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, command, config)
+            nxt = batched_step(phys, state, thrusts, accel, config)
+            return (nxt, lstm_carry), common.state_targets(nxt)
+
+        carry = (batch["last_state"], initial_carry(p, batch, norm, config))
+        _, preds = jax.lax.scan(one_step, carry, jnp.swapaxes(batch["future_commands"], 0, 1))
+        return jnp.swapaxes(preds, 0, 1), variables["batch_stats"]
+
+    return Model("lstm_hybrid", config, init, apply)

@@ -1,0 +1,205 @@
+"""A trained model on disk: one directory with ``model.json`` and the stacked variables (orbax).
+
+    save("runs/e2e", fit_result, split=split)
+    predictor = load("runs/e2e")
+    mean, std = predictor.predict_with_spread(windows.gather(test_windows, idx))   # [B, F, 6] SI
+
+The directory is written next to its final place (``<name>.tmp-<pid>``) and renamed into place
+when complete, so a crash never leaves a half-written model; orbax writes the variables itself
+through its own temporary directory and rename.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+from . import ensemble
+from .errors import ConfigError, DataError
+from .models.base import Batch, Model, Variables
+from .train import FitResult, TrainConfig, to_jsonable
+
+MODEL_FILE = "model.json"
+VARIABLES_DIR = "variables"
+FORMAT = "quadtcn-model"
+FORMAT_VERSION = 1
+_REQUIRED = ("model_name", "config", "variables", "norm")
+
+
+def _parts(fit_result_or_parts: FitResult | dict[str, Any]) -> dict[str, Any]:
+    """A FitResult, or a dict with model_name, config, variables (stacked), norm and optionally
+    train_config, seeds, window {"past_steps", "future_steps", "dt"}, best_epoch, history."""
+    if isinstance(fit_result_or_parts, FitResult):
+        return fit_result_or_parts._asdict()
+    if isinstance(fit_result_or_parts, dict):
+        missing = [key for key in _REQUIRED if key not in fit_result_or_parts]
+        if missing:
+            raise ConfigError(f"save: parts lack {', '.join(missing)} (need {', '.join(_REQUIRED)})")
+        return dict(fit_result_or_parts)
+    raise ConfigError(f"save: expected a FitResult or a dict of parts, got {type(fit_result_or_parts).__name__}")
+
+
+def _split_dict(split: Any) -> dict[str, list[str]] | None:
+    if split is None:
+        return None
+    data = split.to_dict() if hasattr(split, "to_dict") else split
+    try:
+        return {part: [str(name) for name in data[part]] for part in ("train", "val", "test")}
+    except (KeyError, TypeError):
+        raise ConfigError(
+            "save: split must be a windows.Split or a dict of 'train', 'val', 'test' flight names"
+        ) from None
+
+
+def metadata_of(parts: dict[str, Any], split: Any = None, extra: dict | None = None) -> dict[str, Any]:
+    """The JSON-ready contents of ``model.json``."""
+    from . import __version__  # at call time: the package may re-export this module
+    window = parts.get("window") or {}
+    train_config = parts.get("train_config")
+    return to_jsonable({
+        "format": FORMAT,
+        "format_version": FORMAT_VERSION,
+        "quadtcn_version": __version__,
+        "model_name": parts["model_name"],
+        "config": parts["config"],
+        "train_config": train_config.to_dict() if isinstance(train_config, TrainConfig) else train_config,
+        "norm": parts["norm"],
+        "seeds": parts.get("seeds"),
+        "members": ensemble.num_members(parts["variables"]),
+        "best_epoch": parts.get("best_epoch"),
+        "train_seconds": parts.get("train_seconds"),
+        "history": parts.get("history"),
+        "split": _split_dict(split),
+        "dt": window.get("dt"),
+        "past_steps": window.get("past_steps"),
+        "future_steps": window.get("future_steps"),
+        "extra": extra,
+    })
+
+
+def save(directory: str | os.PathLike, fit_result_or_parts: FitResult | dict[str, Any], *, split: Any = None,
+         extra: dict | None = None, overwrite: bool = False) -> Path:
+    """Write a trained model (``model.json`` + ``variables/``) to ``directory``; returns its path.
+
+    Args:
+        directory: the model directory to create.
+        fit_result_or_parts: a FitResult, or a dict (see ``_parts``).
+        split: the flights of each part (``windows.Split`` or dict of name lists), recorded by name.
+        extra: any JSON-ready dict to keep alongside (e.g. test metrics).
+        overwrite: replace an existing directory; otherwise an existing one is a ConfigError.
+    """
+    parts = _parts(fit_result_or_parts)
+    final = Path(directory).absolute()
+    if final.exists() and not overwrite:
+        raise ConfigError(f"save: {final} already exists (pass overwrite=True to replace it)")
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = final.with_name(f"{final.name}.tmp-{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        (tmp / MODEL_FILE).write_text(json.dumps(metadata_of(parts, split, extra), indent=2, sort_keys=True))
+        checkpointer = ocp.StandardCheckpointer()
+        checkpointer.save(tmp / VARIABLES_DIR, jax.tree.map(np.asarray, parts["variables"]))
+        checkpointer.wait_until_finished()
+        checkpointer.close()
+        if final.exists():
+            old = final.with_name(f"{final.name}.old-{os.getpid()}")
+            os.replace(final, old)
+            os.replace(tmp, final)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, final)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return final
+
+
+class Predictor:
+    """A loaded model: the built Model, its stacked variables and the saved metadata.
+
+    predict(batch) -> ensemble mean [B, F, 6]; predict_with_spread(batch) -> (mean, std), both SI
+    (body_rate rad/s, vel m/s), jit-compiled once per Predictor.
+    """
+
+    def __init__(self, model: Model, variables: Variables, metadata: dict[str, Any]):
+        self.model = model
+        self.variables = variables
+        self.metadata = metadata
+        self._predict = ensemble.make_ensemble_predict(model)
+
+    @property
+    def config(self) -> Any:
+        return self.model.config
+
+    @property
+    def members(self) -> int:
+        return ensemble.num_members(self.variables)
+
+    @property
+    def norm(self) -> dict[str, np.ndarray]:
+        return {k: np.asarray(v, np.float32) for k, v in self.metadata["norm"].items()}
+
+    def predict(self, batch: Batch) -> jax.Array:
+        """[B, F, 6] ensemble-mean prediction."""
+        return self._predict(self.variables, batch)[0]
+
+    def predict_with_spread(self, batch: Batch) -> tuple[jax.Array, jax.Array]:
+        """([B, F, 6] mean, [B, F, 6] std over members, ddof 0)."""
+        return self._predict(self.variables, batch)
+
+    def __repr__(self) -> str:
+        return f"Predictor({self.model.name}, members={self.members})"
+
+
+def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
+    """The parsed ``model.json`` of a saved model directory (DataError if missing or foreign)."""
+    file = Path(path) / MODEL_FILE
+    try:
+        metadata = json.loads(file.read_text())
+    except FileNotFoundError:
+        raise DataError(f"load: {file} not found (is {path} a saved quadtcn model?)") from None
+    except json.JSONDecodeError as error:
+        raise DataError(f"load: {file} is not valid JSON (line {error.lineno}: {error.msg})") from None
+    if metadata.get("format") != FORMAT:
+        raise DataError(f"load: {file} is not a quadtcn model file (format {metadata.get('format')!r})")
+    if metadata.get("format_version", 0) > FORMAT_VERSION:
+        raise DataError(
+            f"load: {file} has format_version {metadata['format_version']}; this quadtcn reads up to {FORMAT_VERSION}"
+        )
+    return metadata
+
+
+def _abstract_variables(path: Path) -> Any:
+    """Shapes and dtypes of the saved variables, placed on this process's default device."""
+    tree = ocp.StandardCheckpointer().metadata(path).item_metadata.tree
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=sharding), tree)
+
+
+def load(path: str | os.PathLike, *, model: Model | None = None) -> Predictor:
+    """Load a directory written by ``save``.
+
+    ``model`` overrides the model rebuilt from ``model.json`` (needed for models that are not in
+    the ``quadtcn.models`` registry).
+    """
+    path = Path(path).absolute()
+    metadata = read_metadata(path)
+    if model is None:
+        from . import models as models_lib
+
+        name = metadata["model_name"]
+        model = models_lib.build(name, models_lib.config_from_dict(name, metadata["config"]))
+    variables_path = path / VARIABLES_DIR
+    if not variables_path.is_dir():
+        raise DataError(f"load: {variables_path} not found")
+    checkpointer = ocp.StandardCheckpointer()
+    variables = checkpointer.restore(variables_path, _abstract_variables(variables_path))
+    checkpointer.close()
+    return Predictor(model, variables, metadata)

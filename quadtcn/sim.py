@@ -1,0 +1,418 @@
+"""Built-in synthetic Pelican flights: a closed-loop "truth" simulator that is NOT the nominal model.
+
+The truth plant is the nominal rigid body (``quadtcn.physics``) with perturbed parameters plus
+the effects real flights show and the nominal model lacks: first-order motor lag, per-motor
+thrust mismatch, rotor drag linear in body-frame horizontal airspeed, quadratic body drag,
+a centre-of-mass offset, thrust decay with battery voltage, smooth random gusts, recording
+noise and integer commands. A cascaded controller (position -> attitude -> body rate) that
+knows only the nominal parameters flies random smooth references inside a 5 x 5 x 5 m volume.
+
+All flights come from one jit-compiled program: vmap over flights, lax.scan over samples.
+Recorded command u_k is exactly what drove the plant from sample k-1 to sample k.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+import json
+import os
+import tempfile
+import zipfile
+from pathlib import Path
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import physics
+from .errors import ConfigError, DivergenceError
+from .flight import Flight
+from .params import COMMAND_MAX, hover_command, nominal_params
+
+# Bump when the generated data would change for the same config (invalidates caches).
+GENERATOR_VERSION = "sim-1"
+
+
+@dataclasses.dataclass(frozen=True)
+class SimConfig:
+    """Everything that shapes the synthetic dataset; magnitudes in SI units unless noted."""
+
+    n_flights: int = 54  # number of flights (the Pelican dataset has 54)
+    seconds: float = 60.0  # duration of each flight, s
+    dt: float = 0.01  # sample interval, s (100 Hz, as the dataset)
+    seed: int = 0  # one seed determines every flight bit for bit
+    substeps: int = 2  # RK4 steps of the truth plant per sample interval
+    # --- flight envelope and references
+    volume_half_extent_m: float = 2.5  # flights stay in a box of this half-size around volume_center_m
+    volume_center_m: tuple[float, float, float] = (0.0, 0.0, 2.5)  # box centre (z up, ground at z = 0)
+    reference_max_offset_m: float = 1.8  # per-axis bound of the reference's distance from the centre
+    reference_max_speed_ms: float = 3.8  # peak reference speed of the most aggressive flights
+    reference_freq_rad_s: tuple[float, float] = (0.2, 2.2)  # range of the references' sinusoid frequencies
+    envelope_freq_rad_s: tuple[float, float] = (0.05, 0.2)  # slow envelope: stretches of hover near the centre
+    yaw_max_amplitude_rad: float = 1.5  # yaw reference swing around its random start heading
+    yaw_max_rate_rad_s: float = 1.0  # bound of the yaw reference's rate
+    excitation_rad: float = 0.4  # amplitude of pseudo-random roll/pitch excitation on the attitude setpoint
+    excitation_freq_rad_s: tuple[float, float] = (2.0, 9.0)  # its frequency range
+    # --- controller (knows only the nominal parameters)
+    max_tilt_rad: float = 0.6  # roll/pitch setpoint limit
+    max_rate_rad_s: float = 3.5  # roll/pitch body-rate setpoint limit
+    max_yaw_rate_rad_s: float = 2.0  # yaw body-rate setpoint limit
+    pos_gain: tuple[float, float, float] = (2.0, 2.0, 4.0)  # position error -> accel, 1/s^2
+    vel_gain: tuple[float, float, float] = (2.5, 2.5, 4.0)  # velocity error -> accel, 1/s
+    z_integral_gain: float = 1.0  # altitude integral, 1/s^3 (absorbs battery decay)
+    attitude_gain: tuple[float, float, float] = (7.0, 7.0, 3.0)  # angle error -> Euler rate, 1/s
+    rate_gain: tuple[float, float, float] = (18.0, 18.0, 8.0)  # rate error -> angular accel, 1/s
+    rate_integral_gain: tuple[float, float, float] = (20.0, 20.0, 5.0)  # rate integral, 1/s^2 (absorbs CoM torque)
+    # --- truth effects beyond the nominal model
+    motor_time_constant_s: float = 0.04  # first-order lag of each rotor's thrust (0: none)
+    motor_mismatch: tuple[float, float, float, float] = (0.02, -0.015, 0.02, -0.025)  # relative thrust error per motor
+    mass_error: float = 0.02  # relative error of the nominal mass
+    inertia_error: tuple[float, float, float] = (0.04, -0.03, 0.05)  # relative error of the nominal inertia
+    yaw_torque_error: float = 0.10  # relative error of cq_ct
+    rotational_drag_error: float = 0.5  # relative error of k_r
+    rotor_drag_per_s: float = 0.35  # rotor drag accel per body horizontal airspeed at hover thrust, 1/s
+    body_drag_kg_m: float = 0.04  # quadratic drag: force = -c |v_air| v_air
+    com_offset_m: tuple[float, float, float] = (0.0012, -0.0008, 0.0)  # centre of mass in the body frame
+    battery_decay_per_min: float = 0.04  # relative thrust lost per minute of flight
+    battery_start_max: float = 0.02  # each flight starts with thrust scaled by 1 + U(0, this)
+    wind_mean_max_ms: float = 0.3  # per-flight steady horizontal wind, magnitude up to this
+    gust_std_ms: float = 0.3  # std of the smooth random gust velocity (each axis, vertical halved)
+    gust_time_constant_s: float = 1.5  # gust correlation time (two cascaded first-order filters)
+    # --- recording noise (std of additive Gaussian noise on the recorded states)
+    noise_euler_rad: float = 0.002
+    noise_pos_m: float = 0.002
+    noise_rate_rad_s: float = 0.015
+    noise_vel_ms: float = 0.01
+
+
+class SimResult(NamedTuple):
+    """flights: what a user records (noisy states); truth: noise-free states, same u."""
+
+    flights: list[Flight]
+    truth: list[Flight]
+
+
+# ----------------------------------------------------------------------------- references
+def draw_reference(key: jax.Array, config: SimConfig, n_samples: int) -> dict[str, jax.Array]:
+    """Random coefficients of one flight's smooth reference (3 sinusoids per axis, slow envelope).
+
+    A per-flight aggressiveness in [0.25, 1] (skewed towards gentle flights) scales the reference so
+    its peak speed over the flight is aggressiveness * reference_max_speed_ms, never leaving the
+    position bound; the yaw swing and the attitude excitation scale with it too.
+    """
+    keys = jax.random.split(key, 11)
+    lo, hi = config.reference_freq_rad_s
+    aggressiveness = 0.25 + 0.75 * jax.random.uniform(keys[0]) ** 1.5
+    amp = jax.random.uniform(keys[2], (3, 3), minval=0.1, maxval=1.0)
+    yaw_freq = jax.random.uniform(keys[3], (2,), minval=0.1, maxval=1.0)
+    yaw_amp = jax.random.uniform(keys[4], (2,), minval=0.2, maxval=1.0)
+    yaw_amp = yaw_amp * config.yaw_max_amplitude_rad * aggressiveness / yaw_amp.sum()
+    elo, ehi = config.excitation_freq_rad_s
+    exc_amp = config.excitation_rad * aggressiveness * jax.random.uniform(keys[6], (2, 2), minval=0.25, maxval=0.5)
+    ref = {
+        "freq": jax.random.uniform(keys[1], (3, 3), minval=lo, maxval=hi),
+        "amp": amp * config.reference_max_offset_m / amp.sum(axis=1, keepdims=True),
+        "phase": jax.random.uniform(keys[7], (3, 3), maxval=2 * jnp.pi),
+        "env_freq": jax.random.uniform(keys[8], (), minval=config.envelope_freq_rad_s[0], maxval=config.envelope_freq_rad_s[1]),
+        "env_phase": jax.random.uniform(keys[9], (), maxval=2 * jnp.pi),
+        "yaw0": jax.random.uniform(keys[10], (), minval=-0.5, maxval=0.5),
+        "yaw_freq": yaw_freq,
+        "yaw_amp": yaw_amp * jnp.minimum(1.0, config.yaw_max_rate_rad_s / jnp.sum(yaw_amp * yaw_freq)),
+        "exc_freq": jax.random.uniform(keys[5], (2, 2), minval=elo, maxval=ehi),
+        "exc_amp": exc_amp,
+    }
+    # Position and velocity are linear in the amplitudes: rescale to the wanted peak speed.
+    times = config.dt * jnp.arange(n_samples)
+    vel = jax.vmap(lambda t: reference_at(ref, t, jnp.zeros(3))[1])(times)
+    peak = jnp.max(jnp.linalg.norm(vel, axis=-1))
+    ref["amp"] = ref["amp"] * jnp.minimum(1.0, aggressiveness * config.reference_max_speed_ms / peak)
+    return ref
+
+
+def reference_at(ref: dict, t: jax.Array, center: jax.Array) -> tuple[jax.Array, ...]:
+    """(pos [3], vel [3], acc [3], yaw, yaw_rate, tilt excitation [2]) of the reference at time t."""
+    arg = ref["freq"] * t + ref["phase"]
+    s = jnp.sum(ref["amp"] * jnp.sin(arg), axis=1)
+    ds = jnp.sum(ref["amp"] * ref["freq"] * jnp.cos(arg), axis=1)
+    dds = -jnp.sum(ref["amp"] * ref["freq"] ** 2 * jnp.sin(arg), axis=1)
+    w, env_arg = ref["env_freq"], ref["env_freq"] * t + ref["env_phase"]
+    # Envelope e = (1 - cos)/2 in [0, 1]: the reference breathes between hover at the centre and full swing.
+    e, de, dde = 0.5 * (1 - jnp.cos(env_arg)), 0.5 * w * jnp.sin(env_arg), 0.5 * w * w * jnp.cos(env_arg)
+    pos = center + e * s
+    vel = de * s + e * ds
+    acc = dde * s + 2 * de * ds + e * dds
+    yaw_arg = ref["yaw_freq"] * t
+    yaw = ref["yaw0"] + jnp.sum(ref["yaw_amp"] * jnp.sin(yaw_arg))
+    yaw_rate = jnp.sum(ref["yaw_amp"] * ref["yaw_freq"] * jnp.cos(yaw_arg))
+    excitation = jnp.sum(ref["exc_amp"] * jnp.sin(ref["exc_freq"] * t), axis=1)
+    return pos, vel, acc, yaw, yaw_rate, excitation
+
+
+# ----------------------------------------------------------------------------- controller
+def wrap_angle(angle: jax.Array) -> jax.Array:
+    """Angle wrapped to (-pi, pi]."""
+    return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
+
+
+def thrust_to_command(params: dict, thrust: jax.Array) -> jax.Array:
+    """[4] integer commands 0..200 whose nominal thrust is closest to thrust [4] (N)."""
+    a, b, c = params["thrust_quad"], params["thrust_lin"], params["thrust_const"]
+    u = (-b + jnp.sqrt(jnp.maximum(b * b - 4 * a * (c - thrust), 0.0))) / (2 * a)
+    return jnp.clip(jnp.round(u), 0.0, COMMAND_MAX)
+
+
+def position_loop(params, config: SimConfig, measured, ref_t, z_int, dt):
+    """(total thrust N, desired specific force [3] world, new z integral) from the position error."""
+    euler, pos, vel = measured[0:3], measured[3:6], measured[9:12]
+    ref_pos, ref_vel, ref_acc = ref_t[0:3]
+    pos_err = ref_pos - pos
+    z_int = jnp.clip(z_int + pos_err[2] * dt, -1.0, 1.0)
+    acc = ref_acc + jnp.asarray(config.pos_gain) * pos_err + jnp.asarray(config.vel_gain) * (ref_vel - vel)
+    f_z = jnp.maximum(acc[2] + config.z_integral_gain * z_int + params["g"], 0.3 * params["g"])
+    # Clip the horizontal part so the force stays inside the tilt limit.
+    limit = f_z * jnp.tan(config.max_tilt_rad)
+    horizontal = acc[0:2] * jnp.minimum(1.0, limit / (jnp.linalg.norm(acc[0:2]) + 1e-9))
+    force = jnp.concatenate([horizontal, f_z[None]])
+    body_z = physics.rotation_matrix(euler)[:, 2]
+    return params["mass"] * jnp.maximum(jnp.dot(force, body_z), 0.0), force, z_int
+
+
+def attitude_loop(config: SimConfig, euler, force, ref_t):
+    """[3] body-rate setpoint tilting the thrust along force [3], yaw to the reference, plus excitation."""
+    ref_yaw, ref_yaw_rate, excitation = ref_t[3:6]
+    cy, sy = jnp.cos(ref_yaw), jnp.sin(ref_yaw)
+    fx, fy = cy * force[0] + sy * force[1], -sy * force[0] + cy * force[1]
+    roll_d = jnp.arcsin(jnp.clip(-fy / jnp.linalg.norm(force), -1.0, 1.0))
+    pitch_d = jnp.arctan2(fx, force[2])
+    tilt_d = jnp.clip(jnp.stack([roll_d, pitch_d]) + excitation, -config.max_tilt_rad, config.max_tilt_rad)
+    angle_err = jnp.concatenate([tilt_d - euler[0:2], wrap_angle(ref_yaw - euler[2])[None]])
+    euler_rate_d = jnp.asarray(config.attitude_gain) * angle_err + jnp.array([0.0, 0.0, 1.0]) * ref_yaw_rate
+    rate_limit = jnp.array([config.max_rate_rad_s, config.max_rate_rad_s, config.max_yaw_rate_rad_s])
+    return jnp.clip(physics.body_rates(euler, euler_rate_d), -rate_limit, rate_limit)
+
+
+def rate_loop(params, config: SimConfig, omega, omega_d, rate_int, dt):
+    """(body torque [3] N m, new rate integral [3]): PI on the rate error plus the gyroscopic term."""
+    rate_err = omega_d - omega
+    rate_int = jnp.clip(rate_int + rate_err * dt, -0.5, 0.5)
+    inertia = params["inertia"]
+    ang_acc = jnp.asarray(config.rate_gain) * rate_err + jnp.asarray(config.rate_integral_gain) * rate_int
+    torque = inertia * ang_acc + jnp.cross(omega, inertia * omega) + params["k_r"] * omega
+    return torque, rate_int
+
+
+def control(params, config: SimConfig, measured, ref_t, integrals, dt):
+    """Cascaded controller: (integer commands [4], new integrals) from the measured state [12]."""
+    z_int, rate_int = integrals
+    thrust_total, force, z_int = position_loop(params, config, measured, ref_t, z_int, dt)
+    omega_d = attitude_loop(config, measured[0:3], force, ref_t)
+    torque, rate_int = rate_loop(params, config, measured[6:9], omega_d, rate_int, dt)
+    thrusts = jnp.linalg.solve(physics.mixer(params), jnp.concatenate([thrust_total[None], torque]))
+    return thrust_to_command(params, thrusts), (z_int, rate_int)
+
+
+# ----------------------------------------------------------------------------- truth plant
+def truth_params(config: SimConfig) -> dict:
+    """The truth vehicle: nominal parameters perturbed by the config's errors."""
+    p = nominal_params()
+    return dict(
+        p,
+        mass=p["mass"] * (1 + config.mass_error),
+        inertia=p["inertia"] * (1 + jnp.asarray(config.inertia_error)),
+        cq_ct=p["cq_ct"] * (1 + config.yaw_torque_error),
+        k_r=p["k_r"] * (1 + config.rotational_drag_error),
+    )
+
+
+def truth_field(t, y, args, config: SimConfig):
+    """Truth plant vector field over (state [12], rotor thrusts [4]); args constant per sample."""
+    del t
+    state, rotor_thrust = y
+    params, u, wind, battery = args
+    steady = battery * (1 + jnp.asarray(config.motor_mismatch)) * physics.motor_thrusts(params, u)
+    if config.motor_time_constant_s > 0:
+        d_thrust = (steady - rotor_thrust) / config.motor_time_constant_s
+    else:  # no lag: rotors reach their steady thrust at once
+        rotor_thrust, d_thrust = steady, jnp.zeros_like(steady)
+    thrust_total = jnp.sum(rotor_thrust)
+    r = jnp.asarray(config.com_offset_m)
+    # Thrust acts at the rotor plane centre; about the CoM it adds -r x (0, 0, T).
+    torque = physics.mixer(params)[1:] @ rotor_thrust + jnp.stack([-r[1], r[0], 0.0]) * thrust_total
+    deriv = physics.rigid_body_derivative(state, thrust_total, torque, params)
+    rot = physics.rotation_matrix(state[0:3])
+    air = state[9:12] - wind
+    air_body = rot.T @ air
+    hover_thrust = params["mass"] * params["g"]
+    rotor_drag = -config.rotor_drag_per_s * (thrust_total / hover_thrust) * air_body * jnp.array([1.0, 1.0, 0.0])
+    body_drag = -config.body_drag_kg_m / params["mass"] * jnp.sqrt(jnp.sum(air * air) + 1e-12) * air
+    # The nominal linear drag acts on ground speed; in truth it acts on airspeed.
+    extra = rot @ rotor_drag + body_drag + params["k_t"] * wind
+    return deriv.at[9:12].add(extra), d_thrust
+
+
+# ----------------------------------------------------------------------------- one flight
+class Disturbances(NamedTuple):
+    """One flight's random disturbances."""
+
+    noise: jax.Array  # [N, 12] recording noise
+    gust_input: jax.Array  # [N, 3] white noise driving the gust filters, m/s
+    wind_mean: jax.Array  # [3] steady horizontal wind, m/s
+    battery0: jax.Array  # [] thrust scale at take-off
+
+
+def draw_disturbances(key: jax.Array, config: SimConfig, n: int) -> Disturbances:
+    """Recording noise, gust input, steady wind and battery state of one flight."""
+    k_noise, k_gust, k_wind, k_batt = jax.random.split(key, 4)
+    noise_std = jnp.repeat(
+        jnp.array([config.noise_euler_rad, config.noise_pos_m, config.noise_rate_rad_s, config.noise_vel_ms]), 3
+    )
+    wind_dir = jax.random.uniform(k_wind, (2,), maxval=jnp.array([2 * jnp.pi, 1.0]))
+    return Disturbances(
+        noise=jax.random.normal(k_noise, (n, 12)) * noise_std,
+        gust_input=jax.random.normal(k_gust, (n, 3)) * jnp.array([1.0, 1.0, 0.5]) * config.gust_std_ms,
+        wind_mean=config.wind_mean_max_ms * wind_dir[1] * jnp.array([jnp.cos(wind_dir[0]), jnp.sin(wind_dir[0]), 0.0]),
+        battery0=1 + config.battery_start_max * jax.random.uniform(k_batt),
+    )
+
+
+def simulate_one(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(noisy states [N, 12], truth states [N, 12], commands [N, 4]) of one flight.
+
+    Sample 0 is a steady start on the reference with the hover command; then each step the
+    controller reads the recorded state k-1, sends u_k, and the plant integrates k-1 -> k.
+    """
+    n, dt = int(round(config.seconds / config.dt)), config.dt
+    nominal, truth = nominal_params(), truth_params(config)
+    k_ref, k_dist = jax.random.split(key)
+    ref = draw_reference(k_ref, config, n)
+    dist = draw_disturbances(k_dist, config, n)
+    center = jnp.asarray(config.volume_center_m)
+    decay = jnp.exp(-dt / config.gust_time_constant_s)
+    field = functools.partial(truth_field, config=config)
+
+    def one_sample(carry, inputs):
+        state, rotor, measured, integrals, gust = carry
+        k, meas_noise, gust_noise = inputs
+        t_prev = (k - 1) * dt
+        u, integrals = control(nominal, config, measured, reference_at(ref, t_prev, center), integrals, dt)
+        # Two cascaded first-order filters (sqrt 2 restores the std the second one halves).
+        g1 = decay * gust[0] + jnp.sqrt(1 - decay**2) * gust_noise
+        g2 = decay * gust[1] + (1 - decay) * g1
+        battery = dist.battery0 * (1 - config.battery_decay_per_min * t_prev / 60.0)
+        args = (truth, u, dist.wind_mean + jnp.sqrt(2.0) * g2, battery)
+        state, rotor = physics.integrate_interval(field, (state, rotor), args, dt, substeps=config.substeps)
+        measured = state + meas_noise
+        return (state, rotor, measured, integrals, (g1, g2)), (measured, state, u)
+
+    pos0, vel0, _, yaw0, _, _ = reference_at(ref, 0.0, center)
+    u0 = jnp.round(jnp.full(4, hover_command(nominal)))
+    state0 = jnp.concatenate([jnp.zeros(2), yaw0[None], pos0, jnp.zeros(3), vel0])
+    rotor0 = dist.battery0 * (1 + jnp.asarray(config.motor_mismatch)) * physics.motor_thrusts(truth, u0)
+    zeros3 = jnp.zeros(3)
+    carry0 = (state0, rotor0, state0 + dist.noise[0], (jnp.zeros(()), zeros3), (zeros3, zeros3))
+    inputs = (jnp.arange(1, n), dist.noise[1:], dist.gust_input[1:])
+    _, (noisy, clean, commands) = jax.lax.scan(one_sample, carry0, inputs)
+    noisy = jnp.concatenate([(state0 + dist.noise[0])[None], noisy])
+    clean = jnp.concatenate([state0[None], clean])
+    commands = jnp.concatenate([u0[None], commands])
+    return noisy, clean, commands
+
+
+def check_config(config: SimConfig) -> None:
+    """Raise ConfigError for settings the simulator cannot run."""
+    if config.n_flights < 1:
+        raise ConfigError(f"SimConfig.n_flights must be >= 1, got {config.n_flights}")
+    if not config.dt > 0 or config.seconds < 2 * config.dt:
+        raise ConfigError(f"SimConfig: need dt > 0 and seconds >= 2 dt, got dt={config.dt}, seconds={config.seconds}")
+    if not isinstance(config.substeps, int) or config.substeps < 1:
+        raise ConfigError(f"SimConfig.substeps must be a positive integer, got {config.substeps!r}")
+    if config.motor_time_constant_s < 0 or not config.gust_time_constant_s > 0:
+        raise ConfigError(
+            f"SimConfig: need motor_time_constant_s >= 0 and gust_time_constant_s > 0, got "
+            f"{config.motor_time_constant_s} and {config.gust_time_constant_s}"
+        )
+
+
+@functools.lru_cache(maxsize=8)
+def compiled_simulator(config: SimConfig):
+    """The jitted, flight-vmapped simulator for a config (seed ignored: keys are its input)."""
+    return jax.jit(jax.vmap(lambda key: simulate_one(key, config)))
+
+
+def generate_arrays(config: SimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(noisy [n, N, 12], truth [n, N, 12], u [n, N, 4]) float64 arrays for all flights, one program."""
+    check_config(config)
+    keys = jax.random.split(jax.random.PRNGKey(config.seed), config.n_flights)
+    noisy, clean, commands = compiled_simulator(dataclasses.replace(config, seed=0))(keys)
+    found = physics.first_divergence(np.asarray(clean))
+    if found is not None:
+        raise DivergenceError(
+            f"simulator (seed {config.seed}): flight sim_{found[0]:02d} diverged at sample {found[1]} "
+            f"(t = {found[1] * config.dt:.2f} s); check the effect magnitudes and substeps"
+        )
+    return tuple(np.asarray(a, dtype=np.float64) for a in (noisy, clean, commands))
+
+
+def to_flights(states: np.ndarray, commands: np.ndarray, dt: float) -> list[Flight]:
+    """Flights 'sim_00'.. from [n, N, 12] states and [n, N, 4] commands."""
+    t = dt * np.arange(states.shape[1], dtype=np.float64)
+    return [
+        Flight(
+            name=f"sim_{i:02d}",
+            t=t.copy(),
+            euler=s[:, 0:3].copy(),
+            pos=s[:, 3:6].copy(),
+            body_rate=s[:, 6:9].copy(),
+            vel=s[:, 9:12].copy(),
+            u=u.copy(),
+            dt=float(dt),
+        )
+        for i, (s, u) in enumerate(zip(states, commands))
+    ]
+
+
+def simulate_flights(config: SimConfig = SimConfig()) -> SimResult:
+    """Generate the synthetic dataset (no cache): noisy flights and their noise-free truth."""
+    noisy, clean, commands = generate_arrays(config)
+    return SimResult(to_flights(noisy, commands, config.dt), to_flights(clean, commands, config.dt))
+
+
+# ----------------------------------------------------------------------------- cache
+def config_key(config: SimConfig) -> str:
+    """Short hash of the config and the generator version: the cache file's identity."""
+    text = json.dumps(dataclasses.asdict(config), sort_keys=True) + GENERATOR_VERSION
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def default_cache_dir() -> Path:
+    """$QUADTCN_CACHE, else ~/.cache/quadtcn."""
+    return Path(os.environ.get("QUADTCN_CACHE") or Path.home() / ".cache" / "quadtcn")
+
+
+def builtin_flights(config: SimConfig = SimConfig(), *, cache_dir: str | os.PathLike | None = None) -> SimResult:
+    """The synthetic dataset, generated once per config and then loaded from an npz cache."""
+    directory = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    path = directory / f"sim_{config_key(config)}.npz"
+    try:
+        with np.load(path) as data:
+            noisy, clean, commands = data["noisy"], data["truth"], data["u"]
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):  # absent or unreadable: regenerate
+        noisy, clean, commands = generate_arrays(config)
+        write_cache(path, noisy=noisy, truth=clean, u=commands)
+    return SimResult(to_flights(noisy, commands, config.dt), to_flights(clean, commands, config.dt))
+
+
+def write_cache(path: Path, **arrays: np.ndarray) -> None:
+    """Write an npz atomically (temp file in the same folder, then os.replace)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise

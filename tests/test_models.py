@@ -1,0 +1,239 @@
+"""Every predictor: shapes under jit and vmap, parameter counts, training, reference behaviour."""
+
+import dataclasses
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from quadtcn import params as qparams
+from quadtcn import physics
+from quadtcn.errors import ConfigError, DataError
+from quadtcn.models import (MODEL_NAMES, build, config_from_dict, config_to_dict, default_config, end2end,
+                            hybrid, param_count)
+
+# Unmodelled acceleration of the "true" vehicle (angular rad/s^2, linear m/s^2).
+TRUE_ACCEL_ERROR = np.array([0.8, -0.5, 0.3, 0.6, -0.4, 0.3], np.float32)
+
+
+def true_params():
+    p = dict(qparams.nominal_params())
+    p["thrust_quad"] = p["thrust_quad"] * 0.95
+    p["k_t"] = p["k_t"] * 3.0
+    return p
+
+
+def make_batch(batch: int = 4, past: int = 8, future: int = 6, seed: int = 0) -> dict:
+    """Windows of a simulated vehicle that differs from the nominal model (thrust, drag, accel bias).
+
+    Random small initial attitude, rates and velocity; commands near hover with slow sinusoids and noise.
+    """
+    rng = np.random.default_rng(seed)
+    p = true_params()
+    steps = past + future
+    x0 = np.zeros((batch, 12), np.float32)
+    x0[:, 0:3] = rng.normal(0, 0.05, (batch, 3))
+    x0[:, 6:9] = rng.normal(0, 0.2, (batch, 3))
+    x0[:, 9:12] = rng.normal(0, 0.3, (batch, 3))
+    t = np.arange(steps)[None, :, None]
+    u = float(qparams.hover_command(qparams.nominal_params())) + 4 * np.sin(0.4 * t + rng.uniform(0, 6, (batch, 1, 4)))
+    u = (u + rng.normal(0, 1.0, (batch, steps, 4))).astype(np.float32)
+
+    def simulate(state, commands):
+        def one(s, c):
+            nxt = physics.step(p, s, physics.motor_thrusts(p, c), 0.01, accel_error=jnp.asarray(TRUE_ACCEL_ERROR))
+            return nxt, nxt
+        return jax.lax.scan(one, state, commands)[1]
+
+    later = np.asarray(jax.jit(jax.vmap(simulate))(jnp.asarray(x0), jnp.asarray(u[:, 1:])))
+    states = np.concatenate([x0[:, None], later], axis=1)
+    inputs = np.concatenate([states, u], axis=2)
+    inputs[:, past:, :12] = 0.0
+    return {key: np.asarray(value, np.float32) for key, value in {
+        "inputs": inputs, "past_states": states[:, :past], "past_commands": u[:, :past],
+        "future_commands": u[:, past:], "last_state": states[:, past - 1], "future_states": states[:, past:],
+        "targets": np.concatenate([states[:, past:, 6:9], states[:, past:, 9:12]], axis=2),
+    }.items()}
+
+
+@pytest.fixture(scope="module")
+def batch():
+    return make_batch()
+
+
+def tiny(name, **overrides):
+    """The "tiny" named size of ``name`` with field overrides; physics-based models integrate with
+    Euler steps here (smaller programs; RK4 is checked against physics.rollout)."""
+    config = default_config(name, "tiny")
+    if hasattr(config, "solver"):
+        overrides = {"solver": "euler", **overrides}
+    if hasattr(config, "dilations"):  # two convolutions per block keep the compiled programs small
+        overrides = {"dilations": (1, 2), "kernel_size": 3, **overrides}
+    return dataclasses.replace(config, **overrides)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_vmapped_init_and_apply_shapes(name, batch):
+    """jit(vmap over 2 seeds) of init + apply gives [2, B, F, 6] finite SI predictions."""
+    model = build(name, tiny(name))
+
+    @jax.jit
+    def run(keys, batch):
+        def one(key):
+            variables = model.init(key, batch)
+            pred, stats = model.apply(variables, batch)
+            return pred, stats
+        return jax.vmap(one)(keys)
+
+    pred, _ = run(jax.random.split(jax.random.PRNGKey(0), 2), batch)
+    assert pred.shape == (2,) + batch["targets"].shape
+    assert np.isfinite(np.asarray(pred)).all()
+    if name == "end2end_tcn":  # (the physics-based models start from the same nominal prior)
+        assert not np.allclose(pred[0], pred[1])  # two seeds give two different members
+
+
+@pytest.mark.parametrize("size", ["5", "8", "10", "12"])
+def test_table2_parameter_counts(size):
+    config = default_config("end2end_tcn", size)
+    assert len(config.widths) == int(size)
+    count = end2end.param_count(config)  # jax.eval_shape: nothing allocated
+    assert abs(count / end2end.PAPER_PARAMS[size] - 1) < 0.05
+
+
+@pytest.mark.parametrize("name", ["motor_hybrid", "accel_error_hybrid", "combined_hybrid"])
+def test_hybrid_budget_matches_end2end(name):
+    e2e = end2end.param_count(default_config("end2end_tcn", "quick"))
+    assert 50_000 < e2e < 120_000
+    assert abs(param_count(name, default_config(name, "quick")) / e2e - 1) < 0.05
+
+
+def fit(model, variables, batch, steps: int, lr: float):
+    """Adam on the normalised L2 loss in train mode (as quadtcn.train does); returns (first, last) loss."""
+    std = variables["consts"]["norm"]["target_std"]
+    optimiser = optax.adam(lr)
+
+    def loss_fn(params, batch_stats, key):
+        v = {**variables, "params": params, "batch_stats": batch_stats}
+        pred, new_stats = model.apply(v, batch, train=True, rng=key)
+        return jnp.mean(((pred - batch["targets"]) / std) ** 2), new_stats
+
+    @jax.jit
+    def train(params, batch_stats):
+        def one(carry, key):
+            params, batch_stats, opt_state = carry
+            (loss, batch_stats), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, batch_stats, key)
+            updates, opt_state = optimiser.update(grads, opt_state, params)
+            return (optax.apply_updates(params, updates), batch_stats, opt_state), loss
+        keys = jax.random.split(jax.random.PRNGKey(1), steps)
+        return jax.lax.scan(one, (params, batch_stats, optimiser.init(params)), keys)
+
+    _, losses = train(variables["params"], variables["batch_stats"])
+    return float(losses[0]), float(losses[-1])
+
+
+# Every trainable model once; the TCN hybrids' components are covered by combined (teacher forcing),
+# motor (free multi-step rollout) and accel_error (teacher forcing, alone).
+CASES = [
+    ("physics_sysid", {}),
+    ("end2end_tcn", {}),
+    ("end2end_tcn", {"sg": True, "anchored": True, "batch_norm": False}),
+    ("combined_hybrid", {}),
+    ("accel_error_hybrid", {}),
+    ("motor_hybrid", {"train_mode": "multi_step"}),  # batch norm statistics of the warm-up window
+    ("lstm_hybrid", {}),
+]
+
+
+@pytest.mark.parametrize("name,overrides", CASES, ids=[f"{n}{'-' + '-'.join(o) if o else ''}" for n, o in CASES])
+def test_loss_falls(name, overrides, batch):
+    model = build(name, tiny(name, **overrides))
+    variables = model.init(jax.random.PRNGKey(0), batch)
+    lr = 3e-3 if name.endswith("hybrid") or name == "physics_sysid" else 1e-2
+    first, last = fit(model, variables, batch, steps=40, lr=lr)
+    assert np.isfinite(last)
+    assert last < 0.7 * first, (first, last)
+
+
+def test_hold_predicts_last_state(batch):
+    model = build("hold")
+    variables = model.init(jax.random.PRNGKey(0), batch)
+    pred = np.asarray(model.predict(variables, batch))
+    last = np.concatenate([batch["last_state"][:, 6:9], batch["last_state"][:, 9:12]], axis=1)
+    np.testing.assert_array_equal(pred, np.repeat(last[:, None], batch["targets"].shape[1], axis=1))
+    assert variables["params"] == {}
+
+
+def test_physics_matches_rollout(batch):
+    nominal = qparams.nominal_params()
+    expected = jax.jit(jax.vmap(lambda s, u: physics.rollout(nominal, s, u, 0.01)))(
+        batch["last_state"], batch["future_commands"])
+    expected = np.concatenate([expected[..., 6:9], expected[..., 9:12]], axis=-1)
+    model = build("physics")
+    pred = jax.jit(model.predict)(model.init(jax.random.PRNGKey(0), batch), batch)
+    np.testing.assert_allclose(pred, expected, rtol=1e-5, atol=1e-6)
+
+
+def nominal_prediction(batch, solver):
+    model = build("physics", tiny("physics", solver=solver))
+    return jax.jit(model.predict)(model.init(jax.random.PRNGKey(0), batch), batch)
+
+
+def test_hybrid_teacher_forcing_agrees_with_rollout_first_step(batch):
+    fns = hybrid.hybrid_functions("combined", tiny("combined_hybrid"))
+    teacher, rollout = jax.jit(fns["teacher"]), jax.jit(fns["rollout"])
+    variables = fns["init"](jax.random.PRNGKey(0), batch)
+    nominal = nominal_prediction(batch, "euler")
+    # untrained (zero heads): exactly the nominal physics model
+    np.testing.assert_allclose(rollout(variables, batch)[0], nominal, rtol=1e-5, atol=1e-6)
+    # perturb the heads so both learned components matter
+    variables = {**variables, "params": jax.tree_util.tree_map(
+        lambda a: a + 0.05 * jnp.sin(jnp.arange(a.size).reshape(a.shape)), variables["params"])}
+    one_step, _ = teacher(variables, batch)
+    free, _ = rollout(variables, batch)
+    np.testing.assert_allclose(one_step[:, 0], free[:, 0], rtol=1e-4, atol=1e-5)
+    assert not np.allclose(one_step[:, 1:], free[:, 1:])  # later steps: predicted vs true states
+    assert not np.allclose(free, nominal, atol=1e-5)
+
+
+@pytest.mark.parametrize("name", ["end2end_tcn", "motor_hybrid"])
+def test_prediction_ignores_future_truth_and_later_commands(name, batch):
+    model = build(name, tiny(name))
+    variables = model.init(jax.random.PRNGKey(0), batch)
+    predict = jax.jit(model.predict)
+    pred = predict(variables, batch)
+    leaked = {**batch, "future_states": batch["future_states"] + 1.0, "targets": batch["targets"] + 1.0}
+    np.testing.assert_array_equal(pred, predict(variables, leaked))
+    later = batch["future_commands"].copy()
+    later[:, 3:] += 20.0
+    changed = dict(batch, future_commands=later)
+    changed["inputs"] = batch["inputs"].copy()
+    changed["inputs"][:, -later.shape[1]:, 12:] = later
+    pred2 = np.asarray(predict(variables, changed))
+    np.testing.assert_allclose(pred2[:, :3], pred[:, :3], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(pred2[:, 3:], pred[:, 3:])
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_config_json_round_trip(name):
+    config = default_config(name, "tiny")
+    data = json.loads(json.dumps(config_to_dict(config)))
+    assert config_from_dict(name, data) == config
+    assert build(name, data).config == config
+
+
+def test_registry_errors():
+    with pytest.raises(ConfigError, match="end2end_tcn"):
+        build("transformer")
+    with pytest.raises(ConfigError, match="allowed"):
+        config_from_dict("end2end_tcn", {"widths": [4], "colour": "red"})
+    with pytest.raises(ConfigError, match="train_mode"):
+        hybrid.HybridConfig(train_mode="both")
+    with pytest.raises(ConfigError, match="sg_join"):
+        end2end.End2EndConfig(widths=(4, 4), sg=True, sg_join=2)
+    with pytest.raises(ConfigError, match="size"):
+        default_config("end2end_tcn", "huge")
+    with pytest.raises(DataError, match="inputs"):
+        build("end2end_tcn", tiny("end2end_tcn")).apply({}, {"future_commands": np.zeros((1, 2, 4))})

@@ -1,0 +1,119 @@
+"""Saved models: save/load round trip, metadata, atomic directories; ensemble mean and spread."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import quadtcn
+from conftest import build_flight
+from quadtcn import ensemble, models, saving, train, windows
+from quadtcn.errors import ConfigError, DataError
+from quadtcn.models import end2end
+from quadtcn.models.base import Model
+
+P, F = 6, 4
+
+
+@pytest.fixture(scope="module")
+def data():
+    flights = [build_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((80, 90))]
+    spec = windows.WindowSpec(P, F)
+    return train.FitData(windows.make_windows(flights[:1], spec), windows.make_windows(flights[1:], spec),
+                         windows.fit_normalization(flights[:1]))
+
+
+def constant_model() -> Model:
+    """Predicts params["b"] at every horizon and output: a known ensemble."""
+
+    def init(key, batch, *, norm=None):
+        return {"params": {"b": jax.random.normal(key, ())}, "batch_stats": {}, "consts": {}}
+
+    def apply(variables, batch, *, train=False, rng=None):
+        return jnp.broadcast_to(variables["params"]["b"], batch["targets"].shape), {}
+
+    return Model("constant", None, init, apply)
+
+
+def constant_variables(b: float) -> dict:
+    return {"params": {"b": jnp.float32(b)}, "batch_stats": {}, "consts": {}}
+
+
+def test_ensemble_mean_and_spread_known_case(data):
+    batch = windows.gather(data.val, np.arange(5))
+    stacked = ensemble.stack([constant_variables(b) for b in (1.0, 3.0, 5.0)])
+    assert ensemble.num_members(stacked) == 3 and float(ensemble.member(stacked, 1)["params"]["b"]) == 3.0
+    mean, std = ensemble.ensemble_predict(constant_model(), stacked, batch)
+    assert mean.shape == std.shape == (5, F, 6)
+    np.testing.assert_allclose(mean, 3.0)
+    np.testing.assert_allclose(std, np.sqrt(8.0 / 3.0), rtol=1e-6)  # population std of 1, 3, 5
+    _, single_std = ensemble.ensemble_predict(constant_model(), ensemble.stack([ensemble.member(stacked, 0)]), batch)
+    np.testing.assert_array_equal(single_std, 0.0)
+    with pytest.raises(ConfigError, match="out of range"):
+        ensemble.member(stacked, 3)
+
+
+def test_save_load_predicts_identically(data, tmp_path):
+    config = end2end.sized_config("tiny")
+    model = models.build("end2end_tcn", config)
+    example = windows.gather(data.train, np.arange(8))
+    members = [model.init(jax.random.PRNGKey(seed), example, norm=data.norm) for seed in (0, 1)]
+    stacked = ensemble.stack(members)
+    split = windows.Split(train=("f0",), val=("f1",), test=())
+    parts = dict(model_name="end2end_tcn", config=config, variables=stacked, norm=data.norm, seeds=(0, 1),
+                 train_config=train.TrainConfig(epochs=3), window={"past_steps": P, "future_steps": F, "dt": 0.01})
+    path = saving.save(tmp_path / "e2e", parts, split=split, extra={"note": "test"})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["e2e"]  # no temporary directory left behind
+    predictor = quadtcn.saving.load(path)
+    assert predictor.config == config and predictor.members == 2 and predictor.model.name == "end2end_tcn"
+    assert_same_tree(predictor.variables, stacked)
+    batch = windows.gather(data.val, np.arange(7))
+    expected = np.stack([np.asarray(model.apply(m, batch)[0]) for m in members])
+    np.testing.assert_allclose(predictor.predict(batch), expected.mean(axis=0), rtol=1e-5, atol=1e-6)
+    mean, std = predictor.predict_with_spread(batch)
+    np.testing.assert_allclose(std, expected.std(axis=0), rtol=1e-4, atol=1e-6)
+    meta = json.loads((path / saving.MODEL_FILE).read_text())
+    assert meta["split"] == {"train": ["f0"], "val": ["f1"], "test": []} and meta["seeds"] == [0, 1]
+    assert (meta["past_steps"], meta["future_steps"], meta["dt"]) == (P, F, 0.01)
+    assert meta["quadtcn_version"] == quadtcn.__version__ and meta["extra"] == {"note": "test"}
+    assert train.TrainConfig.from_dict(meta["train_config"]) == train.TrainConfig(epochs=3)
+    np.testing.assert_array_equal(predictor.norm["target_std"], data.norm["target_std"])
+
+
+def test_fit_result_of_parameterless_model_round_trips(data, tmp_path):
+    result = train.fit("hold", None, data, train.TrainConfig(), seeds=(4,), progress=False)
+    path = saving.save(tmp_path / "hold", result)
+    predictor = saving.load(path)
+    assert predictor.variables["params"] == {} and predictor.metadata["past_steps"] == P
+    batch = windows.gather(data.val, np.arange(3))
+    np.testing.assert_array_equal(predictor.predict(batch), np.repeat(
+        np.concatenate([batch["last_state"][:, 6:9], batch["last_state"][:, 9:12]], axis=1)[:, None], F, axis=1))
+
+
+def test_overwrite_custom_model_and_bad_directories(data, tmp_path):
+    parts = dict(model_name="constant", config=None, norm=data.norm,
+                 variables=ensemble.stack([constant_variables(2.0)]))
+    path = saving.save(tmp_path / "m", parts)
+    with pytest.raises(ConfigError, match="already exists"):
+        saving.save(path, parts)
+    parts["variables"] = ensemble.stack([constant_variables(7.0)])
+    saving.save(path, parts, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
+    predictor = saving.load(path, model=constant_model())
+    np.testing.assert_allclose(predictor.predict(windows.gather(data.val, np.arange(2))), 7.0)
+    with pytest.raises(DataError, match="model.json not found"):
+        saving.load(tmp_path)
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / saving.MODEL_FILE).write_text("{not json")
+    with pytest.raises(DataError, match="not valid JSON"):
+        saving.load(tmp_path / "bad")
+    with pytest.raises(ConfigError, match="lack"):
+        saving.save(tmp_path / "x", {"model_name": "hold"})
+
+
+def assert_same_tree(a, b):
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))

@@ -1,0 +1,152 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadtcn import physics, sim
+from quadtcn.errors import ConfigError
+from quadtcn.params import nominal_params
+
+SMALL = sim.SimConfig(n_flights=3, seconds=8.0)
+# Every truth effect off: the truth plant is then the nominal model (checks u and its timing).
+IDEAL = dataclasses.replace(
+    SMALL,
+    n_flights=1,
+    seconds=3.0,
+    motor_time_constant_s=0.0,
+    motor_mismatch=(0.0, 0.0, 0.0, 0.0),
+    mass_error=0.0,
+    inertia_error=(0.0, 0.0, 0.0),
+    yaw_torque_error=0.0,
+    rotational_drag_error=0.0,
+    rotor_drag_per_s=0.0,
+    body_drag_kg_m=0.0,
+    com_offset_m=(0.0, 0.0, 0.0),
+    battery_decay_per_min=0.0,
+    battery_start_max=0.0,
+    wind_mean_max_ms=0.0,
+    gust_std_ms=0.0,
+    noise_euler_rad=0.0,
+    noise_pos_m=0.0,
+    noise_rate_rad_s=0.0,
+    noise_vel_ms=0.0,
+)
+
+
+@pytest.fixture(scope="module")
+def small():
+    return sim.simulate_flights(SMALL)
+
+
+def stacked(flights, field):
+    return np.stack([getattr(f, field) for f in flights])
+
+
+def test_names_shapes_and_time(small):
+    assert [f.name for f in small.flights] == ["sim_00", "sim_01", "sim_02"]
+    assert [f.name for f in small.truth] == ["sim_00", "sim_01", "sim_02"]
+    for noisy, truth in zip(small.flights, small.truth):
+        assert len(noisy) == 800 and noisy.dt == pytest.approx(0.01)
+        np.testing.assert_allclose(noisy.t, 0.01 * np.arange(800))
+        np.testing.assert_array_equal(noisy.u, truth.u)
+        assert np.isfinite(noisy.states).all()
+
+
+def test_same_seed_is_bit_identical_and_other_seed_differs(small):
+    again = sim.simulate_flights(SMALL)
+    for a, b in zip(small.flights + small.truth, again.flights + again.truth):
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.u, b.u)
+    other = sim.simulate_flights(dataclasses.replace(SMALL, seed=1))
+    assert not np.allclose(stacked(other.truth, "pos"), stacked(small.truth, "pos"), atol=0.05)
+
+
+def test_flight_envelope_and_integer_commands(small):
+    half = SMALL.volume_half_extent_m
+    center = np.asarray(SMALL.volume_center_m)
+    for f in small.truth:
+        speed = np.linalg.norm(f.vel, axis=1)
+        assert speed.max() <= 4.5 and speed.max() > 0.05  # it flies, within the Pelican envelope
+        assert np.abs(f.body_rate).max() <= 5.0
+        assert (np.abs(f.pos - center) <= half).all()
+        assert np.abs(f.euler[:, :2]).max() < 0.8
+        assert np.array_equal(f.u, np.round(f.u)) and f.u.min() >= 0 and f.u.max() <= 200
+        assert np.ptp(f.u) > 2  # commands vary
+
+
+def test_recording_noise_has_configured_size(small):
+    diff = stacked(small.flights, "states") - stacked(small.truth, "states")
+    std = diff.reshape(-1, 12).std(axis=0)
+    expected = np.repeat([SMALL.noise_euler_rad, SMALL.noise_pos_m, SMALL.noise_rate_rad_s, SMALL.noise_vel_ms], 3)
+    np.testing.assert_allclose(std, expected, rtol=0.1)
+
+
+def nominal_rollout_errors(truth_flights, horizon, substeps=1):
+    """[windows, horizon, 12] squared error of the nominal model rolled out from truth states."""
+    params = nominal_params()
+    starts, commands, targets = [], [], []
+    for f in truth_flights:
+        states = f.states
+        for t0 in range(100, len(f) - horizon - 1, 25):
+            starts.append(states[t0])
+            commands.append(f.u[t0 + 1 : t0 + 1 + horizon])
+            targets.append(states[t0 + 1 : t0 + 1 + horizon])
+    as32 = lambda a: jnp.asarray(np.array(a), jnp.float32)
+    run = jax.jit(jax.vmap(lambda s, c: physics.rollout(params, s, c, 0.01, substeps=substeps)))
+    return (np.asarray(run(as32(starts), as32(commands))) - np.array(targets)) ** 2
+
+
+def test_truth_differs_from_nominal_over_half_a_second(small):
+    err = nominal_rollout_errors(small.truth, 50)
+    rate_1, rate_50 = err[:, 0, 6:9].mean(), err[:, 49, 6:9].mean()
+    vel_1, vel_50 = err[:, 0, 9:12].mean(), err[:, 49, 9:12].mean()
+    assert rate_1 < 2e-3 and vel_1 < 1e-4  # the nominal model is good over one 0.01 s step
+    assert rate_50 > 0.01 and rate_50 > 30 * rate_1  # and drifts measurably over 0.5 s
+    assert vel_50 > 1e-3 and vel_50 > 30 * vel_1
+
+
+def test_without_truth_effects_the_nominal_model_reproduces_the_flight():
+    # Recorded u_k drove state k-1 -> k: replaying the commands reproduces the truth exactly
+    # (same RK4 substeps), which would fail for any off-by-one or mismatch in recorded u.
+    flight = sim.simulate_flights(IDEAL).truth[0]
+    params = nominal_params()
+    states = np.asarray(
+        physics.rollout(params, jnp.asarray(flight.states[0], jnp.float32), jnp.asarray(flight.u[1:], jnp.float32), 0.01, substeps=IDEAL.substeps)
+    )
+    np.testing.assert_allclose(states, flight.states[1:], atol=2e-3)
+    shifted = np.asarray(
+        physics.rollout(params, jnp.asarray(flight.states[0], jnp.float32), jnp.asarray(flight.u[:-1], jnp.float32), 0.01, substeps=IDEAL.substeps)
+    )
+    assert np.abs(shifted - flight.states[1:]).max() > 10 * np.abs(states - flight.states[1:]).max()
+
+
+def test_cache_is_reused(tmp_path, monkeypatch, small):
+    first = sim.builtin_flights(SMALL, cache_dir=tmp_path)
+    files = list(tmp_path.glob("*.npz"))
+    assert len(files) == 1 and not list(tmp_path.glob("*.tmp"))
+
+    def fail(config):
+        raise AssertionError("regenerated instead of loading the cache")
+
+    monkeypatch.setattr(sim, "generate_arrays", fail)
+    second = sim.builtin_flights(SMALL, cache_dir=tmp_path)
+    for a, b, c in zip(first.flights + first.truth, second.flights + second.truth, small.flights + small.truth):
+        np.testing.assert_array_equal(a.states, b.states)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.states, c.states)
+    assert sim.config_key(SMALL) != sim.config_key(dataclasses.replace(SMALL, seed=1))
+
+
+def test_cache_dir_from_environment(tmp_path, monkeypatch):
+    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path / "cache"))
+    assert sim.default_cache_dir() == tmp_path / "cache"
+
+
+@pytest.mark.parametrize(
+    "change", [dict(n_flights=0), dict(dt=0.0), dict(seconds=0.01), dict(substeps=0), dict(gust_time_constant_s=0.0)]
+)
+def test_bad_config_raises_config_error(change):
+    with pytest.raises(ConfigError, match="SimConfig"):
+        sim.simulate_flights(dataclasses.replace(SMALL, **change))

@@ -1,0 +1,137 @@
+"""Causal dilated TCN: causality, receptive field, residual projections, stepped == full inference."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from quadtcn import tcn
+from quadtcn.errors import ConfigError
+
+CONFIGS = [
+    tcn.TCNConfig(widths=(4, 7, 7), kernel_size=2, dilations=(1, 2, 4), skip_every=2),
+    tcn.TCNConfig(widths=(5, 5, 8, 8), kernel_size=3, dilations=(1, 3), batch_norm=False, skip_every=0),
+]
+IN_DIM = 3
+
+
+def randomized_variables(net: tcn.TCN, seed: int = 0):
+    """Initialised variables with non-trivial batch-norm running statistics."""
+
+    @jax.jit
+    def make(key):
+        variables = net.init(key)
+        leaves, tree = jax.tree_util.tree_flatten(variables["batch_stats"])
+        keys = jax.random.split(jax.random.fold_in(key, 1), max(len(leaves), 1))
+        leaves = [a + 0.3 * jax.random.uniform(k, a.shape) for a, k in zip(leaves, keys)]
+        return {"params": variables["params"], "batch_stats": jax.tree_util.tree_unflatten(tree, leaves)}
+
+    return make(jax.random.PRNGKey(seed))
+
+
+def inputs(steps: int, batch: int = 2, seed: int = 1):
+    return jax.random.normal(jax.random.PRNGKey(seed), (batch, steps, IN_DIM))
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_causal_and_receptive_field_matches_impulse_probe(config):
+    net = tcn.TCN(config, IN_DIM, 2)
+    variables = randomized_variables(net)
+    field = tcn.receptive_field(config)
+    steps = field + 12
+    k = field + 4  # a position with a full receptive field and later positions after it
+    x = inputs(steps, batch=4)
+    apply = jax.jit(net.apply)
+    # output at step k does not change when inputs after k change
+    changed = x.at[:, k + 1:].set(jax.random.normal(jax.random.PRNGKey(7), x[:, k + 1:].shape) * 5)
+    y, y2 = apply(variables, x)[0], apply(variables, changed)[0]
+    np.testing.assert_array_equal(np.asarray(y[:, : k + 1]), np.asarray(y2[:, : k + 1]))
+    assert not np.allclose(y[:, k + 1:], y2[:, k + 1:])
+    # impulse probe: sensitivity of output k to every input position (summed over batch, channels)
+    grad = jax.jit(jax.grad(lambda x: jnp.sum(net.apply(variables, x)[0][:, k])))(x)
+    sensitive = np.nonzero(np.abs(np.asarray(grad)).sum(axis=(0, 2)) > 0)[0]
+    assert sensitive.max() == k
+    assert k - sensitive.min() + 1 == field
+    assert len(sensitive) == field  # every position inside the field matters
+
+
+def test_receptive_field_formula():
+    assert tcn.receptive_field(tcn.TCNConfig(widths=(8,) * 5)) == 1 + 5 * 4 * (1 + 2 + 4 + 8)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_stepped_equals_full_evaluation(config):
+    net = tcn.TCN(config, IN_DIM, 2)
+    variables = randomized_variables(net)
+    x = inputs(25)
+    full, _ = jax.jit(net.apply)(variables, x)
+    cache = net.init_cache(variables, x.shape[0])
+    step = jax.jit(net.step)
+    outs = []
+    for t in range(x.shape[1]):
+        y, cache = step(variables, cache, x[:, t])
+        outs.append(y)
+    np.testing.assert_allclose(np.stack(outs, axis=1), full, atol=2e-5)
+    # warm on a prefix (shorter and longer than the largest ring buffer), then step the rest
+    for split in (3, 17):
+        warm_out, _, cache = jax.jit(net.warm)(variables, x[:, :split])
+        np.testing.assert_allclose(warm_out, full[:, :split], atol=2e-5)
+        outs = []
+        for t in range(split, x.shape[1]):
+            y, cache = step(variables, cache, x[:, t])
+            outs.append(y)
+        np.testing.assert_allclose(np.stack(outs, axis=1), full[:, split:], atol=2e-5)
+
+
+def test_residual_projection_only_where_width_changes():
+    config = tcn.TCNConfig(widths=(3, 6, 6, 8), kernel_size=2, dilations=(1,), skip_every=2)
+    params = jax.eval_shape(tcn.TCN(config, IN_DIM).init, jax.random.PRNGKey(0))["params"]["trunk"]
+    assert ["proj" in params[f"block_{i}"] for i in range(4)] == [False, True, False, True]
+    # extra skips on blocks 1 and 3, projected because their sources (block 0 / 2 inputs: 3, 6) differ
+    assert ["skip" in params[f"block_{i}"] for i in range(4)] == [False, True, False, True]
+    same = jax.eval_shape(tcn.TCN(dataclasses.replace(config, widths=(3, 3, 3, 3)), IN_DIM).init,
+                          jax.random.PRNGKey(0))
+    assert not any("proj" in b or "skip" in b for b in same["params"]["trunk"].values())
+
+
+def test_train_mode_updates_batch_stats_and_dropout_needs_rng():
+    config = tcn.TCNConfig(widths=(4, 4), kernel_size=2, dilations=(1, 2), dropout=0.5)
+    net = tcn.TCN(config, IN_DIM, 2)
+    variables = jax.jit(net.init)(jax.random.PRNGKey(0))
+    x = inputs(12) * 3 + 1
+    _, same = jax.jit(net.apply)(variables, x)
+    assert jax.tree_util.tree_all(jax.tree_util.tree_map(jnp.array_equal, same, variables["batch_stats"]))
+    train = jax.jit(lambda v, x, k: net.apply(v, x, train=True, rng=k))
+    y1, moved = train(variables, x, jax.random.PRNGKey(1))
+    y2, _ = train(variables, x, jax.random.PRNGKey(2))
+    assert not np.allclose(moved["trunk"]["block_0"]["mean"], 0.0)
+    assert not np.allclose(y1, y2)
+    with pytest.raises(ConfigError, match="rng"):
+        net.apply(variables, x, train=True)
+
+
+def test_width_for_budget_hits_target():
+    make = lambda w: tcn.TCN(tcn.TCNConfig(widths=(w,) * 3), 16, 6)  # noqa: E731
+    width = tcn.width_for_budget(50_000, make)
+    assert abs(make(width).param_count() - 50_000) <= abs(make(width + 1).param_count() - 50_000)
+    assert abs(make(width).param_count() - 50_000) <= abs(make(width - 1).param_count() - 50_000)
+
+
+def test_param_count_matches_allocation():
+    net = tcn.TCN(CONFIGS[1], IN_DIM, 5)
+    assert net.param_count() == tcn.count_params(jax.jit(net.init)(jax.random.PRNGKey(0))["params"])
+
+
+@pytest.mark.parametrize("bad", [dict(widths=()), dict(kernel_size=0), dict(dilations=(0,)), dict(dropout=1.0)])
+def test_bad_config_raises(bad):
+    with pytest.raises(ConfigError):
+        tcn.TCNConfig(**bad)
+
+
+def test_causal_conv_is_shifted_correlation():
+    x = jnp.arange(6.0).reshape(1, 6, 1)
+    kernel = jnp.array([1.0, 10.0]).reshape(2, 1, 1)  # tap 0: 2 steps back (dilation 2), tap 1: current
+    y = tcn.causal_conv(x, kernel, jnp.zeros(1), 2)[0, :, 0]
+    np.testing.assert_allclose(y, [0, 10, 20 + 0, 30 + 1, 40 + 2, 50 + 3])
