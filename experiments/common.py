@@ -14,7 +14,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from quadtcn import readers, sim, windows
+from quadtcn import sim, windows, workflows
 from quadtcn.errors import ConfigError, QuadtcnError
 
 BUDGETS = ("quick", "paper", "test")
@@ -32,6 +32,8 @@ class Budget:
     batch_size: int
     end2end_size: str  # named End2End-TCN size for the comparison
     max_steps_per_epoch: int | None = None
+    scaling_width_divisor: int = 1  # Table II trains each size with its widths divided by this
+    scaling_steps: int | None = None  # Table II: training steps per size (None: the budget's epochs)
     sim_flights: int = 54  # built-in flights generated when --data is not given
     sim_seconds: float = 60.0
 
@@ -39,13 +41,14 @@ class Budget:
 BUDGET_SETTINGS = {
     # A whole Table I in about 15 minutes on a 2-core CPU.
     "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=8, batch_size=64,
-                    end2end_size="quick"),
+                    end2end_size="quick", scaling_width_divisor=8, scaling_steps=400),
     # The paper's settings, for a GPU: every window, the 5-layer model.
     "paper": Budget("paper", train_stride=1, max_train_windows=None, test_stride=1, epochs=50, batch_size=64,
                     end2end_size="5"),
     # Seconds on a CPU: the end-to-end tests.
     "test": Budget("test", train_stride=20, max_train_windows=256, test_stride=40, epochs=1, batch_size=16,
-                   end2end_size="tiny", max_steps_per_epoch=4, sim_flights=6, sim_seconds=8.0),
+                   end2end_size="tiny", max_steps_per_epoch=4, sim_flights=6, sim_seconds=8.0,
+                   scaling_width_divisor=32, scaling_steps=2),
 }
 
 
@@ -98,52 +101,25 @@ def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print) -> Setup:
     """Load the data, split by flight, build windows and the output folder."""
     budget = BUDGET_SETTINGS[args.budget]
-    flights, truth, source = _load(args, budget, log)
-    dt = readers_dt(flights)
-    past = windows.parse_steps(args.past, dt)
-    future = windows.parse_steps(args.future, dt)
-    spec = windows.WindowSpec(past_steps=past, future_steps=future)
-    names = [f.name for f in flights]
+    sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
+    if not args.data:
+        log(f"data: built-in synthetic flights ({sim_config.n_flights} x {sim_config.seconds:.0f} s, "
+            f"seed {sim_config.seed}; cached after the first run)")
+    dataset = workflows.load_dataset(args.data, seed=args.seed, sim_config=sim_config, skip_bad=args.skip_bad)
+    for name, reason in dataset.skipped:
+        log(f"skipped {name}: {reason}")
+    spec = windows.WindowSpec(past_steps=windows.parse_steps(args.past, dataset.dt),
+                              future_steps=windows.parse_steps(args.future, dataset.dt))
     test_names = args.test_flights.split(",") if args.test_flights else None
-    split = windows.split_flights(names, seed=args.seed, test_names=test_names)
-    by_name = {f.name: f for f in flights}
-    pick = lambda part: [by_name[n] for n in part]  # noqa: E731
-    train_spec = dataclasses.replace(spec, stride=budget.train_stride)
-    train = windows.make_windows(pick(split.train), train_spec)
-    if budget.max_train_windows:
-        train = windows.subsample(train, max_windows=budget.max_train_windows)
-    val = windows.make_windows(pick(split.val), dataclasses.replace(spec, stride=budget.test_stride))
-    test = windows.make_windows(pick(split.test), dataclasses.replace(spec, stride=budget.test_stride))
-    truth_test = None
-    if truth is not None:
-        truth_by_name = {f.name: f for f in truth}
-        truth_test = windows.make_windows([truth_by_name[n] for n in split.test],
-                                          dataclasses.replace(spec, stride=budget.test_stride))
-    norm = windows.fit_normalization(pick(split.train))
+    data = workflows.prepare(dataset, spec, seed=args.seed, test_names=test_names, train_stride=budget.train_stride,
+                             eval_stride=budget.test_stride, max_train_windows=budget.max_train_windows)
     out_dir = Path(args.out or f"runs/{experiment}-{_dt.datetime.now():%Y%m%d-%H%M%S}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    log(f"data: {source}: {len(flights)} flights at {1 / dt:.0f} Hz; P={past}, F={future}; "
-        f"train {len(split.train)} flights ({len(train)} windows), val {len(split.val)}, test {len(split.test)} "
-        f"({len(test)} windows, stride {budget.test_stride})")
-    return Setup(args, budget, source, dt, spec, split, train, val, test, np.arange(len(test)), norm, out_dir, truth_test)
-
-
-def readers_dt(flights) -> float:
-    from quadtcn.flight import check_same_rate
-
-    return check_same_rate(flights)
-
-
-def _load(args, budget: Budget, log):
-    if args.data:
-        result = readers.load_flights(args.data, skip_bad=args.skip_bad)
-        for name, reason in result.skipped:
-            log(f"skipped {name}: {reason}")
-        return result.flights, None, result.source
-    config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
-    log(f"data: built-in synthetic flights ({config.n_flights} x {config.seconds:.0f} s, seed {config.seed}; cached after the first run)")
-    result = sim.builtin_flights(config)
-    return result.flights, result.truth, f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed})"
+    log(f"data: {dataset.source}: {len(dataset.flights)} flights at {1 / dataset.dt:.0f} Hz; "
+        f"P={spec.past_steps}, F={spec.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
+        f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
+    return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
+                 np.arange(len(data.test)), data.norm, out_dir, data.truth_test)
 
 
 def dataset_record(setup: Setup) -> dict:

@@ -28,19 +28,24 @@ def count_params(variables, members: int) -> int:
     return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])) // max(members, 1))
 
 
-def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, *, log=print) -> Outcome:
-    """Fit ``name`` (an ensemble of ``--seeds`` members), evaluate on the test windows, save it."""
+def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, *, tag: str | None = None,
+              log=print) -> Outcome:
+    """Fit ``name`` (an ensemble of ``--seeds`` members), evaluate on the test windows, save it.
+
+    ``tag`` names the saved model and its checkpoints (default: the model name).
+    """
+    tag = tag or name
     model = models.build(name, config)
     seeds = [setup.args.seed * 1000 + i for i in range(setup.args.seeds)]
     data = train.FitData(train=setup.train, val=setup.val, norm=setup.norm)
-    save_dir = setup.out_dir / "models" / name
-    ckpt_dir = setup.out_dir / "checkpoints" / name
+    save_dir = setup.out_dir / "models" / tag
+    ckpt_dir = setup.out_dir / "checkpoints" / tag
     resume = bool(setup.args.resume) and ckpt_dir.exists()
-    log(f"{name}: {'resuming' if resume else 'training'} ({len(setup.train)} windows, {len(seeds)} member(s))")
+    log(f"{tag}: {'resuming' if resume else 'training'} ({len(setup.train)} windows, {len(seeds)} member(s))")
     result = train.fit(model, None, data, train_config, seeds, out_dir=ckpt_dir, resume=resume,
                        progress=not setup.args.no_progress)
     saving.save(save_dir, result, split=setup.split.to_dict(), overwrite=True,
-                extra={"dt": setup.dt, "past_steps": setup.spec.past_steps, "future_steps": setup.spec.future_steps})
+                extra={"source": setup.source})
     predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
     start = time.perf_counter()
     pred, target, std = predict_windows(predict, setup.test, setup.test_idx)
@@ -55,6 +60,6 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
         entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})
         entry["spread_scale"] = scale.tolist()
     entry.update(summarize(pred, target, calibrated))
-    log(f"{name}: {entry['params']:,} params, trained in {entry['train_seconds']:.0f} s; "
+    log(f"{tag}: {entry['params']:,} params, trained in {entry['train_seconds']:.0f} s; "
         f"MSE at {setup.spec.future_steps * setup.dt:.2f} s: vel {entry['mse_velocity'][-1]:.4g}, rate {entry['mse_body_rate'][-1]:.4g}")
     return Outcome(entry, pred, calibrated, target)

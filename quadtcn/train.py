@@ -29,7 +29,7 @@ import optax
 import orbax.checkpoint as ocp
 from tqdm.auto import tqdm
 
-from . import ensemble
+from . import distributed, ensemble
 from . import windows as windows_lib
 from .errors import ConfigError, DataError, DivergenceError
 from .flight import TARGET_DIM
@@ -207,11 +207,13 @@ def make_optimizer(train_config: TrainConfig, total_steps: int) -> optax.Gradien
 # ----------------------------------------------------------------------------- compiled steps
 
 
-def _make_train_step(model: Model, tx: optax.GradientTransformation, kind: str) -> Callable:
+def _make_train_step(model: Model, tx: optax.GradientTransformation, kind: str,
+                     placement: distributed.Placement | None = None) -> Callable:
     """jit(vmap(member step)): (state, batch, target_std [6], weights [F, 6]) -> (state, loss [K]).
 
     The batch is shared by all members; dropout keys are fold_in(member key, step), so a resumed
-    run draws the same masks.
+    run draws the same masks. With a ``placement`` the new state keeps the layout of
+    ``_state_shardings`` and the loss is replicated (readable on every process).
     """
 
     def member_step(params, batch_stats, consts, opt_state, dropout_key, step, batch, target_std, weights):
@@ -238,42 +240,60 @@ def _make_train_step(model: Model, tx: optax.GradientTransformation, kind: str) 
         return new, loss
 
     donate = (0,) if jax.default_backend() != "cpu" else ()
-    return jax.jit(train_step, donate_argnums=donate)
+    if placement is None:
+        return jax.jit(train_step, donate_argnums=donate)
+    out = (_state_shardings(placement), distributed.replicated(placement))
+    return jax.jit(train_step, donate_argnums=donate, out_shardings=out)
 
 
-def _make_eval_step(model: Model, kind: str) -> Callable:
+def _make_eval_step(model: Model, kind: str, placement: distributed.Placement | None = None) -> Callable:
     """jit(vmap(member loss)): (variables, batch, mask [B], target_std, weights) -> summed loss [K]."""
 
     def member_loss(variables, batch, mask, target_std, weights):
         pred = model.apply(variables, batch, train=False)[0]
         return jnp.sum(per_window_loss(pred, batch["targets"], target_std, kind, weights) * mask)
 
-    return jax.jit(jax.vmap(member_loss, in_axes=(0, None, None, None, None)))
+    vmapped = jax.vmap(member_loss, in_axes=(0, None, None, None, None))
+    if placement is None:
+        return jax.jit(vmapped)
+    return jax.jit(vmapped, out_shardings=distributed.replicated(placement))
 
 
-def _build_steps(model: Model, train_config: TrainConfig, total_steps: int) -> tuple[Any, Callable, Callable]:
+def _state_shardings(placement: distributed.Placement) -> dict[str, Any]:
+    """A sharding per top-level entry of the training state (a pytree prefix of it)."""
+    member, scalar = distributed.member_sharding(placement), distributed.replicated(placement)
+    names = ("params", "batch_stats", "consts", "opt_state", "dropout_key", "best", "best_val")
+    return dict({name: member for name in names}, step=scalar)
+
+
+def _build_steps(model: Model, train_config: TrainConfig, total_steps: int,
+                 placement: distributed.Placement | None = None) -> tuple[Any, Callable, Callable]:
     tx = make_optimizer(train_config, total_steps)
-    return tx, _make_train_step(model, tx, train_config.loss), _make_eval_step(model, train_config.loss)
+    return (tx, _make_train_step(model, tx, train_config.loss, placement),
+            _make_eval_step(model, train_config.loss, placement))
 
 
 _STEPS: dict[tuple, tuple[Any, Callable, Callable]] = {}
 _MAX_CACHED = 8
 
 
-def _steps(model: Model, train_config: TrainConfig, total_steps: int) -> tuple[Any, Callable, Callable]:
-    """(optimiser, train_step, eval_step), cached per model and the settings they depend on, so
-    repeated fits in one process reuse the compiled programs."""
+def _steps(model: Model, train_config: TrainConfig, total_steps: int,
+           placement: distributed.Placement | None = None) -> tuple[Any, Callable, Callable]:
+    """(optimiser, train_step, eval_step), cached per model, placement and the settings they depend
+    on, so repeated fits in one process reuse the compiled programs."""
     fields = ("learning_rate", "weight_decay", "schedule", "warmup_fraction", "loss", "grad_clip")
     key = (model, tuple(getattr(train_config, f) for f in fields),
            total_steps if train_config.schedule != "constant" else None)
+    if placement is not None:
+        key = key + (placement,)
     try:
         cached = _STEPS.get(key)
     except TypeError:  # an unhashable model config
-        return _build_steps(model, train_config, total_steps)
+        return _build_steps(model, train_config, total_steps, placement)
     if cached is None:
         if len(_STEPS) >= _MAX_CACHED:
             _STEPS.clear()
-        cached = _STEPS[key] = _build_steps(model, train_config, total_steps)
+        cached = _STEPS[key] = _build_steps(model, train_config, total_steps, placement)
     return cached
 
 
@@ -287,7 +307,12 @@ def _keep_best(improved, current, best):
     return jax.tree.map(pick, current, best)
 
 
-def _validate(eval_step, variables, val: windows_lib.Windows, batch_size: int) -> np.ndarray:
+def _host_rows(rows: Callable[[slice], Any], global_rows: int) -> Any:
+    """The single-device loader: every row, as host arrays (``distributed.global_batch`` shards them)."""
+    return rows(slice(None))
+
+
+def _validate(eval_step, variables, val: windows_lib.Windows, batch_size: int, load=_host_rows) -> np.ndarray:
     """[K] mean loss over all validation windows (last batch padded and masked: one compile)."""
     n, total = len(val), None
     for begin in range(0, n, batch_size):
@@ -295,7 +320,8 @@ def _validate(eval_step, variables, val: windows_lib.Windows, batch_size: int) -
         mask = np.zeros(batch_size, np.float32)
         mask[: len(idx)] = 1.0
         idx = np.concatenate([idx, np.full(batch_size - len(idx), idx[0])])
-        part = np.asarray(eval_step(variables, windows_lib.gather(val, idx), mask), np.float64)
+        batch, batch_mask = load(lambda rows: (windows_lib.gather(val, idx[rows]), mask[rows]), batch_size)
+        part = np.asarray(eval_step(variables, batch, batch_mask), np.float64)
         total = part if total is None else total + part
     return total / n
 
@@ -448,6 +474,9 @@ def fit(
     resume: bool = False,
     progress: bool = True,
     callback: Callable[[dict[str, Any]], None] | None = None,
+    data_parallel: str = "auto",
+    shard: str = "batch",
+    devices: Sequence[jax.Device] | None = None,
 ) -> FitResult:
     """Train K = len(seeds) members of ``model`` together and keep each one's best-on-val variables.
 
@@ -465,12 +494,23 @@ def fit(
         progress: show a tqdm bar per epoch (loss, validation loss, samples/s).
         callback: called after every step (and after that step's checkpoint) with
             {"step", "epoch", "loss": [K]}; an exception it raises aborts the run.
+        data_parallel: "auto" (spread the run over ``devices`` when there are several), "on" or
+            "off" (plain single-device jit). See ``quadtcn.distributed``; the result equals a
+            single-device run's up to float rounding, and checkpoints restore on any device count.
+        shard: "batch" (split each global batch of ``batch_size`` windows over the devices; it must
+            divide evenly) or "members" (split the K members over the devices; K must divide).
+        devices: the devices of the mesh; None = ``jax.devices()`` (every process's devices). In a
+            multi-process run (``distributed.initialize_from_env_or_args``) every process calls
+            ``fit`` with the same arguments and gathers only its own rows of each batch.
 
     Raises DivergenceError naming the step and member when a loss is NaN or inf (the last good
     checkpoint stays on disk), ConfigError for inconsistent settings or a mismatched checkpoint.
     """
     model = _resolve_model(model, config)
     seeds = _check_seeds(seeds)
+    placement = distributed.make_placement(
+        data_parallel, shard, members=len(seeds), devices=devices,
+        batch_sizes=(train_config.batch_size, train_config.eval_batch_size or train_config.batch_size))
     norm = {k: np.asarray(v, np.float32) for k, v in data.norm.items()}
     if "target_std" not in norm:
         raise DataError("fit: normalisation statistics lack 'target_std'")
@@ -490,8 +530,15 @@ def fit(
     if steps_per_epoch < 1:
         raise DataError(f"fit: {n_train} training windows give no full batch of {train_config.batch_size}")
 
-    tx, train_step, eval_step = _steps(model, train_config, train_config.epochs * steps_per_epoch)
+    tx, train_step, eval_step = _steps(model, train_config, train_config.epochs * steps_per_epoch, placement)
     state = _initial_state(variables, dropout_keys, tx)
+    to_device, load, fix_layout = jnp.asarray, _host_rows, None
+    if placement is not None:
+        shardings, batch_sharding = _state_shardings(placement), distributed.batch_sharding(placement)
+        state = distributed.put(state, shardings)
+        to_device = functools.partial(distributed.put, shardings=distributed.replicated(placement))
+        load = functools.partial(_sharded_rows, sharding=batch_sharding)
+        fix_layout = functools.partial(distributed.reshard, shardings=shardings)
     run = _Run(0, 0, [0.0] * k, [], [0] * k, [0] * k, 0.0, False, False)
     identity = _identity(model, train_config, seeds, steps_per_epoch, n_train)
     manager = None
@@ -506,20 +553,25 @@ def fit(
                     raise ConfigError(f"fit: {manager.directory} already holds checkpoints; "
                                       "pass resume=True or use a new out_dir")
                 state, run = _restore(manager, state, identity)
-            write_json_atomic(Path(out_dir) / RUN_FILE, dict(identity, norm=norm, window=common["window"]))
+            if jax.process_index() == 0:  # one writer: processes share out_dir
+                write_json_atomic(Path(out_dir) / RUN_FILE, dict(identity, norm=norm, window=common["window"]))
         if not run.done:
-            target_std = jnp.asarray(norm["target_std"])
-            weights = jnp.asarray(loss_weights(train_config, example["targets"].shape[1]))
+            target_std = to_device(norm["target_std"])
+            weights = to_device(loss_weights(train_config, example["targets"].shape[1]))
             state, run = _loop(state, run, data.train, val,
                                lambda state, batch: train_step(state, batch, target_std, weights),
                                lambda variables, batch, mask: eval_step(variables, batch, mask, target_std, weights),
-                               train_config, steps_per_epoch, manager, identity, progress, callback)
+                               train_config, steps_per_epoch, manager, identity, progress, callback,
+                               load=load, fix_layout=fix_layout)
     finally:
         if manager is not None:
             manager.close()
     final = state["best"] if val is not None else {"params": state["params"], "batch_stats": state["batch_stats"]}
+    final = {"params": final["params"], "batch_stats": final["batch_stats"], "consts": state["consts"]}
+    if placement is not None:  # whole on every device, so every process can read and save it
+        final = distributed.reshard(final, distributed.replicated(placement))
     return FitResult(
-        variables={"params": final["params"], "batch_stats": final["batch_stats"], "consts": state["consts"]},
+        variables=final,
         history=run.history,
         best_epoch=tuple(run.best_epoch) if val is not None else (len(run.history),) * k,
         train_seconds=run.train_seconds,
@@ -543,9 +595,19 @@ def _initial_state(variables: Variables, dropout_keys: jax.Array, tx: optax.Grad
     }
 
 
+def _sharded_rows(rows: Callable[[slice], Any], global_rows: int, *, sharding) -> Any:
+    """The multi-device loader: this process gathers its rows only; the result is global arrays."""
+    return distributed.global_batch(rows, global_rows, sharding)
+
+
 def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: TrainConfig, steps_per_epoch: int,
-          manager, identity, progress: bool, callback) -> tuple[dict, _Run]:
-    """Run epochs from ``run.epoch`` / ``run.step_in_epoch`` until done, checkpointing on the way."""
+          manager, identity, progress: bool, callback, *, load=_host_rows, fix_layout=None) -> tuple[dict, _Run]:
+    """Run epochs from ``run.epoch`` / ``run.step_in_epoch`` until done, checkpointing on the way.
+
+    load(rows, n) builds a batch of n windows from rows(slice) (``_host_rows`` or ``_sharded_rows``);
+    fix_layout, when given, puts the state back in the train step's layout after each epoch's
+    validation bookkeeping.
+    """
     eval_batch = train_config.eval_batch_size or train_config.batch_size
     started = time.perf_counter()
     seconds_before = run.train_seconds
@@ -556,11 +618,11 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
         loss_sum = np.asarray(run.epoch_loss_sum, np.float64)
         epoch_start, epoch_steps, rate = time.perf_counter(), 0, float("nan")
         bar = tqdm(total=steps_per_epoch, initial=run.step_in_epoch, desc=f"epoch {epoch + 1}/{train_config.epochs}",
-                   disable=not progress, leave=True, dynamic_ncols=True)
+                   disable=not progress or jax.process_index() != 0, leave=True, dynamic_ncols=True)
         with bar:
             for idx in batches:
                 step = int(state["step"])
-                state, loss = train_step(state, windows_lib.gather(train, idx))
+                state, loss = train_step(state, load(lambda rows: windows_lib.gather(train, idx[rows]), len(idx)))
                 loss = np.asarray(loss, np.float64)
                 _check_finite(loss, step + 1, epoch + 1, manager)
                 loss_sum += loss
@@ -575,7 +637,10 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
                 run = run._replace(step_in_epoch=run.step_in_epoch + 1, epoch_loss_sum=loss_sum.tolist(),
                                    train_seconds=seconds_before + time.perf_counter() - started)
                 if run.step_in_epoch == steps_per_epoch:
-                    state, run = _end_epoch(state, run, val, eval_step, eval_batch, train_config, steps_per_epoch, rate)
+                    state, run = _end_epoch(state, run, val, eval_step, eval_batch, train_config, steps_per_epoch,
+                                            rate, load)
+                    if fix_layout is not None:
+                        state = fix_layout(state)
                     if run.history[-1]["val_loss"] is not None:
                         bar.set_postfix(loss=f"{run.history[-1]['train_loss']:.4g}",
                                         val=f"{run.history[-1]['val_loss']:.4g}", samples_s=f"{rate:.0f}")
@@ -597,7 +662,7 @@ def _check_finite(loss: np.ndarray, step: int, epoch: int, manager) -> None:
 
 
 def _end_epoch(state, run: _Run, val, eval_step, eval_batch: int, train_config: TrainConfig,
-               steps_per_epoch: int, rate: float) -> tuple[dict, _Run]:
+               steps_per_epoch: int, rate: float, load=_host_rows) -> tuple[dict, _Run]:
     """Validate (every ``val_every`` epochs and after the last), keep bests, record history, decide stopping."""
     epoch = run.epoch + 1  # 1-based number of the epoch just finished
     last = epoch == train_config.epochs
@@ -606,7 +671,7 @@ def _end_epoch(state, run: _Run, val, eval_step, eval_batch: int, train_config: 
     best_epoch, last_improved = list(run.best_epoch), list(run.last_improved)
     if val is not None and (epoch % train_config.val_every == 0 or last):
         current = {"params": state["params"], "batch_stats": state["batch_stats"], "consts": state["consts"]}
-        val_loss = _validate(eval_step, current, val, eval_batch)
+        val_loss = _validate(eval_step, current, val, eval_batch, load)
         bad = np.flatnonzero(~np.isfinite(val_loss))
         if bad.size:
             raise DivergenceError(f"validation loss is {val_loss[bad[0]]} after epoch {epoch} for member {int(bad[0])}")

@@ -1,0 +1,168 @@
+"""Shared helpers of the speed programs: the machine's matmul rate, timing, synthetic windows, JSON.
+
+Every timing blocks on the result (``jax.block_until_ready``) after a warm-up call that compiles,
+and reports the median (and p99 where asked) of repeated calls.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+# Window geometry of every benchmark (the paper: P = 64 past samples, F = 90 future steps at 100 Hz).
+PAST_STEPS = 64
+FUTURE_STEPS = 90
+
+
+def configure() -> None:
+    """Float32 matmuls at full precision on accelerators (TF32 would inflate GPU rates)."""
+    jax.config.update("jax_default_matmul_precision", "highest")
+
+
+def machine() -> str:
+    """One line naming the host: CPU model, core count, OS."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    return f"{cpu}, {os.cpu_count()} cores, {platform.system()} {platform.release()}"
+
+
+def device() -> str:
+    """The JAX backend and device kind, e.g. 'cpu: cpu' or 'gpu: NVIDIA H100 80GB HBM3'."""
+    d = jax.devices()[0]
+    return f"{jax.default_backend()}: {d.device_kind}"
+
+
+def load_average() -> float | None:
+    """The 1-minute load average (None where the OS does not report one)."""
+    try:
+        return os.getloadavg()[0]
+    except OSError:
+        return None
+
+
+def block(x):
+    return jax.block_until_ready(x)
+
+
+def time_calls(fn: Callable[[], Any], calls: int, *, warmup: int = 2) -> np.ndarray:
+    """[calls] seconds of each ``fn()`` (blocked on), after ``warmup`` untimed calls."""
+    for _ in range(warmup):
+        block(fn())
+    out = np.empty(calls)
+    for i in range(calls):
+        start = time.perf_counter()
+        block(fn())
+        out[i] = time.perf_counter() - start
+    return out
+
+
+def median(times) -> float:
+    return float(statistics.median(list(times)))
+
+
+def p99(times) -> float:
+    return float(np.percentile(np.asarray(times), 99))
+
+
+def time_budget(fn: Callable[[], Any], *, min_calls: int = 3, max_calls: int = 50, budget_s: float = 2.0,
+                warmup: int = 1) -> np.ndarray:
+    """Seconds per call over at least ``min_calls`` calls, more while within ``budget_s`` (at most max_calls)."""
+    for _ in range(warmup):
+        block(fn())
+    out, start = [], time.perf_counter()
+    while len(out) < max_calls and (len(out) < min_calls or time.perf_counter() - start < budget_s):
+        t = time.perf_counter()
+        block(fn())
+        out.append(time.perf_counter() - t)
+    return np.asarray(out)
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 7) -> float:
+    """This machine's float32 matrix-product rate, GFLOP/s: median over ``repeats`` n x n @ n x n."""
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
+    dot = jax.jit(jnp.dot)
+    times = time_calls(lambda: dot(a, b), repeats, warmup=2)
+    return 2.0 * n**3 / median(times) / 1e9
+
+
+def compiled_flops(fn: Callable, *args) -> float:
+    """FLOPs of one call of jit(fn)(*args) from XLA's cost analysis of the compiled program."""
+    compiled = jax.jit(fn).lower(*args).compile()
+    cost = compiled.cost_analysis()
+    if isinstance(cost, (list, tuple)):  # older jax returned one dict per device
+        cost = cost[0]
+    return float(cost.get("flops", float("nan")))
+
+
+def synthetic_batch(batch: int, past: int = PAST_STEPS, future: int = FUTURE_STEPS, seed: int = 0) -> dict:
+    """A batch with the keys of ``quadtcn.models.base``: near-hover states, commands around hover.
+
+    Speed does not depend on the values; they are kept physical so rollouts stay finite.
+    """
+    from quadtcn import params as qparams
+
+    rng = np.random.default_rng(seed)
+    steps = past + future
+    states = np.zeros((batch, steps, 12), np.float32)
+    states[..., 0:3] = rng.normal(0, 0.05, (batch, steps, 3))
+    states[..., 3:6] = rng.normal(0, 1.0, (batch, steps, 3))
+    states[..., 6:9] = rng.normal(0, 0.2, (batch, steps, 3))
+    states[..., 9:12] = rng.normal(0, 0.3, (batch, steps, 3))
+    hover = float(qparams.hover_command(qparams.nominal_params()))
+    commands = (hover + rng.normal(0, 2.0, (batch, steps, 4))).astype(np.float32)
+    inputs = np.concatenate([states, commands], axis=2)
+    inputs[:, past:, :12] = 0.0
+    return {
+        "inputs": inputs,
+        "past_states": states[:, :past],
+        "past_commands": commands[:, :past],
+        "future_commands": commands[:, past:],
+        "last_state": states[:, past - 1],
+        "future_states": states[:, past:],
+        "targets": np.concatenate([states[:, past:, 6:9], states[:, past:, 9:12]], axis=2),
+    }
+
+
+def header() -> dict[str, Any]:
+    """Fields every benchmark JSON starts with."""
+    return {"machine": machine(), "device": device(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "load_average": load_average()}
+
+
+def write_json(path: str | os.PathLike | None, data: dict) -> None:
+    if path is None:
+        return
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2))
+
+
+def markdown_table(rows: list[dict], columns: list[tuple[str, str, str]]) -> str:
+    """A markdown table: columns are (key, title, format spec)."""
+    lines = ["| " + " | ".join(title for _, title, _ in columns) + " |",
+             "| " + " | ".join("---" for _ in columns) + " |"]
+    for row in rows:
+        cells = []
+        for key, _, spec in columns:
+            value = row.get(key)
+            cells.append("-" if value is None else format(value, spec))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)

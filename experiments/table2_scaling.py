@@ -1,0 +1,98 @@
+"""Table II: End2End-TCN at the paper's four sizes (5, 8, 10, 12 blocks).
+
+    python -m experiments.table2_scaling [--data PATH] [--budget quick|paper]
+
+For each size: parameters and batch-1 forward-pass rate (Hz, median after warm-up, on this
+machine's device) at the paper's full width, and MSE at 0.45 s and 0.90 s after training.
+The quick budget trains each depth with its widths divided by ``scaling_width_divisor``
+(a 2-core CPU cannot train 18.5 M parameters in minutes) and says so in the table; the paper
+budget trains the full sizes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+import time
+
+import jax
+import numpy as np
+
+from quadtcn import metrics, models
+from quadtcn.windows import gather
+
+from . import common, configs
+from .reference import results_record
+from .runner import run_model
+
+SIZES = ("5", "8", "10", "12")
+
+
+def forward_rate_hz(name: str, config, setup: common.Setup, *, calls: int = 50) -> float:
+    """Batch-1 forward passes per second (median over ``calls`` after warm-up)."""
+    model = models.build(name, config)
+    batch = {k: jax.numpy.asarray(v) for k, v in gather(setup.test, np.arange(1)).items()}
+    variables = model.init(jax.random.PRNGKey(0), batch, norm=setup.norm)
+    predict = jax.jit(lambda v, b: model.predict(v, b))
+    predict(variables, batch).block_until_ready()
+    times = []
+    for _ in range(calls):
+        start = time.perf_counter()
+        predict(variables, batch).block_until_ready()
+        times.append(time.perf_counter() - start)
+    return 1.0 / statistics.median(times)
+
+
+def trained_config(size: str, budget: common.Budget):
+    full = models.default_config("end2end_tcn", size=size)
+    d = budget.scaling_width_divisor
+    return dataclasses.replace(full, widths=tuple(max(4, w // d) for w in full.widths))
+
+
+def main(argv=None) -> int:
+    args = common.parser("table2_scaling", __doc__).parse_args(argv)
+    setup = common.prepare(args, "table2_scaling")
+    budget = setup.budget
+    entries, rows = {}, []
+    for size in SIZES:
+        full = models.default_config("end2end_tcn", size=size)
+        calls = 50 if budget.name != "test" else 3
+        hz = forward_rate_hz("end2end_tcn", full, setup, calls=calls)
+        config = trained_config(size, budget)
+        tc = configs.train_config("end2end_tcn", budget, args.seed)
+        if budget.scaling_steps:
+            steps_per_epoch = max(1, len(setup.train) // tc.batch_size)
+            epochs = max(1, -(-budget.scaling_steps // steps_per_epoch))
+            tc = dataclasses.replace(tc, epochs=epochs, max_steps_per_epoch=min(steps_per_epoch, budget.scaling_steps))
+        outcome = run_model(setup, "end2end_tcn", config, tc, tag=f"end2end_tcn_{size}")
+        entry = dict(outcome.entry)
+        entry.update({"layers": int(size), "params_full_size": models.param_count("end2end_tcn", full),
+                      "forward_hz_batch1_full_size": hz, "params_trained": entry["params"]})
+        entries[f"end2end_tcn_{size}"] = entry
+        rows.append(entry)
+    table = scaling_table(rows, setup)
+    print(table)
+    (setup.out_dir / "table.md").write_text(table + "\n")
+    record = results_record(setup, "table2_scaling", entries)
+    record["device"] = str(jax.devices()[0])
+    common.write_json(setup.out_dir / "results.json", record)
+    print(f"wrote {setup.out_dir}")
+    return 0
+
+
+def scaling_table(rows: list[dict], setup: common.Setup) -> str:
+    steps = metrics.horizon_steps(setup.dt, (0.45, 0.90), setup.spec.future_steps)
+    head = ("| layers | params (paper width) | forward Hz, batch 1 | params trained | "
+            + " | ".join(f"{q} {(k + 1) * setup.dt:.2f} s" for k in steps for q in ("vel", "rate")) + " |")
+    lines = [head, "|" + "---|" * (4 + 2 * len(steps))]
+    for r in rows:
+        cells = [str(r["layers"]), f"{r['params_full_size']:,}", f"{r['forward_hz_batch1_full_size']:.1f}", f"{r['params_trained']:,}"]
+        cells += [f"{r[f'mse_{q}'][k]:.4g}" for k in steps for q in ("velocity", "body_rate")]
+        lines.append("| " + " | ".join(cells) + " |")
+    note = (f"\nForward rate on {jax.devices()[0].platform}; training budget '{setup.budget.name}'"
+            + (f" (widths divided by {setup.budget.scaling_width_divisor})" if setup.budget.scaling_width_divisor > 1 else ""))
+    return "\n".join(lines) + "\n" + note
+
+
+if __name__ == "__main__":
+    raise SystemExit(common.run_main(main))

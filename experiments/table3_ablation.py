@@ -1,0 +1,59 @@
+"""Table III: ablation of End2End-TCN's design (BN, dropout, SG, WL2, L1).
+
+    python -m experiments.table3_ablation [--data PATH] [--budget quick|paper] [--rows plain,bn_l1]
+
+The paper's six rows, all at the comparison size and training budget:
+    plain     no batch norm, L2 loss
+    bn        batch norm, L2 loss
+    bn_drop   batch norm + dropout 0.2, L2 loss
+    bn_sg     batch norm + shortened gradient path (future commands join at the middle block), L2
+    bn_wl2    batch norm, weighted L2 (body-rate outputs weighted 2x, later horizon steps more: linear)
+    bn_l1     batch norm, L1 loss (the paper's final model)
+Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from quadtcn import metrics
+
+from . import common, configs
+from .reference import results_record
+from .runner import run_model
+
+WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
+ROWS = {
+    "plain": dict(model=dict(batch_norm=False), train=dict(loss="l2")),
+    "bn": dict(model=dict(), train=dict(loss="l2")),
+    "bn_drop": dict(model=dict(dropout=0.2), train=dict(loss="l2")),
+    "bn_sg": dict(model=dict(sg=True), train=dict(loss="l2")),
+    "bn_wl2": dict(model=dict(), train=dict(loss="wl2", output_weights=WL2_OUTPUT_WEIGHTS, horizon_weighting="linear")),
+    "bn_l1": dict(model=dict(), train=dict(loss="l1")),
+}
+
+
+def main(argv=None) -> int:
+    p = common.parser("table3_ablation", __doc__)
+    p.add_argument("--rows", help=f"comma-separated subset of: {', '.join(ROWS)} (default all)")
+    args = p.parse_args(argv)
+    rows = common.parse_models(args.rows, tuple(ROWS))
+    setup = common.prepare(args, "table3_ablation")
+    base_model, base_train = configs.for_model("end2end_tcn", setup)
+    entries = {}
+    for row in rows:
+        change = ROWS[row]
+        model_config = dataclasses.replace(base_model, **change["model"])
+        train_config = dataclasses.replace(base_train, **change["train"])
+        outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
+        entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}
+    table = metrics.markdown_table(entries, dt=setup.dt)
+    print(table)
+    (setup.out_dir / "table.md").write_text(table + "\n")
+    common.write_json(setup.out_dir / "results.json", results_record(setup, "table3_ablation", entries))
+    print(f"wrote {setup.out_dir}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(common.run_main(main))

@@ -1,0 +1,115 @@
+"""Dataset to trained model and back: what ``quadtcn train`` / ``quadtcn evaluate`` and the experiments share."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import NamedTuple
+
+import numpy as np
+
+from . import readers, sim, windows
+from .flight import Flight, check_same_rate
+
+
+class Dataset(NamedTuple):
+    """Flights of one sample rate, with the simulator's noise-free truth when built in."""
+
+    flights: list[Flight]
+    truth: list[Flight] | None
+    source: str
+    dt: float
+    skipped: list[tuple[str, str]]
+
+
+class Prepared(NamedTuple):
+    """A split dataset cut into windows, with train-only normalisation statistics."""
+
+    spec: windows.WindowSpec
+    split: windows.Split
+    train: windows.Windows
+    val: windows.Windows
+    test: windows.Windows
+    truth_test: windows.Windows | None
+    norm: dict
+
+
+def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig | None = None,
+                 skip_bad: bool = False) -> Dataset:
+    """Read ``path`` (any format the readers accept) or, if None, the built-in synthetic flights."""
+    if path:
+        result = readers.load_flights(path, skip_bad=skip_bad)
+        return Dataset(result.flights, None, result.source, result.dt, list(result.skipped))
+    config = sim_config or sim.SimConfig(seed=seed)
+    result = sim.builtin_flights(config)
+    source = f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed})"
+    return Dataset(result.flights, result.truth, source, check_same_rate(result.flights), [])
+
+
+def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None, split=None,
+            train_stride: int = 1, eval_stride: int = 1, max_train_windows: int | None = None) -> Prepared:
+    """Split by whole flights (or reuse ``split``), window each part, fit normalisation on train."""
+    names = [f.name for f in dataset.flights]
+    split = split or windows.split_flights(names, seed=seed, test_names=test_names)
+    by_name = {f.name: f for f in dataset.flights}
+
+    def part(names_, stride, source=by_name):
+        return windows.make_windows([source[n] for n in names_], dataclasses.replace(spec, stride=stride))
+
+    train = part(split.train, train_stride)
+    if max_train_windows:
+        train = windows.subsample(train, max_windows=max_train_windows)
+    truth_test = None
+    if dataset.truth is not None:
+        truth_test = part(split.test, eval_stride, {f.name: f for f in dataset.truth})
+    norm = windows.fit_normalization([by_name[n] for n in split.train])
+    return Prepared(spec, split, train, part(split.val, eval_stride), part(split.test, eval_stride), truth_test, norm)
+
+
+def train_command(args) -> int:
+    """``quadtcn train``: fit one model on a dataset and save it to ``args.out``."""
+    from . import models, saving, train
+
+    dataset = load_dataset(args.data, seed=args.seed)
+    spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
+    data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10))
+    config = models.default_config(args.model, size=args.size)
+    if hasattr(config, "dt_s"):
+        config = dataclasses.replace(config, dt_s=dataset.dt)
+    train_config = train.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, schedule="cosine", seed=args.seed)
+    from pathlib import Path
+
+    out = Path(args.out)
+    result = train.fit(args.model, config, train.FitData(data.train, data.val, data.norm), train_config,
+                       [args.seed * 1000 + i for i in range(args.seeds)], out_dir=out / "checkpoints", resume=args.resume)
+    saving.save(out / "model", result, split=data.split.to_dict(), overwrite=True,
+                extra={"source": dataset.source})
+    print(f"trained {args.model} on {len(data.train)} windows in {result.train_seconds:.0f} s; saved to {out / 'model'}")
+    print(f"load it with: quadtcn.load({str(out / 'model')!r})")
+    return 0
+
+
+def evaluate_command(args) -> int:
+    """``quadtcn evaluate``: a saved model's MSE table on a dataset (its test flights with --test-only)."""
+    from . import metrics, saving
+    from .evaluate import predict_windows, summarize
+    from .errors import DataError
+
+    predictor = saving.load(args.model_dir)
+    meta = predictor.metadata
+    dataset = load_dataset(args.data)
+    if abs(dataset.dt - meta.get("dt", dataset.dt)) > 0.01 * dataset.dt:
+        raise DataError(f"{dataset.source}: sample interval {dataset.dt:g} s, but the model was trained at {meta['dt']:g} s")
+    spec = windows.WindowSpec(meta["past_steps"], meta["future_steps"], stride=args.stride)
+    flights = dataset.flights
+    if args.test_only:
+        wanted = set((meta.get("split") or {}).get("test", []))
+        flights = [f for f in flights if f.name in wanted]
+        if not flights:
+            raise DataError(f"{dataset.source}: none of the model's test flights {sorted(wanted)} are in this dataset")
+    test = windows.make_windows(flights, spec)
+    pred, target, std = predict_windows(predictor.predict_with_spread if predictor.members > 1 else predictor.predict, test)
+    entry = summarize(pred, target, std)
+    print(metrics.markdown_table({meta["model_name"] if "model_name" in meta else "model": entry}, dt=dataset.dt,
+                                 extra_columns=()))
+    print(f"{len(test)} windows from {len(flights)} flights of {dataset.source}")
+    return 0

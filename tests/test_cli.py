@@ -1,0 +1,72 @@
+"""The quadtcn command: simulate, inspect, errors with exit status 2, the experiment alias."""
+
+import pytest
+
+from quadtcn import cli, readers
+
+
+@pytest.fixture(scope="module")
+def sim_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sim") / "flights"
+    assert cli.main(["simulate", "--out", str(out), "--flights", "3", "--seconds", "4", "--seed", "1"]) == 0
+    return out
+
+
+def test_simulate_writes_a_csv_folder_the_reader_reads(sim_dir):
+    result = readers.load_flights(sim_dir)
+    assert [f.name for f in result.flights] == ["sim_00", "sim_01", "sim_02"]
+    assert result.dt == pytest.approx(0.01)
+    assert len(result.flights[0]) == 400
+
+
+def test_inspect_lists_flights_and_ranges(sim_dir, capsys):
+    assert cli.main(["inspect", str(sim_dir)]) == 0
+    out = capsys.readouterr().out
+    assert "3 flights at 100 Hz" in out and "sim_01: 400 samples, 4.00 s" in out
+    assert "vx:" in out and "u4:" in out
+
+
+def test_inspect_names_the_corrupted_file(sim_dir, tmp_path, capsys):
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for f in sim_dir.iterdir():
+        (folder / f.name).write_text(f.read_text())
+    lines = (folder / "sim_01.csv").read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[3] = "garbage"
+    lines[5] = ",".join(cells)
+    (folder / "sim_01.csv").write_text("\n".join(lines) + "\n")
+    assert cli.main(["inspect", str(folder)]) == 2
+    out = capsys.readouterr().out
+    assert "2 flights" in out
+    problem = [line for line in out.splitlines() if line.startswith("problem:")]
+    assert len(problem) == 1 and "sim_01.csv" in problem[0] and "garbage" in problem[0] and "row 5" in problem[0]
+
+
+def test_missing_path_is_one_line_and_exit_2(tmp_path, capsys):
+    assert cli.main(["inspect", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1 and "nope" in err
+
+
+def test_experiment_alias_help_and_unknown(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["experiment", "table1_comparison", "--help"])
+    assert exc.value.code == 0
+    assert "--budget" in capsys.readouterr().out
+    assert cli.main(["experiment", "table9"]) == 2
+    assert "table1_comparison" in capsys.readouterr().err
+
+
+def test_train_then_evaluate(sim_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(sim_dir), "--out", str(out),
+            "--past", "16", "--future", "0.2s", "--epochs", "1", "--batch-size", "8", "--stride", "20"]
+    assert cli.main(args) == 0
+    assert (out / "model" / "model.json").exists()
+    capsys.readouterr()
+    assert cli.main(["evaluate", str(out / "model"), "--data", str(sim_dir), "--stride", "50"]) == 0
+    table = capsys.readouterr().out
+    assert "| end2end_tcn |" in table and "vel 0.01 s" in table
+    # a finished run resumes to the same end without retraining
+    assert cli.main(args + ["--resume"]) == 0

@@ -1,0 +1,111 @@
+"""Every experiment end to end on the tiny "test" budget; results.json against the schema."""
+
+import json
+
+import numpy as np
+import pytest
+
+import quadtcn
+from experiments import figures, reference, table1_comparison, table2_scaling, table3_ablation
+
+DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
+MODEL_KEYS = {"params", "train_seconds", "mse_velocity", "mse_body_rate", "p50_velocity", "p90_velocity",
+              "p50_body_rate", "p90_body_rate"}
+
+
+@pytest.fixture(autouse=True)
+def _cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path_factory.getbasetemp() / "sim-cache"))
+
+
+def _check_schema(out, experiment, models):
+    record = json.loads((out / "results.json").read_text())
+    assert record["experiment"] == experiment
+    assert {"created", "dataset", "past_steps", "future_steps", "models"} <= set(record)
+    assert DATASET_KEYS <= set(record["dataset"])
+    assert set(record["models"]) == set(models)
+    split = record["dataset"]
+    assert not set(split["train_flights"]) & set(split["test_flights"])
+    for entry in record["models"].values():
+        assert MODEL_KEYS <= set(entry)
+        assert len(entry["mse_velocity"]) == record["future_steps"] == len(entry["mse_body_rate"])
+        assert all(np.isfinite(entry["mse_velocity"])) and all(v >= 0 for v in entry["mse_body_rate"])
+    assert (out / "table.md").read_text().startswith("|")
+    return record
+
+
+def test_reference(tmp_path):
+    out = tmp_path / "ref"
+    assert reference.main(["--budget", "test", "--out", str(out), "--no-progress"]) == 0
+    _check_schema(out, "reference", reference.MODELS)
+
+
+def test_table1_all_models_figures_and_saved_models(tmp_path):
+    out = tmp_path / "t1"
+    assert table1_comparison.main(["--budget", "test", "--out", str(out), "--no-progress", "--seeds", "2",
+                                   "--future", "0.3s"]) == 0
+    record = _check_schema(out, "table1_comparison", table1_comparison.MODELS)
+    assert record["future_steps"] == 30
+    e2e = record["models"]["end2end_tcn"]
+    assert len(e2e["coverage_2sigma"]["velocity"]) == 30 and "spread_scale" in e2e
+    for fig in ("fig5_error_vs_horizon.png", "fig6_body_rate_error_distribution.png", "fig7_sample_predictions.png",
+                "fig_p90_features.png", "fig_coverage.png", "fig_error_by_regime.png"):
+        assert (out / fig).stat().st_size > 1000
+    assert "features" in json.loads((out / "p90_features.json").read_text())
+    predictor = quadtcn.load(out / "models" / "end2end_tcn")
+    assert predictor.members == 2
+    # figures regenerate from the run directory alone
+    (out / "fig5_error_vs_horizon.png").unlink()
+    assert figures.main(["--run", str(out)]) == 0
+    assert (out / "fig5_error_vs_horizon.png").exists()
+
+
+def test_table2_scaling(tmp_path):
+    out = tmp_path / "t2"
+    assert table2_scaling.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s"]) == 0
+    record = _check_schema(out, "table2_scaling", [f"end2end_tcn_{s}" for s in table2_scaling.SIZES])
+    rows = list(record["models"].values())
+    assert [r["layers"] for r in rows] == [5, 8, 10, 12]
+    assert all(r["forward_hz_batch1_full_size"] > 0 for r in rows)
+    params = [r["params_full_size"] for r in rows]
+    assert params == sorted(params)
+
+
+def test_table3_ablation(tmp_path):
+    out = tmp_path / "t3"
+    assert table3_ablation.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s"]) == 0
+    _check_schema(out, "table3_ablation", table3_ablation.ROWS)
+
+
+def test_bad_data_is_one_line_and_exit_2(tmp_path, capsys):
+    from experiments.common import run_main
+
+    code = run_main(table1_comparison.main, ["--data", str(tmp_path / "missing"), "--budget", "test"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("error: ") and err.count("\n") == 1 and "missing" in err
+
+
+def test_unknown_model_is_rejected(tmp_path, capsys):
+    from experiments.common import run_main
+
+    code = run_main(table1_comparison.main, ["--models", "end2end_tcn,transformer", "--budget", "test",
+                                             "--out", str(tmp_path)])
+    assert code == 2 and "transformer" in capsys.readouterr().err
+
+
+def test_table1_on_a_50hz_csv_folder(tmp_path):
+    """Horizons follow the sample rate: 0.64 s / 0.90 s are P = 32, F = 45 at 50 Hz."""
+    from quadtcn import readers, sim
+    from quadtcn.flight import Flight
+
+    flights = sim.simulate_flights(sim.SimConfig(n_flights=4, seconds=8.0, seed=3)).flights
+    half = [Flight(f.name, f.t[::2], f.euler[::2], f.pos[::2], f.body_rate[::2], f.vel[::2], f.u[::2], 2 * f.dt)
+            for f in flights]
+    readers.write_csv(half, tmp_path / "csv50")
+    out = tmp_path / "t1_50hz"
+    assert table1_comparison.main(["--data", str(tmp_path / "csv50"), "--budget", "test", "--out", str(out),
+                                   "--no-progress", "--models", "end2end_tcn,physics,hold"]) == 0
+    record = _check_schema(out, "table1_comparison", ("end2end_tcn", "physics", "hold"))
+    assert (record["past_steps"], record["future_steps"]) == (32, 45)
+    assert record["dataset"]["dt"] == pytest.approx(0.02)
