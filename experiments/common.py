@@ -40,7 +40,7 @@ class Budget:
 
 BUDGET_SETTINGS = {
     # A whole Table I in about 15 minutes on a 2-core CPU.
-    "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=8, batch_size=64,
+    "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=3, batch_size=64,
                     end2end_size="quick", scaling_width_divisor=8, scaling_steps=400),
     # The paper's settings, for a GPU: every window, the 5-layer model.
     "paper": Budget("paper", train_stride=1, max_train_windows=None, test_stride=1, epochs=50, batch_size=64,

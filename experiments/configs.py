@@ -11,6 +11,10 @@ from .common import Budget, Setup
 
 # Per-model training settings on top of the budget's epochs and batch size.
 LEARNING_RATE = {"physics_sysid": 3e-3}
+# Quick budget: where the CPU minutes go. End2End-TCN gets the budget's epochs; the sequential
+# models are capped in steps (the paper's finding does not hinge on them: they are the baselines).
+QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600,
+                  "lstm_hybrid": 800, "physics_sysid": 300}
 
 
 def model_config(name: str, budget: Budget, dt: float):
@@ -22,14 +26,18 @@ def model_config(name: str, budget: Budget, dt: float):
 
 
 def train_config(name: str, budget: Budget, seed: int) -> TrainConfig:
+    """Adam with weight decay, cosine schedule, L1 loss (the paper's best) for every learned model."""
+    epochs, cap = budget.epochs, budget.max_steps_per_epoch
+    if budget.name == "quick" and name in QUICK_STEP_CAP:
+        epochs, cap = 1, QUICK_STEP_CAP[name]
     return TrainConfig(
-        epochs=budget.epochs,
+        epochs=epochs,
         batch_size=budget.batch_size,
         learning_rate=LEARNING_RATE.get(name, 1e-3),
         weight_decay=1e-4,
         schedule="cosine",
         loss="l1",
-        max_steps_per_epoch=budget.max_steps_per_epoch,
+        max_steps_per_epoch=cap,
         patience=None,
         seed=seed,
     )

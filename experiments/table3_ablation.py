@@ -9,6 +9,8 @@ The paper's six rows, all at the comparison size and training budget:
     bn_sg     batch norm + shortened gradient path (future commands join at the middle block), L2
     bn_wl2    batch norm, weighted L2 (body-rate outputs weighted 2x, later horizon steps more: linear)
     bn_l1     batch norm, L1 loss (the paper's final model)
+and quadtcn's addition:
+    bn_l1_anchored  bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
 Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
 """
 
@@ -30,6 +32,7 @@ ROWS = {
     "bn_sg": dict(model=dict(sg=True), train=dict(loss="l2")),
     "bn_wl2": dict(model=dict(), train=dict(loss="wl2", output_weights=WL2_OUTPUT_WEIGHTS, horizon_weighting="linear")),
     "bn_l1": dict(model=dict(), train=dict(loss="l1")),
+    "bn_l1_anchored": dict(model=dict(anchored=True), train=dict(loss="l1")),
 }
 
 
@@ -43,7 +46,7 @@ def main(argv=None) -> int:
     entries = {}
     for row in rows:
         change = ROWS[row]
-        model_config = dataclasses.replace(base_model, **change["model"])
+        model_config = dataclasses.replace(base_model, **{"anchored": False, **change["model"]})
         train_config = dataclasses.replace(base_train, **change["train"])
         outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
         entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}

@@ -13,8 +13,12 @@ Architecture (after Bai et al. 2018 and the End2End-TCN paper):
 The task head (a 1x1 convolution to the outputs) is separate from the trunk.
 
 Stepped inference (fast-WaveNet style): ``TCN.warm`` runs the full network over a window and keeps,
-for every convolution, a ring buffer of its last ``(kernel - 1) * dilation`` inputs; ``TCN.step``
-then evaluates one new position per call in O(layers) work.
+for every convolution, a time-major ring buffer of its last ``(kernel - 1) * dilation + 1`` inputs;
+``TCN.step`` then evaluates one new position per call in O(layers) work: per convolution it writes
+the new input into the ring, reads the ``kernel - 1`` earlier taps back from the updated ring and
+does one ``[batch, kernel * c_in] @ [kernel * c_in, c_out]`` matmul. Writing before reading (the
+extra slot keeps the oldest tap) makes every read depend on the write, so XLA updates the rings in
+place inside ``lax.scan`` instead of copying every ring on every step.
 """
 
 from __future__ import annotations
@@ -225,7 +229,7 @@ def apply_trunk(config: TCNConfig, params: Params, batch_stats: Params, x: jax.A
 
     def conv(name, p, z, d):
         if record:
-            buffers[name] = _tail_buffer(z, (config.kernel_size - 1) * d, steps)
+            buffers[name] = _tail_buffer(z, ring_length(config, d), steps)
         return causal_conv(z, p["kernel"], p["bias"], d)
 
     def norm(name, p, z):
@@ -260,15 +264,20 @@ def apply_trunk(config: TCNConfig, params: Params, batch_stats: Params, x: jax.A
     return h, new_stats, cache
 
 
-def _tail_buffer(z: jax.Array, length: int, steps: int) -> jax.Array:
-    """Ring buffer holding the last ``length`` positions of z (zeros before the start).
+def ring_length(config: TCNConfig, dilation: int) -> int:
+    """Slots of a stepped-inference ring: the ``(k-1) * d`` past taps plus the current input (0 if k == 1)."""
+    return (config.kernel_size - 1) * dilation + 1 if config.kernel_size > 1 else 0
 
-    The input of time s lives in slot ``s % length``.
+
+def _tail_buffer(z: jax.Array, length: int, steps: int) -> jax.Array:
+    """Time-major ring buffer [length, batch, c] of the last ``length`` positions of z [batch, steps, c].
+
+    Zeros before the start; the input of time s lives in slot ``s % length``.
     """
     if length == 0:
-        return jnp.zeros((z.shape[0], 0, z.shape[2]), z.dtype)
+        return jnp.zeros((0, z.shape[0], z.shape[2]), z.dtype)
     tail = jnp.pad(z, ((0, 0), (length, 0), (0, 0)))[:, -length:]
-    return jnp.roll(tail, steps % length, axis=1)
+    return jnp.swapaxes(jnp.roll(tail, steps % length, axis=1), 0, 1)
 
 
 def init_cache(config: TCNConfig, params: Params, batch_stats: Params, batch_size: int) -> Params:
@@ -278,7 +287,7 @@ def init_cache(config: TCNConfig, params: Params, batch_stats: Params, batch_siz
         bp = params[f"block_{i}"]
         for j, d in enumerate(config.dilations):
             c_in = bp[f"conv_{j}"]["kernel"].shape[1]
-            buffers[f"block_{i}/conv_{j}"] = jnp.zeros((batch_size, (config.kernel_size - 1) * d, c_in))
+            buffers[f"block_{i}/conv_{j}"] = jnp.zeros((ring_length(config, d), batch_size, c_in))
     stats = {k: {"mean": v["mean"], "var": v["var"]} for k, v in batch_stats.items()}
     return {"t": jnp.asarray(0, jnp.int32), "buffers": buffers, "stats": stats}
 
@@ -297,16 +306,21 @@ def step_trunk(config: TCNConfig, params: Params, cache: Params, x_t: jax.Array)
     k = config.kernel_size
 
     def conv(name, p, z, d):
-        length = (k - 1) * d
         cur = z[:, 0]
-        if length == 0:
-            return (cur @ p["kernel"][0] + p["bias"])[:, None]
-        buf = cache["buffers"][name]
+        kernel = p["kernel"]
+        if k == 1:  # no past taps: the (empty) ring passes through unchanged
+            new_buffers[name] = cache["buffers"][name]
+            return (cur @ kernel[0] + p["bias"])[:, None]
+        length = ring_length(config, d)
+        # write first, then read: the reads depend on the update, so XLA keeps the ring in place
+        buf = jax.lax.dynamic_update_index_in_dim(cache["buffers"][name], cur, jnp.mod(t, length), axis=0)
+        new_buffers[name] = buf
         # tap j reads time t - (k-1-j)*d, stored in slot (t - (k-1-j)*d) % length
-        idx = jnp.mod(t - (k - 1 - jnp.arange(k - 1)) * d, length)
-        taps = jnp.concatenate([jnp.take(buf, idx, axis=1), z], axis=1)  # [batch, k, c_in]
-        new_buffers[name] = jax.lax.dynamic_update_index_in_dim(buf, cur, jnp.mod(t, length), axis=1)
-        return (jnp.einsum("bkc,kco->bo", taps, p["kernel"]) + p["bias"])[:, None]
+        rows = [jax.lax.dynamic_index_in_dim(buf, jnp.mod(t - (k - 1 - j) * d, length), axis=0, keepdims=False)
+                for j in range(k - 1)]
+        taps = jnp.concatenate(rows + [cur], axis=-1)  # [batch, k * c_in]
+        y = taps @ kernel.reshape(k * kernel.shape[1], kernel.shape[2]) + p["bias"]
+        return y[:, None]
 
     def norm(name, p, z):
         s = cache["stats"][name]

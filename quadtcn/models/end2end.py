@@ -42,7 +42,9 @@ class End2EndConfig:
     sg: bool = False
     # Block index where future commands join when sg (0 = the middle block, len(widths) // 2).
     sg_join: int = 0
-    # Predict relative to the last measured state (normalised units): pred = last + net.
+    # Predict relative to the last measured state (normalised units): pred_k = last + (k / F) * net_k.
+    # The ramp k / F makes the net learn the mean rate of change, so step 1 starts at the last state
+    # (hold-last-state accuracy or better) instead of at an absolute guess. The head starts at zero.
     anchored: bool = False
 
     def __post_init__(self):
@@ -86,10 +88,10 @@ def sized_config(size: str = "8", **overrides) -> End2EndConfig:
 def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
     """The TCN stages: one full network, or (before join, after join) when sg."""
     if not config.sg:
-        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM),)
+        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM, zero_head=config.anchored),)
     j = config.join_block
     first = tcn.TCN(config.tcn_config(config.widths[:j]), IN_DIM)
-    second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM)
+    second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM, zero_head=config.anchored)
     return first, second
 
 
@@ -145,7 +147,8 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         pred = out[:, -horizon:]
         if config.anchored:
             last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
-            pred = pred + last[:, None, :]
+            ramp = jnp.arange(1, horizon + 1, dtype=pred.dtype) / horizon
+            pred = last[:, None, :] + ramp[None, :, None] * pred
         if not train:
             new_stats = variables["batch_stats"]
         return common.denormalize_targets(pred, norm), new_stats
