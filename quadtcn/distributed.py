@@ -133,6 +133,14 @@ def process_info() -> ProcessInfo:
 # ----------------------------------------------------------------------------- meshes, shardings
 
 
+def check_options(data_parallel: str, shard: str) -> None:
+    """ConfigError naming the allowed values for an unknown ``data_parallel`` or ``shard``."""
+    if data_parallel not in DATA_PARALLEL:
+        raise ConfigError(f"fit: data_parallel: unknown {data_parallel!r} (allowed: {', '.join(DATA_PARALLEL)})")
+    if shard not in SHARDS:
+        raise ConfigError(f"fit: shard: unknown {shard!r} (allowed: {', '.join(SHARDS)})")
+
+
 def make_placement(data_parallel: str, shard: str, *, members: int, batch_sizes: Sequence[int] = (),
                    devices: Sequence[jax.Device] | None = None) -> Placement | None:
     """The layout of a run, or None for plain single-device execution.
@@ -142,10 +150,7 @@ def make_placement(data_parallel: str, shard: str, *, members: int, batch_sizes:
     ``batch_sizes`` every batch size the run uses (train, eval): each must split evenly over the
     devices for shard="batch", K must for shard="members".
     """
-    if data_parallel not in DATA_PARALLEL:
-        raise ConfigError(f"fit: data_parallel: unknown {data_parallel!r} (allowed: {', '.join(DATA_PARALLEL)})")
-    if shard not in SHARDS:
-        raise ConfigError(f"fit: shard: unknown {shard!r} (allowed: {', '.join(SHARDS)})")
+    check_options(data_parallel, shard)
     devices = list(jax.devices() if devices is None else devices)
     if not devices:
         raise ConfigError("fit: devices is empty")

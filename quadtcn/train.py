@@ -508,9 +508,7 @@ def fit(
     """
     model = _resolve_model(model, config)
     seeds = _check_seeds(seeds)
-    placement = distributed.make_placement(
-        data_parallel, shard, members=len(seeds), devices=devices,
-        batch_sizes=(train_config.batch_size, train_config.eval_batch_size or train_config.batch_size))
+    distributed.check_options(data_parallel, shard)
     norm = {k: np.asarray(v, np.float32) for k, v in data.norm.items()}
     if "target_std" not in norm:
         raise DataError("fit: normalisation statistics lack 'target_std'")
@@ -526,6 +524,9 @@ def fit(
     if not jax.tree.leaves(variables["params"]):  # hold, physics: nothing to train
         return FitResult(variables=variables, history=[], best_epoch=(0,) * k, train_seconds=0.0,
                          stopped_early=False, **common)
+    placement = distributed.make_placement(
+        data_parallel, shard, members=k, devices=devices,
+        batch_sizes=(train_config.batch_size, train_config.eval_batch_size or train_config.batch_size))
     steps_per_epoch = min(n_train // train_config.batch_size, train_config.max_steps_per_epoch or n_train)
     if steps_per_epoch < 1:
         raise DataError(f"fit: {n_train} training windows give no full batch of {train_config.batch_size}")
