@@ -103,13 +103,14 @@ def matmul_gflops(n: int = 2048, repeats: int = 7) -> float:
     return 2.0 * n**3 / median(times) / 1e9
 
 
-def compiled_flops(fn: Callable, *args) -> float:
-    """FLOPs of one call of jit(fn)(*args) from XLA's cost analysis of the compiled program."""
-    compiled = jax.jit(fn).lower(*args).compile()
+def compile_with_flops(fn: Callable, *args):
+    """(compiled executable of jit(fn) for args, its FLOPs per call from XLA's cost analysis)."""
+    fn = fn if hasattr(fn, "lower") else jax.jit(fn)
+    compiled = fn.lower(*args).compile()
     cost = compiled.cost_analysis()
     if isinstance(cost, (list, tuple)):  # older jax returned one dict per device
         cost = cost[0]
-    return float(cost.get("flops", float("nan")))
+    return compiled, float((cost or {}).get("flops", float("nan")))
 
 
 def synthetic_batch(batch: int, past: int = PAST_STEPS, future: int = FUTURE_STEPS, seed: int = 0) -> dict:

@@ -61,6 +61,13 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--seeds", type=int, default=1, help="ensemble members (default 1)")
     t.add_argument("--seed", type=int, default=0, help="seed of the split and the initialisation")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
+    t.add_argument("--data-parallel", default="auto", choices=("auto", "on", "off"),
+                   help="shard training over every visible device (auto: when more than one)")
+    t.add_argument("--shard", default="batch", choices=("batch", "members"),
+                   help="what the devices split: the global batch (default) or the ensemble members")
+    t.add_argument("--coordinator", help="multi-host: address host:port of process 0 (or $JAX_COORDINATOR_ADDRESS)")
+    t.add_argument("--num-processes", type=int, help="multi-host: number of processes (or $JAX_NUM_PROCESSES)")
+    t.add_argument("--process-id", type=int, help="multi-host: this process's index (or $JAX_PROCESS_ID)")
     t.set_defaults(func=_train)
 
     e = sub.add_parser("evaluate", help="evaluate a trained model on a dataset")

@@ -124,10 +124,13 @@ def _start(address, count, rank, local_device_ids, timeout_s: int) -> None:
 
 def process_info() -> ProcessInfo:
     """This process's index, the process count, the coordinator and the device counts."""
-    from jax._src import distributed as _state  # the coordinator address is kept only there
+    try:
+        from jax._src import distributed as _state  # the coordinator address is kept only there
 
-    return ProcessInfo(jax.process_index(), jax.process_count(), getattr(_state.global_state, "coordinator_address", None),
-                       jax.local_device_count(), jax.device_count())
+        address = getattr(_state.global_state, "coordinator_address", None)
+    except ImportError:
+        address = None
+    return ProcessInfo(jax.process_index(), jax.process_count(), address, jax.local_device_count(), jax.device_count())
 
 
 # ----------------------------------------------------------------------------- meshes, shardings

@@ -94,9 +94,13 @@ def save(directory: str | os.PathLike, fit_result_or_parts: FitResult | dict[str
         split: the flights of each part (``windows.Split`` or dict of name lists), recorded by name.
         extra: any JSON-ready dict to keep alongside (e.g. test metrics).
         overwrite: replace an existing directory; otherwise an existing one is a ConfigError.
+
+    In a multi-process run every process may call it; process 0 writes, the others return.
     """
     parts = _parts(fit_result_or_parts)
     final = Path(directory).absolute()
+    if jax.process_index() != 0:
+        return final
     if final.exists() and not overwrite:
         raise ConfigError(f"save: {final} already exists (pass overwrite=True to replace it)")
     final.parent.mkdir(parents=True, exist_ok=True)
@@ -105,7 +109,7 @@ def save(directory: str | os.PathLike, fit_result_or_parts: FitResult | dict[str
     tmp.mkdir()
     try:
         (tmp / MODEL_FILE).write_text(json.dumps(metadata_of(parts, split, extra), indent=2, sort_keys=True))
-        checkpointer = ocp.StandardCheckpointer()
+        checkpointer = _primary_checkpointer()
         checkpointer.save(tmp / VARIABLES_DIR, jax.tree.map(np.asarray, parts["variables"]))
         checkpointer.wait_until_finished()
         checkpointer.close()
@@ -119,6 +123,14 @@ def save(directory: str | os.PathLike, fit_result_or_parts: FitResult | dict[str
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     return final
+
+
+def _primary_checkpointer() -> ocp.StandardCheckpointer:
+    """An orbax checkpointer that process 0 can use alone, without waiting for the others."""
+    if jax.process_count() == 1:
+        return ocp.StandardCheckpointer()
+    only_primary = ocp.options.MultiprocessingOptions(primary_host=0, active_processes={0})
+    return ocp.StandardCheckpointer(multiprocessing_options=only_primary)
 
 
 class Predictor:

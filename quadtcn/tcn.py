@@ -24,11 +24,13 @@ place inside ``lax.scan`` instead of copying every ring on every step.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from typing import Any
 
 import jax
 import jax.numpy as jnp
+from jax import custom_batching
 
 from .errors import ConfigError
 
@@ -87,13 +89,60 @@ def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int)
         bias: [c_out].
     Returns [batch, steps, c_out]; output at step t depends on x[:, :t+1] only (left padding
     ``(k-1) * dilation``).
+
+    Under ``jax.vmap`` over ensemble members (batched kernels) every member runs its own plain
+    convolution (forward and both gradients) instead of XLA's grouped convolution, which on CPU
+    is several times slower per FLOP; a vmap over data only (shared kernel) folds into the batch.
     """
+    return _member_conv(int(dilation))(x, kernel) + bias
+
+
+def _plain_conv(x: jax.Array, kernel: jax.Array, dilation: int) -> jax.Array:
     pad = (kernel.shape[0] - 1) * dilation
-    y = jax.lax.conv_general_dilated(
+    return jax.lax.conv_general_dilated(
         x, kernel, window_strides=(1,), padding=[(pad, 0)], rhs_dilation=(dilation,),
         dimension_numbers=("NWC", "WIO", "NWC"),
     )
-    return y + bias
+
+
+def _per_member(fn):
+    """``fn(x [batch, ...], kernel, *rest)`` whose vmap runs one unbatched call per member.
+
+    Batched kernel (or other non-x argument): one call per member, outputs stacked. Only x
+    batched: the vmapped axis is folded into x's batch axis (one call).
+    """
+    wrapped = custom_batching.custom_vmap(fn)
+
+    @wrapped.def_vmap
+    def rule(axis_size, in_batched, *args):
+        if not any(in_batched[1:]):
+            x = args[0]
+            out = wrapped(x.reshape((-1,) + x.shape[2:]), *args[1:])
+            out = jax.tree.map(lambda o: o.reshape((axis_size, -1) + o.shape[1:]), out)
+        else:
+            members = [wrapped(*[a[i] if b else a for a, b in zip(args, in_batched)]) for i in range(axis_size)]
+            out = jax.tree.map(lambda *m: jnp.stack(m), *members)
+        return out, jax.tree.map(lambda _: True, out)
+
+    return wrapped
+
+
+@functools.lru_cache(maxsize=None)
+def _member_conv(dilation: int):
+    """The causal convolution (no bias) of one dilation with member-wise vmap in forward and backward."""
+    forward = _per_member(lambda x, kernel: _plain_conv(x, kernel, dilation))
+
+    def grads(x, kernel, g):
+        return jax.vjp(lambda x, kernel: _plain_conv(x, kernel, dilation), x, kernel)[1](g)
+
+    backward = _per_member(grads)
+
+    @jax.custom_vjp
+    def conv(x, kernel):
+        return forward(x, kernel)
+
+    conv.defvjp(lambda x, kernel: (forward(x, kernel), (x, kernel)), lambda res, g: backward(*res, g))
+    return conv
 
 
 @dataclasses.dataclass(frozen=True)

@@ -260,10 +260,11 @@ def _make_eval_step(model: Model, kind: str, placement: distributed.Placement | 
 
 
 def _state_shardings(placement: distributed.Placement) -> dict[str, Any]:
-    """A sharding per top-level entry of the training state (a pytree prefix of it)."""
-    member, scalar = distributed.member_sharding(placement), distributed.replicated(placement)
-    names = ("params", "batch_stats", "consts", "opt_state", "dropout_key", "best", "best_val")
-    return dict({name: member for name in names}, step=scalar)
+    """A sharding per top-level entry of the training state (a pytree prefix of it). The step and
+    the [K] best validation losses are replicated: the host reads them on every process."""
+    member, whole = distributed.member_sharding(placement), distributed.replicated(placement)
+    names = ("params", "batch_stats", "consts", "opt_state", "dropout_key", "best")
+    return dict({name: member for name in names}, step=whole, best_val=whole)
 
 
 def _build_steps(model: Model, train_config: TrainConfig, total_steps: int,

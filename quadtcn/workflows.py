@@ -67,8 +67,9 @@ def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_n
 
 def train_command(args) -> int:
     """``quadtcn train``: fit one model on a dataset and save it to ``args.out``."""
-    from . import models, saving, train
+    from . import distributed, models, saving, train
 
+    info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
     dataset = load_dataset(args.data, seed=args.seed)
     spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
     data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10))
@@ -80,9 +81,12 @@ def train_command(args) -> int:
 
     out = Path(args.out)
     result = train.fit(args.model, config, train.FitData(data.train, data.val, data.norm), train_config,
-                       [args.seed * 1000 + i for i in range(args.seeds)], out_dir=out / "checkpoints", resume=args.resume)
+                       [args.seed * 1000 + i for i in range(args.seeds)], out_dir=out / "checkpoints", resume=args.resume,
+                       progress=info.process_id == 0, data_parallel=args.data_parallel, shard=args.shard)
     saving.save(out / "model", result, split=data.split.to_dict(), overwrite=True,
                 extra={"source": dataset.source})
+    if info.process_id != 0:
+        return 0
     print(f"trained {args.model} on {len(data.train)} windows in {result.train_seconds:.0f} s; saved to {out / 'model'}")
     print(f"load it with: quadtcn.load({str(out / 'model')!r})")
     return 0

@@ -81,13 +81,15 @@ def _devices_worker(out: Path) -> None:
 
 
 def _process_worker(out: Path, port: int, process_id: int) -> None:
-    """One of two processes (2 devices each): a batch-sharded fit over all 4 with a shared out_dir."""
+    """One of two processes (2 devices each): a batch-sharded fit over all 4 with a shared out_dir,
+    and a member-sharded one (validation reads replicated losses on both processes)."""
     from test_train import make_data
 
     info = distributed.initialize_from_env_or_args(f"127.0.0.1:{port}", 2, process_id, timeout_s=60)
     assert (info.process_id, info.num_processes, info.global_devices) == (process_id, 2, 4), info
     result = fit(make_data(), BATCH_SEEDS, out_dir=out / "run")
     np.savez(out / f"process{process_id}.npz", **flat(result))
+    np.savez(out / f"members{process_id}.npz", **flat(fit(make_data(), MEMBER_SEEDS, shard="members")))
     jax.distributed.shutdown()
 
 
@@ -174,11 +176,16 @@ def test_batch_sharded_equals_single_device(four_devices, single):
     assert not np.array_equal(sharded["train_loss"][0], sharded["train_loss"][-1])  # it trained
 
 
+def _first_two(members: dict) -> dict:
+    """Members 0 and 1 of a 4-member result (variables [K, ...]; losses [epochs, K])."""
+    return {key: value[:2] if key.startswith("[") else value[:, :2] for key, value in members.items()}
+
+
 def test_member_sharded_equals_single_device(four_devices, single):
     """One member per device; members are independent, so members 0, 1 of the 4 equal the 2 of
     the single-device reference (same data order, same seeds)."""
     sharded = dict(np.load(four_devices / "members.npz"))
-    assert_close({key: value[:2] if key.startswith("[") else value[:, :2] for key, value in sharded.items()}, single)
+    assert_close(_first_two(sharded), single)
     assert not np.allclose(sharded["['params']['Dense_0']['kernel']"][2], single["['params']['Dense_0']['kernel']"][0])
 
 
@@ -195,6 +202,10 @@ def test_two_processes_agree_and_match_single_device(two_processes, single, data
     for key in first:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
     assert_close(first, single)
+    members = [dict(np.load(two_processes / f"members{i}.npz")) for i in (0, 1)]
+    for key in members[0]:
+        np.testing.assert_array_equal(members[0][key], members[1][key], err_msg=key)
+    assert_close(_first_two(members[0]), single)
     # one checkpoint per step, written jointly; restored here onto one device it is the final state
     steps = sorted(int(p.name) for p in (two_processes / "run" / train.CHECKPOINT_DIR).iterdir())
     assert steps == [8, 12]

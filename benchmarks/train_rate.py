@@ -1,0 +1,126 @@
+"""Training rate of End2End-TCN (Table II's 5-layer size) through quadtcn.train's compiled step.
+
+    python -m benchmarks.train_rate [--quick] [--json PATH] [--size 5] [--steps N]
+
+samples/s and train GFLOP/s (XLA cost analysis of the compiled K = 1 train step, as a fraction of a
+float32 2048^3 matmul measured in the same run), and the wall time of ``steps`` train steps for
+K = 1, 2, 4, 8 vmapped ensemble members (one jit-compiled program each; compile and one warm-up
+step excluded). Uses the step ``quadtcn.train.fit`` runs (same optimiser, loss, vmap over members).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import common  # noqa: E402
+from quadtcn import train  # noqa: E402
+from quadtcn.models import build, common as model_common, default_config  # noqa: E402
+
+ENSEMBLE = (1, 2, 4, 8)
+
+
+def member_program(model, train_config: train.TrainConfig, k: int, batch: dict):
+    """(step(state) -> (state, loss), initial state, compiled-step FLOPs) for K = k members."""
+    norm = {key: np.asarray(v) for key, v in model_common.norm_from_batch(batch).items()}
+    tx, train_step, _ = train._steps(model, train_config, total_steps=1_000)
+    variables, dropout_keys = train._init_members(model, tuple(range(k)), batch, norm)
+    state = train._initial_state(variables, dropout_keys, tx)
+    target_std = jnp.asarray(norm["target_std"])
+    weights = jnp.asarray(train.loss_weights(train_config, batch["targets"].shape[1]))
+    data = {key: jnp.asarray(v) for key, v in batch.items()}
+    compiled, flops = common.compile_with_flops(train_step, state, data, target_std, weights)
+    return (lambda s: compiled(s, data, target_std, weights)), state, flops
+
+
+def time_steps(step, state, steps: int) -> tuple[float, dict]:
+    """Seconds for ``steps`` consecutive train steps after one untimed (compiling) step."""
+    state, loss = step(state)
+    common.block(loss)
+    start = time.perf_counter()
+    for _ in range(steps):
+        state, loss = step(state)
+    common.block((state["params"], loss))
+    return time.perf_counter() - start, state
+
+
+def run(*, quick: bool = False, size: str = "5", batch_size: int = 256, steps: int | None = None,
+        ensemble=ENSEMBLE, past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS,
+        matmul_n: int = 2048) -> dict:
+    common.configure()
+    steps = steps or (2 if quick else 5)
+    out = common.header()
+    out["matmul_gflops"] = common.matmul_gflops(matmul_n)
+    model = build("end2end_tcn", default_config("end2end_tcn", size=size))
+    train_config = train.TrainConfig(batch_size=batch_size)
+    batch = common.synthetic_batch(batch_size, past, future)
+    out.update(model="end2end_tcn", size=size, batch_size=batch_size, steps=steps, past_steps=past,
+               future_steps=future, quick=quick)
+    rows = []
+    for k in ensemble:
+        step, state, flops = member_program(model, train_config, k, batch)
+        wall, _ = time_steps(step, state, steps)
+        rows.append({"k": k, "wall_s": wall, "step_flops": flops, "samples_per_s": k * batch_size * steps / wall,
+                     "gflops": flops * steps / wall / 1e9})
+    base = rows[0] if rows[0]["k"] == 1 else None
+    for row in rows:
+        row["wall_vs_k1"] = row["wall_s"] / base["wall_s"] if base else None
+    out["ensemble"] = rows
+    if base:
+        out["samples_per_s"] = batch_size * steps / base["wall_s"]
+        out["train_gflops"] = base["gflops"]
+        out["step_flops"] = base["step_flops"]
+        out["fraction_of_matmul"] = base["gflops"] / out["matmul_gflops"]
+    else:
+        out["samples_per_s"] = out["train_gflops"] = out["step_flops"] = out["fraction_of_matmul"] = None
+    out["matmul_gflops_after"] = common.matmul_gflops(matmul_n)
+    return out
+
+
+COLUMNS = [("k", "K members", "d"), ("wall_s", "wall s", ".2f"), ("wall_vs_k1", "wall / wall(K=1)", ".2f"),
+           ("samples_per_s", "member-samples/s", ",.0f"), ("gflops", "GFLOP/s", ".1f")]
+
+
+def report(out: dict) -> str:
+    fmt = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
+    return "\n".join([
+        f"{out['date']}  {out['machine']}  [{out['device']}]  load {out['load_average']}",
+        f"End2End-TCN size {out['size']}, batch {out['batch_size']}, {out['steps']} timed steps; float32 matmul "
+        f"{out['matmul_gflops']:.1f} GFLOP/s (after: {out['matmul_gflops_after']:.1f})",
+        f"K=1: {fmt(out['samples_per_s'], ',.0f')} samples/s, {fmt(out['train_gflops'], '.1f')} GFLOP/s "
+        f"= {fmt(out['fraction_of_matmul'], '.2f')} of matmul "
+        f"({fmt(out['step_flops'], '.3g')} FLOP per step)", "",
+        common.markdown_table(out["ensemble"], COLUMNS)])
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--quick", action="store_true", help="2 timed steps per K (<= 3 min on 2 CPU cores)")
+    parser.add_argument("--json", metavar="PATH", help="write the results here")
+    parser.add_argument("--size", default="5", help="End2End-TCN size")
+    parser.add_argument("--batch", type=int, default=256, help="windows per step")
+    parser.add_argument("--steps", type=int, default=None, help="timed steps per K (default 5, quick 2)")
+    parser.add_argument("--ensemble", default=",".join(map(str, ENSEMBLE)), help="comma-separated K values")
+    parser.add_argument("--past", type=int, default=common.PAST_STEPS)
+    parser.add_argument("--future", type=int, default=common.FUTURE_STEPS)
+    parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
+    args = parser.parse_args(argv)
+    out = run(quick=args.quick, size=args.size, batch_size=args.batch, steps=args.steps,
+              ensemble=tuple(int(k) for k in args.ensemble.split(",") if k), past=args.past, future=args.future,
+              matmul_n=args.matmul_n)
+    print(report(out))
+    common.write_json(args.json, out)
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

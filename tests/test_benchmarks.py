@@ -1,0 +1,94 @@
+"""The speed programs in benchmarks/: each main runs end to end on tiny settings and writes its JSON schema.
+
+These check the programs and their output format, not the speed (see benchmarks/README.md).
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from benchmarks import common, forward_rate, rollout_rate, train_rate
+
+TINY_WINDOW = ["--past", "8", "--future", "4"]
+
+
+def positive(x) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x) and x > 0
+
+
+def read(path):
+    return json.loads(path.read_text())
+
+
+def test_forward_rate_json(tmp_path, capsys):
+    path = tmp_path / "forward.json"
+    forward_rate.main(["--sizes", "tiny", "--calls", "5", "--batch", "3", "--matmul-n", "64", "--json", str(path),
+                       *TINY_WINDOW])
+    out = read(path)
+    assert {"machine", "device", "matmul_gflops", "sizes"} <= set(out)
+    assert out["device"].startswith("cpu") and positive(out["matmul_gflops"])
+    (row,) = out["sizes"]
+    assert {"name", "params", "flops_per_window", "batch1_hz_median", "batch1_p99_ms", "batch256_windows_per_s",
+            "fraction_of_matmul"} <= set(row)
+    assert row["name"] == "tiny" and row["params"] == forward_rate.end2end.param_count(
+        forward_rate.default_config("end2end_tcn", size="tiny"))
+    # XLA counts at least the convolutions' multiply-adds over the taps inside the sequence (not the
+    # causal zero padding): "tiny" is blocks of width 8, kernel 5, dilations 1, 2, 4, 8, on 12 positions
+    valid = {d: sum(min(5, t // d + 1) for t in range(12)) for d in (1, 2, 4, 8)}
+    macs = 16 * 8 * valid[1] + 8 * 8 * (valid[2] + valid[4] + valid[8]) + 8 * 8 * sum(valid.values())
+    assert 2 * macs <= row["flops_per_window"] < 4 * macs
+    assert all(positive(row[k]) for k in ("batch1_hz_median", "batch1_p99_ms", "batch256_windows_per_s",
+                                           "fraction_of_matmul"))
+    assert row["batch1_p99_ms"] >= 1e3 / row["batch1_hz_median"] - 1e-9  # p99 is not below the median
+    assert row["fraction_of_matmul"] == pytest.approx(
+        row["batch256_windows_per_s"] * row["flops_per_window"] / 1e9 / out["matmul_gflops"])
+    assert "| tiny |" in capsys.readouterr().out  # the markdown table
+
+
+def test_rollout_rate_json(tmp_path, capsys):
+    path = tmp_path / "rollout.json"
+    rollout_rate.main(["--batches", "1,3", "--models", "motor_hybrid", "--sizes", "tiny", "--quick",
+                       "--budget", "0.05", "--json", str(path), *TINY_WINDOW])
+    out = read(path)
+    assert {"machine", "device", "rollouts"} <= set(out)
+    rows = out["rollouts"]
+    assert [(r["model"], r["batch"]) for r in rows] == [("physics", 1), ("physics", 3), ("motor_hybrid@tiny", 1),
+                                                        ("motor_hybrid@tiny", 3)]
+    assert all(positive(r["windows_per_s"]) for r in rows)
+    assert "| motor_hybrid@tiny | 3 |" in capsys.readouterr().out
+
+
+def test_rollout_quick_skips_big_hybrid_batches_only():
+    planned = rollout_rate.cases((1, 256, 4096), quick=True)
+    assert ("physics", None, 4096) in planned
+    assert not [c for c in planned if c[0] != "physics" and c[2] == 4096]
+    assert {(c[0], c[1]) for c in planned if c[0] != "physics"} == {
+        (n, s) for n in rollout_rate.HYBRIDS for s in ("quick", "5")}
+
+
+def test_train_rate_json(tmp_path):
+    path = tmp_path / "train.json"
+    train_rate.main(["--size", "tiny", "--batch", "4", "--steps", "1", "--ensemble", "1,2", "--matmul-n", "64",
+                     "--json", str(path), *TINY_WINDOW])
+    out = read(path)
+    assert {"machine", "matmul_gflops", "samples_per_s", "train_gflops", "ensemble"} <= set(out)
+    assert [r["k"] for r in out["ensemble"]] == [1, 2]
+    assert all(positive(r["wall_s"]) for r in out["ensemble"])
+    assert positive(out["samples_per_s"]) and positive(out["train_gflops"])
+    assert out["samples_per_s"] == pytest.approx(4 / out["ensemble"][0]["wall_s"])
+    # the two-member step does about twice the arithmetic of the one-member step
+    ratio = out["ensemble"][1]["step_flops"] / out["ensemble"][0]["step_flops"]
+    assert 1.5 < ratio < 2.5
+
+
+def test_timing_helpers():
+    times = common.time_calls(lambda: np.zeros(3), 7, warmup=1)
+    assert times.shape == (7,) and (times >= 0).all()
+    assert common.p99([1.0] * 99 + [100.0]) > common.median([1.0] * 99 + [100.0]) == 1.0
+    batch = common.synthetic_batch(2, past=5, future=3)
+    assert batch["inputs"].shape == (2, 8, 16) and (batch["inputs"][:, 5:, :12] == 0).all()
+    assert (batch["last_state"] == batch["past_states"][:, -1]).all()
+    table = common.markdown_table([{"a": 1.5, "b": None}], [("a", "A", ".1f"), ("b", "B", "d")])
+    assert table.splitlines()[-1] == "| 1.5 | - |"
