@@ -136,6 +136,26 @@ def dataset_record(setup: Setup) -> dict:
     }
 
 
+def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
+    return {
+        "experiment": experiment,
+        "created": _dt.datetime.now().isoformat(timespec="seconds"),
+        "machine": machine(),
+        "dataset": dataset_record(setup),
+        "past_steps": setup.spec.past_steps,
+        "future_steps": setup.spec.future_steps,
+        "models": entries,
+    }
+
+
+def write_outputs(setup: Setup, record: dict, table: str) -> None:
+    """Print the table; write table.md and results.json into the run folder."""
+    print(table)
+    (setup.out_dir / "table.md").write_text(table + "\n")
+    write_json(setup.out_dir / "results.json", record)
+    print(f"wrote {setup.out_dir}")
+
+
 def machine() -> str:
     return f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_implementation()} {platform.python_version()}"
 

@@ -8,7 +8,6 @@ and writes results.json and table.md into --out.
 
 from __future__ import annotations
 
-import datetime as _dt
 import time
 
 import jax
@@ -36,27 +35,12 @@ def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     return entry
 
 
-def results_record(setup: common.Setup, experiment: str, entries: dict) -> dict:
-    return {
-        "experiment": experiment,
-        "created": _dt.datetime.now().isoformat(timespec="seconds"),
-        "machine": common.machine(),
-        "dataset": common.dataset_record(setup),
-        "past_steps": setup.spec.past_steps,
-        "future_steps": setup.spec.future_steps,
-        "models": entries,
-    }
-
-
 def main(argv=None) -> int:
     args = common.parser("reference", __doc__).parse_args(argv)
     setup = common.prepare(args, "reference")
     entries = {name: evaluate_untrained(setup, name) for name in MODELS}
-    table = metrics.markdown_table(entries, dt=setup.dt)
-    print(table)
-    (setup.out_dir / "table.md").write_text(table + "\n")
-    common.write_json(setup.out_dir / "results.json", results_record(setup, "reference", entries))
-    print(f"wrote {setup.out_dir}")
+    common.write_outputs(setup, common.results_record(setup, "reference", entries),
+                         metrics.markdown_table(entries, dt=setup.dt))
     return 0
 
 

@@ -10,12 +10,10 @@ results.json, table.md, the figures and every trained model (loadable with quadt
 
 from __future__ import annotations
 
-import numpy as np
-
 from quadtcn import metrics
 
 from . import common, configs, figures
-from .reference import evaluate_untrained, results_record
+from .reference import evaluate_untrained
 from .runner import run_model
 
 MODELS = ("end2end_tcn", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid",
@@ -41,14 +39,11 @@ def main(argv=None) -> int:
     table = metrics.markdown_table(entries, dt=setup.dt)
     if noise is not None:
         table += "\n\n" + noise_line(noise, setup.dt)
-    print(table)
-    (setup.out_dir / "table.md").write_text(table + "\n")
-    record = results_record(setup, "table1_comparison", entries)
+    record = common.results_record(setup, "table1_comparison", entries)
     if noise is not None:
         record["noise_floor"] = noise
-    common.write_json(setup.out_dir / "results.json", record)
+    common.write_outputs(setup, record, table)
     figures.make_all(setup, record, outcomes, log=print)
-    print(f"wrote {setup.out_dir}")
     return 0
 
 

@@ -22,7 +22,6 @@ from quadtcn import metrics, models
 from quadtcn.windows import gather
 
 from . import common, configs
-from .reference import results_record
 from .runner import run_model
 
 SIZES = ("5", "8", "10", "12")
@@ -70,13 +69,9 @@ def main(argv=None) -> int:
                       "forward_hz_batch1_full_size": hz, "params_trained": entry["params"]})
         entries[f"end2end_tcn_{size}"] = entry
         rows.append(entry)
-    table = scaling_table(rows, setup)
-    print(table)
-    (setup.out_dir / "table.md").write_text(table + "\n")
-    record = results_record(setup, "table2_scaling", entries)
+    record = common.results_record(setup, "table2_scaling", entries)
     record["device"] = str(jax.devices()[0])
-    common.write_json(setup.out_dir / "results.json", record)
-    print(f"wrote {setup.out_dir}")
+    common.write_outputs(setup, record, scaling_table(rows, setup))
     return 0
 
 

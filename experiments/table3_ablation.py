@@ -21,7 +21,6 @@ import dataclasses
 from quadtcn import metrics
 
 from . import common, configs
-from .reference import results_record
 from .runner import run_model
 
 WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
@@ -50,11 +49,8 @@ def main(argv=None) -> int:
         train_config = dataclasses.replace(base_train, **change["train"])
         outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
         entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}
-    table = metrics.markdown_table(entries, dt=setup.dt)
-    print(table)
-    (setup.out_dir / "table.md").write_text(table + "\n")
-    common.write_json(setup.out_dir / "results.json", results_record(setup, "table3_ablation", entries))
-    print(f"wrote {setup.out_dir}")
+    common.write_outputs(setup, common.results_record(setup, "table3_ablation", entries),
+                         metrics.markdown_table(entries, dt=setup.dt))
     return 0
 
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import dataclasses
 from typing import NamedTuple
 
-import numpy as np
 
 from . import readers, sim, windows
 from .flight import Flight, check_same_rate
