@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from quadtcn import analysis, metrics, plots
+from quadtcn.errors import ConfigError, DataError
 from quadtcn.windows import gather
 
 from . import common
@@ -71,7 +72,12 @@ def from_arrays(out: Path, record: dict, arrays, *, log=print) -> list[Path]:
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--run" in argv:
+        if argv.index("--run") + 1 >= len(argv):
+            raise ConfigError("--run needs a Table I run folder")
         run = Path(argv[argv.index("--run") + 1])
+        for needed in ("results.json", "predictions.npz"):
+            if not (run / needed).is_file():
+                raise DataError(f"{run}: no {needed} (pass the folder of a table1_comparison run)")
         record = json.loads((run / "results.json").read_text())
         with np.load(run / "predictions.npz") as data:
             arrays = dict(data)

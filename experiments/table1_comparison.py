@@ -36,7 +36,7 @@ def main(argv=None) -> int:
         outcome = run_model(setup, name, config, train_config)
         entries[name], outcomes[name] = outcome.entry, outcome
     noise = noise_floor(setup)
-    table = metrics.markdown_table(entries, dt=setup.dt)
+    table = metrics.markdown_table(entries, dt=setup.dt) + "\n\n" + metrics.detail_table(entries)
     if noise is not None:
         table += "\n\n" + noise_line(noise, setup.dt)
     record = common.results_record(setup, "table1_comparison", entries)

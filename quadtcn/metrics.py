@@ -102,7 +102,35 @@ def markdown_table(models: Mapping[str, Mapping], *, dt: float, seconds: Sequenc
     return "\n".join(lines)
 
 
+def detail_table(models: Mapping[str, Mapping]) -> str:
+    """Per model at the last step: RMSE per axis, p90 and p99 per-window squared error and,
+    for ensembles, the mean coverage of mean +/- 2 spread over the horizon (calibrated, raw)."""
+    head = ["model"] + [f"RMSE {a}" for q in ("velocity", "body_rate") for a in AXES[q]]
+    head += ["p90 vel", "p99 vel", "p90 rate", "p99 rate", "coverage 2 sd vel / rate (raw)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, m in models.items():
+        rmse = m.get("rmse_per_axis_last_step", {})
+        cells = [_fmt(v) for q in ("velocity", "body_rate") for v in rmse.get(q, [float("nan")] * 3)]
+        cells += [_fmt(m.get(k, float("nan"))) for k in ("p90_velocity", "p99_velocity", "p90_body_rate", "p99_body_rate")]
+        cells.append(_coverage_cell(m))
+        lines.append("| " + " | ".join([name] + cells) + " |")
+    return "\n".join(lines)
+
+
+def _coverage_cell(m: Mapping) -> str:
+    if "coverage_2sigma" not in m:
+        return "-"
+    cov = {q: 100 * float(np.mean(m["coverage_2sigma"][q])) for q in QUANTITIES}
+    text = f"{cov['velocity']:.0f} % / {cov['body_rate']:.0f} %"
+    if "raw_coverage_2sigma" in m:
+        raw = {q: 100 * float(np.mean(m["raw_coverage_2sigma"][q])) for q in QUANTITIES}
+        text += f" ({raw['velocity']:.0f} % / {raw['body_rate']:.0f} %)"
+    return text
+
+
 def _fmt(v: float) -> str:
+    if not np.isfinite(v):
+        return "-"
     return f"{v:.3g}" if v >= 1e-3 else f"{v:.2e}"
 
 

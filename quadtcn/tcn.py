@@ -93,6 +93,8 @@ def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int)
     Under ``jax.vmap`` over ensemble members (batched kernels) every member runs its own plain
     convolution (forward and both gradients) instead of XLA's grouped convolution, which on CPU
     is several times slower per FLOP; a vmap over data only (shared kernel) folds into the batch.
+    Reverse-mode gradients (``jax.grad``, under vmap too) are supported; forward-mode
+    (``jax.jvp``) and second derivatives are not (a ``custom_vjp`` around a ``custom_vmap``).
     """
     return _member_conv(int(dilation))(x, kernel) + bias
 

@@ -109,3 +109,11 @@ def test_table1_on_a_50hz_csv_folder(tmp_path):
     record = _check_schema(out, "table1_comparison", ("end2end_tcn", "physics", "hold"))
     assert (record["past_steps"], record["future_steps"]) == (32, 45)
     assert record["dataset"]["dt"] == pytest.approx(0.02)
+
+
+def test_figures_from_a_missing_run_is_a_clear_error(tmp_path, capsys):
+    from experiments.common import run_main
+
+    assert run_main(figures.main, ["--run", str(tmp_path / "nothing")]) == 2
+    err = capsys.readouterr().err
+    assert "results.json" in err and "nothing" in err

@@ -90,3 +90,15 @@ def test_shape_mismatch_is_a_clear_error():
         metrics.mse_per_step(np.zeros((2, 3, 6)), np.zeros((2, 4, 6)))
     with pytest.raises(ConfigError, match="allowed"):
         metrics.squared_error(np.zeros((2, 3, 6)), np.zeros((2, 3, 6)), "speed")
+
+
+def test_detail_table_lists_axes_percentiles_and_coverage():
+    pred, target = _pair()
+    from quadtcn.evaluate import summarize
+
+    entry = summarize(pred, target, np.full_like(pred, 0.1))
+    table = metrics.detail_table({"m": entry, "no_spread": summarize(pred, target)})
+    rows = table.splitlines()
+    assert "RMSE vx" in rows[0] and "p99 rate" in rows[0]
+    assert rows[2].startswith("| m |") and "%" in rows[2]
+    assert rows[3].rstrip().endswith("| - |")

@@ -42,10 +42,13 @@ class End2EndConfig:
     sg: bool = False
     # Block index where future commands join when sg (0 = the middle block, len(widths) // 2).
     sg_join: int = 0
-    # Predict relative to the last measured state (normalised units): pred_k = last + (k / F) * net_k.
-    # The ramp k / F makes the net learn the mean rate of change, so step 1 starts at the last state
-    # (hold-last-state accuracy or better) instead of at an absolute guess. The head starts at zero.
+    # Predict relative to the last measured state (normalised units): pred_k = last + r_k * net_k,
+    # r_k = min(1, k / anchor_ramp_steps) (r_k = 1 when anchor_ramp_steps is 0). Over the ramp the net
+    # learns a rate of change, so step 1 starts at the last state (hold-last-state accuracy or better)
+    # instead of at an absolute guess. The head starts at zero.
     anchored: bool = False
+    # Steps over which the anchored correction ramps up to full scale (0: no ramp).
+    anchor_ramp_steps: int = 10
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -111,6 +114,12 @@ def normalized_inputs(batch: dict, norm: dict) -> jax.Array:
     return jnp.concatenate([states, common.normalize_commands(inputs[..., 12:], norm)], axis=-1)
 
 
+def anchor_ramp(horizon: int, ramp_steps: int, dtype=jnp.float32) -> jax.Array:
+    """[F] scale of the anchored correction: min(1, k / ramp_steps) for k = 1 .. F (ones if ramp_steps is 0)."""
+    k = jnp.arange(1, horizon + 1, dtype=dtype)
+    return jnp.minimum(1.0, k / ramp_steps) if ramp_steps > 0 else jnp.ones_like(k)
+
+
 def make_model(config: End2EndConfig | None = None) -> Model:
     """The End2End-TCN predictor for ``config`` (default: Table II's 8-block size)."""
     config = config or End2EndConfig()
@@ -147,8 +156,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         pred = out[:, -horizon:]
         if config.anchored:
             last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
-            ramp = jnp.arange(1, horizon + 1, dtype=pred.dtype) / horizon
-            pred = last[:, None, :] + ramp[None, :, None] * pred
+            pred = last[:, None, :] + anchor_ramp(horizon, config.anchor_ramp_steps, pred.dtype)[None, :, None] * pred
         if not train:
             new_stats = variables["batch_stats"]
         return common.denormalize_targets(pred, norm), new_stats
