@@ -10,6 +10,8 @@ results.json, table.md, the figures and every trained model (loadable with quadt
 
 from __future__ import annotations
 
+import dataclasses
+
 from quadtcn import metrics
 
 from . import common, configs, figures
@@ -24,6 +26,8 @@ UNTRAINED = ("physics", "hold")
 def main(argv=None) -> int:
     p = common.parser("table1_comparison", __doc__)
     p.add_argument("--models", help=f"comma-separated subset of: {', '.join(MODELS)} (default all)")
+    p.add_argument("--hybrid-train-mode", choices=("single_step", "multi_step"), default="single_step",
+                   help="train the TCN hybrids teacher-forced one step at a time (the paper) or through the rollout")
     args = p.parse_args(argv)
     names = common.parse_models(args.models, MODELS)
     setup = common.prepare(args, "table1_comparison")
@@ -33,6 +37,8 @@ def main(argv=None) -> int:
             entries[name] = evaluate_untrained(setup, name)
             continue
         config, train_config = configs.for_model(name, setup)
+        if hasattr(config, "train_mode"):
+            config = dataclasses.replace(config, train_mode=args.hybrid_train_mode)
         outcome = run_model(setup, name, config, train_config)
         entries[name], outcomes[name] = outcome.entry, outcome
     noise = noise_floor(setup)

@@ -1,12 +1,16 @@
-"""Anchored End2End-TCN outputs: predictions start from the last measured state."""
+"""Anchored End2End-TCN outputs: the first steps start from the last measured state."""
 
 import dataclasses
 
 import jax
 import numpy as np
+import optax
+import pytest
 
 from quadtcn import models, windows
+from quadtcn.errors import ConfigError
 from quadtcn.flight import Flight
+from quadtcn.models.end2end import anchor_ramp
 
 
 def _constant_flight(n=80, dt=0.01):
@@ -16,39 +20,59 @@ def _constant_flight(n=80, dt=0.01):
                   tile(state[9:12]), tile(np.full(4, 120.0)), dt)
 
 
-def _model(anchored):
-    config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored)
+def _model(anchored, ramp=10):
+    config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored,
+                                 anchor_ramp_steps=ramp)
     return models.build("end2end_tcn", config)
 
 
-def test_constant_flight_predicts_itself(make_flight):
-    flight = _constant_flight()
-    win = windows.make_windows([flight], windows.WindowSpec(16, 10))
-    batch = windows.gather(win, np.arange(len(win)))
+@pytest.fixture
+def constant_batch(make_flight):
+    win = windows.make_windows([_constant_flight()], windows.WindowSpec(16, 10))
     norm = windows.fit_normalization([make_flight(n=200, seed=2)])  # the constant state is off the mean
-    model = _model(anchored=True)
-    variables = model.init(jax.random.PRNGKey(0), batch, norm=norm)
-    pred = np.asarray(model.predict(variables, batch))
-    np.testing.assert_allclose(pred, batch["targets"], atol=1e-5)
-    # The unanchored network starts from an absolute guess and does not.
-    free = _model(anchored=False)
-    free_pred = np.asarray(free.predict(free.init(jax.random.PRNGKey(0), batch, norm=norm), batch))
-    assert np.abs(free_pred - batch["targets"]).max() > 1e-2
+    return windows.gather(win, np.arange(len(win))), norm
 
 
-def test_anchored_first_step_tracks_the_last_state(make_flight):
-    """With any weights, the step-1 prediction moves from the last state by only 1/F of the net output."""
-    flight = make_flight(n=200, seed=4)
-    win = windows.make_windows([flight], windows.WindowSpec(16, 10))
-    batch = windows.gather(win, np.arange(8))
-    norm = windows.fit_normalization([flight])
-    model = _model(anchored=True)
+def test_ramp_weights():
+    np.testing.assert_allclose(anchor_ramp(6, 4), [0.25, 0.5, 0.75, 1, 1, 1])
+    with pytest.raises(ConfigError, match="anchor_ramp_steps"):
+        _model(True, ramp=0)
+
+
+def test_first_step_moves_one_ramp_step_from_the_last_state(constant_batch):
+    batch, norm = constant_batch
+    key = jax.random.PRNGKey(0)
+    anchored, free = _model(True, ramp=5), _model(False)
+    variables = free.init(key, batch, norm=norm)  # the same weights in both
+    pred = np.asarray(anchored.predict(variables, batch))
+    free_pred = np.asarray(free.predict(variables, batch))
+    last = batch["targets"][:, :1]
+    np.testing.assert_allclose(pred[:, :1] - last, (free_pred[:, :1] - last) / 5, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(pred[:, 5:], free_pred[:, 5:], rtol=1e-6, atol=1e-6)
+    assert np.abs(free_pred - batch["targets"]).max() > 1e-2  # the untrained net is not already right
+
+
+def test_constant_flight_predicts_itself_after_training(constant_batch):
+    batch, norm = constant_batch
+    model = _model(True, ramp=5)
     variables = model.init(jax.random.PRNGKey(1), batch, norm=norm)
-    head = variables["params"]["stage_0"]
-    noisy = jax.tree_util.tree_map(lambda x: x + 0.5, head)
-    variables = {**variables, "params": {"stage_0": noisy}}
-    pred = np.asarray(model.predict(variables, batch))
-    last = np.concatenate([batch["last_state"][:, 6:9], batch["last_state"][:, 9:12]], axis=1)
-    step1 = np.abs(pred[:, 0] - last)
-    step_last = np.abs(pred[:, -1] - last)
-    assert (step1.mean(axis=0) * 5 < step_last.mean(axis=0)).all()
+    tx = optax.adam(3e-3)
+    opt = tx.init(variables["params"])
+
+    @jax.jit
+    def step(params, opt, stats):
+        def loss(p):
+            pred, new = model.apply({**variables, "params": p, "batch_stats": stats}, batch, train=True)
+            return jax.numpy.mean(((pred - batch["targets"]) / norm["target_std"]) ** 2), new
+        (value, new), grads = jax.value_and_grad(loss, has_aux=True)(params)
+        updates, opt = tx.update(grads, opt)
+        return optax.apply_updates(params, updates), opt, new, value
+
+    params, stats = variables["params"], variables["batch_stats"]
+    first = None
+    for _ in range(150):
+        params, opt, stats, value = step(params, opt, stats)
+        first = value if first is None else first
+    pred = np.asarray(model.apply({**variables, "params": params, "batch_stats": stats}, batch, train=True)[0])
+    assert float(value) < 0.05 * float(first)
+    np.testing.assert_allclose(pred, batch["targets"], atol=0.05)

@@ -42,15 +42,22 @@ class End2EndConfig:
     sg: bool = False
     # Block index where future commands join when sg (0 = the middle block, len(widths) // 2).
     sg_join: int = 0
-    # Predict relative to the last measured state (normalised units): pred_k = last + r_k * net_k,
-    # r_k = min(1, k / anchor_ramp_steps) (r_k = 1 when anchor_ramp_steps is 0). Over the ramp the net
-    # learns a rate of change, so step 1 starts at the last state (hold-last-state accuracy or better)
-    # instead of at an absolute guess. The head starts at zero.
+    # Anchor the first steps on the last measured state (normalised units), r_k = min(1, k / anchor_ramp_steps):
+    #   anchor_form "blend":    pred_k = last + r_k * (net_k - last)  (from step anchor_ramp_steps on,
+    #                           the network's own absolute prediction, as unanchored)
+    #   anchor_form "residual": pred_k = last + r_k * net_k           (the network predicts the change)
+    # Either way step 1 moves only 1/anchor_ramp_steps of the network's output away from the last
+    # state, so it starts at hold-last-state accuracy or better.
     anchored: bool = False
-    # Steps over which the anchored correction ramps up to full scale (0: no ramp).
+    # "blend" or "residual" (see above).
+    anchor_form: str = "blend"
+    # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
 
     def __post_init__(self):
+        common.check_choice(self.anchor_form, ("blend", "residual"), "End2EndConfig.anchor_form")
+        if self.anchor_ramp_steps < 1:
+            raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
         if self.sg:
@@ -91,10 +98,10 @@ def sized_config(size: str = "8", **overrides) -> End2EndConfig:
 def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
     """The TCN stages: one full network, or (before join, after join) when sg."""
     if not config.sg:
-        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM, zero_head=config.anchored),)
+        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM),)
     j = config.join_block
     first = tcn.TCN(config.tcn_config(config.widths[:j]), IN_DIM)
-    second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM, zero_head=config.anchored)
+    second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM)
     return first, second
 
 
@@ -115,9 +122,8 @@ def normalized_inputs(batch: dict, norm: dict) -> jax.Array:
 
 
 def anchor_ramp(horizon: int, ramp_steps: int, dtype=jnp.float32) -> jax.Array:
-    """[F] scale of the anchored correction: min(1, k / ramp_steps) for k = 1 .. F (ones if ramp_steps is 0)."""
-    k = jnp.arange(1, horizon + 1, dtype=dtype)
-    return jnp.minimum(1.0, k / ramp_steps) if ramp_steps > 0 else jnp.ones_like(k)
+    """[F] weight of the network's output against the last state: min(1, k / ramp_steps), k = 1 .. F."""
+    return jnp.minimum(1.0, jnp.arange(1, horizon + 1, dtype=dtype) / ramp_steps)
 
 
 def make_model(config: End2EndConfig | None = None) -> Model:
@@ -156,7 +162,9 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         pred = out[:, -horizon:]
         if config.anchored:
             last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
-            pred = last[:, None, :] + anchor_ramp(horizon, config.anchor_ramp_steps, pred.dtype)[None, :, None] * pred
+            ramp = anchor_ramp(horizon, config.anchor_ramp_steps, pred.dtype)[None, :, None]
+            delta = pred - last[:, None, :] if config.anchor_form == "blend" else pred
+            pred = last[:, None, :] + ramp * delta
         if not train:
             new_stats = variables["batch_stats"]
         return common.denormalize_targets(pred, norm), new_stats
