@@ -94,13 +94,43 @@ def time_budget(fn: Callable[[], Any], *, min_calls: int = 3, max_calls: int = 5
     return np.asarray(out)
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 7) -> float:
-    """This machine's float32 matrix-product rate, GFLOP/s: median over ``repeats`` n x n @ n x n."""
+def matmul_program(n: int = 2048) -> Callable[[], float]:
+    """A function timing ONE float32 n x n @ n x n product; returns its GFLOP/s (compiled, warmed up)."""
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.float32)
     b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.float32)
     dot = jax.jit(jnp.dot)
-    times = time_calls(lambda: dot(a, b), repeats, warmup=2)
-    return 2.0 * n**3 / median(times) / 1e9
+    for _ in range(2):
+        block(dot(a, b))
+
+    def once() -> float:
+        start = time.perf_counter()
+        block(dot(a, b))
+        return 2.0 * n**3 / (time.perf_counter() - start) / 1e9
+
+    return once
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 7) -> float:
+    """This machine's float32 matrix-product rate, GFLOP/s: median over ``repeats`` n x n @ n x n."""
+    once = matmul_program(n)
+    return median([once() for _ in range(repeats)])
+
+
+def interleaved(fn: Callable[[], Any], calls: int, matmul: Callable[[], float], *, warmup: int = 1):
+    """(seconds per fn call [calls], matmul GFLOP/s [calls]) with one matmul timed right before each call.
+
+    On a shared machine the load drifts; pairing each call with an adjacent matmul lets the
+    ratio of the two rates cancel most of that drift.
+    """
+    for _ in range(warmup):
+        block(fn())
+    seconds, rates = np.empty(calls), np.empty(calls)
+    for i in range(calls):
+        rates[i] = matmul()
+        start = time.perf_counter()
+        block(fn())
+        seconds[i] = time.perf_counter() - start
+    return seconds, rates
 
 
 def compile_with_flops(fn: Callable, *args):

@@ -35,9 +35,13 @@ def plan(size: str, quick: bool, calls: int) -> dict:
     return {"batch1_calls": calls, "batch256_calls": {"8": 3, "10": 1, "12": 0}.get(size, 5)}
 
 
-def measure_size(size: str, matmul: float, *, batch1_calls: int, batch256_calls: int, batch: int = BATCH,
+def measure_size(size: str, matmul, *, batch1_calls: int, batch256_calls: int, batch: int = BATCH,
                  past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS) -> dict:
-    """One row of the table for End2End-TCN of ``size``."""
+    """One row of the table for End2End-TCN of ``size``; matmul() times one reference matmul (GFLOP/s).
+
+    fraction_of_matmul is the median over batch-256 calls of (call GFLOP/s) / (GFLOP/s of the matmul
+    timed just before that call).
+    """
     config = default_config("end2end_tcn", size=size)
     model = build("end2end_tcn", config)
     big = {k: jnp.asarray(v) for k, v in common.synthetic_batch(batch, past, future).items()}
@@ -49,21 +53,24 @@ def measure_size(size: str, matmul: float, *, batch1_calls: int, batch256_calls:
     row = {"name": size, "params": end2end.param_count(config), "flops_per_window": flops,
            "batch1_hz_median": 1.0 / common.median(t1), "batch1_ms_median": 1e3 * common.median(t1),
            "batch1_p99_ms": 1e3 * common.p99(t1), "batch1_calls": batch1_calls,
-           "batch256_windows_per_s": None, "batch256_gflops": None, "fraction_of_matmul": None,
+           "batch256_windows_per_s": None, "batch256_gflops": None, "matmul_gflops_adjacent": None,
+           "fraction_of_matmul": None,
            "batch256_calls": batch256_calls}
     if batch256_calls:
         fn_big = forward.lower(variables, big).compile()
-        tb = common.time_calls(lambda: fn_big(variables, big), batch256_calls, warmup=1)
+        tb, mm = common.interleaved(lambda: fn_big(variables, big), batch256_calls, matmul)
         rate = batch / common.median(tb)
         row["batch256_windows_per_s"] = rate
         row["batch256_gflops"] = rate * flops / 1e9
-        row["fraction_of_matmul"] = row["batch256_gflops"] / matmul
+        row["matmul_gflops_adjacent"] = common.median(mm)
+        row["fraction_of_matmul"] = common.median(batch * flops / 1e9 / tb / mm)
     return row
 
 
 COLUMNS = [("name", "size", "s"), ("params", "params", ","), ("flops_per_window", "FLOP/window", ".3g"),
            ("batch1_hz_median", "batch-1 Hz (median)", ".0f"), ("batch1_p99_ms", "batch-1 p99 ms", ".2f"),
            ("batch256_windows_per_s", "batch-256 windows/s", ".0f"), ("batch256_gflops", "batch-256 GFLOP/s", ".1f"),
+           ("matmul_gflops_adjacent", "matmul GFLOP/s (adjacent)", ".0f"),
            ("fraction_of_matmul", "fraction of matmul", ".2f")]
 
 
@@ -72,11 +79,12 @@ def run(sizes=SIZES, *, quick: bool = False, calls: int = 200, batch: int = BATC
     """All measurements as the JSON document."""
     common.configure()
     out = common.header()
-    out["matmul_gflops"] = common.matmul_gflops(matmul_n)
+    matmul = common.matmul_program(matmul_n)
+    out["matmul_gflops"] = common.median([matmul() for _ in range(7)])
     out["past_steps"], out["future_steps"], out["batch"], out["quick"] = past, future, batch, quick
-    out["sizes"] = [measure_size(s, out["matmul_gflops"], batch=batch, past=past, future=future,
-                                 **plan(s, quick, calls)) for s in sizes]
-    out["matmul_gflops_after"] = common.matmul_gflops(matmul_n)  # drift check (machine load)
+    out["sizes"] = [measure_size(s, matmul, batch=batch, past=past, future=future, **plan(s, quick, calls))
+                    for s in sizes]
+    out["matmul_gflops_after"] = common.median([matmul() for _ in range(7)])  # drift check (machine load)
     return out
 
 

@@ -15,7 +15,6 @@ import sys
 import time
 from pathlib import Path
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -42,35 +41,49 @@ def member_program(model, train_config: train.TrainConfig, k: int, batch: dict):
     return (lambda s: compiled(s, data, target_std, weights)), state, flops
 
 
-def time_steps(step, state, steps: int) -> tuple[float, dict]:
-    """Seconds for ``steps`` consecutive train steps after one untimed (compiling) step."""
+def time_steps(step, state, steps: int, matmul=None):
+    """Seconds of each of ``steps`` consecutive train steps after one untimed (compiling) step.
+
+    Returns (seconds [steps], matmul GFLOP/s [steps] timed just before each step, or None).
+    """
     state, loss = step(state)
     common.block(loss)
-    start = time.perf_counter()
-    for _ in range(steps):
+    seconds, rates = np.empty(steps), np.empty(steps)
+    for i in range(steps):
+        if matmul is not None:
+            rates[i] = matmul()
+        start = time.perf_counter()
         state, loss = step(state)
-    common.block((state["params"], loss))
-    return time.perf_counter() - start, state
+        common.block((state["params"], loss))
+        seconds[i] = time.perf_counter() - start
+    return seconds, (rates if matmul is not None else None)
 
 
 def run(*, quick: bool = False, size: str = "5", batch_size: int = 256, steps: int | None = None,
         ensemble=ENSEMBLE, past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS,
         matmul_n: int = 2048) -> dict:
+    """All measurements as the JSON document. fraction_of_matmul: median over the K = 1 steps of
+    (step GFLOP/s) / (GFLOP/s of the matmul timed just before that step)."""
     common.configure()
     steps = steps or (2 if quick else 5)
     out = common.header()
-    out["matmul_gflops"] = common.matmul_gflops(matmul_n)
+    matmul = common.matmul_program(matmul_n)
+    out["matmul_gflops"] = common.median([matmul() for _ in range(7)])
     model = build("end2end_tcn", default_config("end2end_tcn", size=size))
     train_config = train.TrainConfig(batch_size=batch_size)
     batch = common.synthetic_batch(batch_size, past, future)
     out.update(model="end2end_tcn", size=size, batch_size=batch_size, steps=steps, past_steps=past,
                future_steps=future, quick=quick)
-    rows = []
+    rows, fraction = [], None
     for k in ensemble:
         step, state, flops = member_program(model, train_config, k, batch)
-        wall, _ = time_steps(step, state, steps)
+        seconds, rates = time_steps(step, state, steps, matmul if k == 1 else None)
+        wall = float(seconds.sum())
         rows.append({"k": k, "wall_s": wall, "step_flops": flops, "samples_per_s": k * batch_size * steps / wall,
                      "gflops": flops * steps / wall / 1e9})
+        if rates is not None:
+            fraction = common.median(flops / 1e9 / seconds / rates)
+            rows[-1]["matmul_gflops_adjacent"] = common.median(rates)
     base = rows[0] if rows[0]["k"] == 1 else None
     for row in rows:
         row["wall_vs_k1"] = row["wall_s"] / base["wall_s"] if base else None
@@ -79,10 +92,12 @@ def run(*, quick: bool = False, size: str = "5", batch_size: int = 256, steps: i
         out["samples_per_s"] = batch_size * steps / base["wall_s"]
         out["train_gflops"] = base["gflops"]
         out["step_flops"] = base["step_flops"]
-        out["fraction_of_matmul"] = base["gflops"] / out["matmul_gflops"]
+        out["matmul_gflops_adjacent"] = base["matmul_gflops_adjacent"]
+        out["fraction_of_matmul"] = fraction
     else:
         out["samples_per_s"] = out["train_gflops"] = out["step_flops"] = out["fraction_of_matmul"] = None
-    out["matmul_gflops_after"] = common.matmul_gflops(matmul_n)
+        out["matmul_gflops_adjacent"] = None
+    out["matmul_gflops_after"] = common.median([matmul() for _ in range(7)])
     return out
 
 
@@ -97,7 +112,8 @@ def report(out: dict) -> str:
         f"End2End-TCN size {out['size']}, batch {out['batch_size']}, {out['steps']} timed steps; float32 matmul "
         f"{out['matmul_gflops']:.1f} GFLOP/s (after: {out['matmul_gflops_after']:.1f})",
         f"K=1: {fmt(out['samples_per_s'], ',.0f')} samples/s, {fmt(out['train_gflops'], '.1f')} GFLOP/s "
-        f"= {fmt(out['fraction_of_matmul'], '.2f')} of matmul "
+        f"= {fmt(out['fraction_of_matmul'], '.2f')} of the adjacent matmul "
+        f"({fmt(out['matmul_gflops_adjacent'], '.0f')} GFLOP/s) "
         f"({fmt(out['step_flops'], '.3g')} FLOP per step)", "",
         common.markdown_table(out["ensemble"], COLUMNS)])
 

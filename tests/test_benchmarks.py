@@ -42,8 +42,10 @@ def test_forward_rate_json(tmp_path, capsys):
     assert all(positive(row[k]) for k in ("batch1_hz_median", "batch1_p99_ms", "batch256_windows_per_s",
                                            "fraction_of_matmul"))
     assert row["batch1_p99_ms"] >= 1e3 / row["batch1_hz_median"] - 1e-9  # p99 is not below the median
-    assert row["fraction_of_matmul"] == pytest.approx(
-        row["batch256_windows_per_s"] * row["flops_per_window"] / 1e9 / out["matmul_gflops"])
+    # median of per-call ratios to the adjacent matmul: close to the ratio of the medians
+    ratio_of_medians = row["batch256_gflops"] / row["matmul_gflops_adjacent"]
+    assert 0.5 < row["fraction_of_matmul"] / ratio_of_medians < 2.0
+    assert row["batch256_gflops"] == pytest.approx(row["batch256_windows_per_s"] * row["flops_per_window"] / 1e9)
     assert "| tiny |" in capsys.readouterr().out  # the markdown table
 
 
@@ -76,7 +78,7 @@ def test_train_rate_json(tmp_path):
     assert {"machine", "matmul_gflops", "samples_per_s", "train_gflops", "ensemble"} <= set(out)
     assert [r["k"] for r in out["ensemble"]] == [1, 2]
     assert all(positive(r["wall_s"]) for r in out["ensemble"])
-    assert positive(out["samples_per_s"]) and positive(out["train_gflops"])
+    assert positive(out["samples_per_s"]) and positive(out["train_gflops"]) and positive(out["fraction_of_matmul"])
     assert out["samples_per_s"] == pytest.approx(4 / out["ensemble"][0]["wall_s"])
     # the two-member step does about twice the arithmetic of the one-member step
     ratio = out["ensemble"][1]["step_flops"] / out["ensemble"][0]["step_flops"]

@@ -20,6 +20,7 @@ from .base import Model
 
 IN_DIM = 16
 OUT_DIM = 6
+ANCHOR_FORMS = ("blend", "residual", "learned")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -46,6 +47,8 @@ class End2EndConfig:
     #   anchor_form "blend":    pred_k = last + r_k * (net_k - last)  (from step anchor_ramp_steps on,
     #                           the network's own absolute prediction, as unanchored)
     #   anchor_form "residual": pred_k = last + r_k * net_k           (the network predicts the change)
+    #   anchor_form "learned":  pred_k = last + r_k * (net_k - b_k * last), b = sigmoid(params) per
+    #                           horizon step and output, starting at 0.5: training picks between the two
     # Either way step 1 moves only 1/anchor_ramp_steps of the network's output away from the last
     # state, so it starts at hold-last-state accuracy or better.
     anchored: bool = False
@@ -55,7 +58,7 @@ class End2EndConfig:
     anchor_ramp_steps: int = 10
 
     def __post_init__(self):
-        common.check_choice(self.anchor_form, ("blend", "residual"), "End2EndConfig.anchor_form")
+        common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
         if self.anchor_ramp_steps < 1:
             raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -126,6 +129,15 @@ def anchor_ramp(horizon: int, ramp_steps: int, dtype=jnp.float32) -> jax.Array:
     return jnp.minimum(1.0, jnp.arange(1, horizon + 1, dtype=dtype) / ramp_steps)
 
 
+def anchor_delta(form: str, net: jax.Array, last: jax.Array, params: dict) -> jax.Array:
+    """[B, F, 6] the anchored correction before the ramp (normalised units)."""
+    if form == "blend":
+        return net - last
+    if form == "residual":
+        return net
+    return net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
+
+
 def make_model(config: End2EndConfig | None = None) -> Model:
     """The End2End-TCN predictor for ``config`` (default: Table II's 8-block size)."""
     config = config or End2EndConfig()
@@ -136,6 +148,8 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         keys = jax.random.split(key, len(nets))
         parts = [net.init(k) for net, k in zip(nets, keys)]
         params = {f"stage_{i}": v["params"] for i, v in enumerate(parts)}
+        if config.anchored and config.anchor_form == "learned":
+            params["anchor_logit"] = jnp.zeros((example_batch["future_commands"].shape[1], OUT_DIM), jnp.float32)
         stats = {f"stage_{i}": v["batch_stats"] for i, v in enumerate(parts)}
         return common.make_variables(params, stats, {"norm": norm})
 
@@ -163,7 +177,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         if config.anchored:
             last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
             ramp = anchor_ramp(horizon, config.anchor_ramp_steps, pred.dtype)[None, :, None]
-            delta = pred - last[:, None, :] if config.anchor_form == "blend" else pred
+            delta = anchor_delta(config.anchor_form, pred, last[:, None, :], variables["params"])
             pred = last[:, None, :] + ramp * delta
         if not train:
             new_stats = variables["batch_stats"]
