@@ -20,9 +20,9 @@ def _constant_flight(n=80, dt=0.01):
                   tile(state[9:12]), tile(np.full(4, 120.0)), dt)
 
 
-def _model(anchored, ramp=10):
+def _model(anchored, ramp=10, form="blend"):
     config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored,
-                                 anchor_ramp_steps=ramp)
+                                 anchor_ramp_steps=ramp, anchor_form=form)
     return models.build("end2end_tcn", config)
 
 
@@ -52,9 +52,10 @@ def test_first_step_moves_one_ramp_step_from_the_last_state(constant_batch):
     assert np.abs(free_pred - batch["targets"]).max() > 1e-2  # the untrained net is not already right
 
 
-def test_constant_flight_predicts_itself_after_training(constant_batch):
+@pytest.mark.parametrize("form", ["blend", "learned"])
+def test_constant_flight_predicts_itself_after_training(constant_batch, form):
     batch, norm = constant_batch
-    model = _model(True, ramp=5)
+    model = _model(True, ramp=5, form=form)
     variables = model.init(jax.random.PRNGKey(1), batch, norm=norm)
     tx = optax.adam(3e-3)
     opt = tx.init(variables["params"])

@@ -51,9 +51,11 @@ class End2EndConfig:
     #                           horizon step and output, starting at 0.5: training picks between the two
     # Either way step 1 moves only 1/anchor_ramp_steps of the network's output away from the last
     # state, so it starts at hold-last-state accuracy or better.
-    anchored: bool = False
-    # "blend" or "residual" (see above).
-    anchor_form: str = "blend"
+    # On by default: on the built-in flights it cuts the first-step error 30-75x (to hold-last-state
+    # level) and keeps the 0.45 s / 0.90 s errors (README, "Anchored outputs").
+    anchored: bool = True
+    # "blend", "residual" or "learned" (see above).
+    anchor_form: str = "learned"
     # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
 
@@ -109,7 +111,7 @@ def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
 
 
 def param_count(config: End2EndConfig) -> int:
-    """Trainable parameters (no allocation)."""
+    """Trainable TCN parameters (no allocation); the learned anchor gate adds F x 6 more."""
     return sum(net.param_count() for net in networks(config))
 
 
