@@ -25,9 +25,9 @@ def model_config(name: str, budget: Budget, dt: float):
     return config
 
 
-def train_config(name: str, budget: Budget, seed: int) -> TrainConfig:
+def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None) -> TrainConfig:
     """Adam with weight decay, cosine schedule, L1 loss (the paper's best) for every learned model."""
-    epochs, cap = budget.epochs, budget.max_steps_per_epoch
+    epochs, cap = epochs or budget.epochs, budget.max_steps_per_epoch
     if budget.name == "quick" and name in QUICK_STEP_CAP:
         epochs, cap = 1, QUICK_STEP_CAP[name]
     return TrainConfig(
@@ -45,4 +45,5 @@ def train_config(name: str, budget: Budget, seed: int) -> TrainConfig:
 
 def for_model(name: str, setup: Setup):
     """(model config, TrainConfig) of ``name`` in an experiment's setup."""
-    return model_config(name, setup.budget, setup.dt), train_config(name, setup.budget, setup.args.seed)
+    return (model_config(name, setup.budget, setup.dt),
+            train_config(name, setup.budget, setup.args.seed, getattr(setup.args, "epochs", None)))

@@ -42,7 +42,7 @@ def main(argv=None) -> int:
     rows = common.parse_models(args.rows, tuple(ROWS))
     setup = common.prepare(args, "table3_ablation")
     base_model, base_train = configs.for_model("end2end_tcn", setup)
-    base_train = dataclasses.replace(base_train, epochs=setup.budget.ablation_epochs or base_train.epochs)
+    base_train = dataclasses.replace(base_train, epochs=args.epochs or setup.budget.ablation_epochs or base_train.epochs)
     entries = {}
     for row in rows:
         change = ROWS[row]
