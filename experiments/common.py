@@ -65,7 +65,6 @@ class Setup(NamedTuple):
     train: windows.Windows
     val: windows.Windows
     test: windows.Windows
-    test_idx: np.ndarray
     norm: dict
     out_dir: Path
     truth_test: windows.Windows | None  # noise-free test windows (built-in flights only)
@@ -121,7 +120,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         f"P={spec.past_steps}, F={spec.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
         f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
     return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
-                 np.arange(len(data.test)), data.norm, out_dir, data.truth_test)
+                 data.norm, out_dir, data.truth_test)
 
 
 def dataset_record(setup: Setup) -> dict:

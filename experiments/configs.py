@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 from quadtcn import models
 from quadtcn.train import TrainConfig
 
@@ -19,10 +17,7 @@ QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybr
 
 def model_config(name: str, budget: Budget, dt: float):
     """The config of ``name`` for a budget, integrating at the dataset's sample interval."""
-    config = models.default_config(name, size=budget.end2end_size)
-    if hasattr(config, "dt_s"):
-        config = dataclasses.replace(config, dt_s=dt)
-    return config
+    return models.default_config(name, size=budget.end2end_size, dt_s=dt)
 
 
 def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None) -> TrainConfig:

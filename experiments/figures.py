@@ -30,7 +30,7 @@ FOCUS = "end2end_tcn"
 def make_all(setup: common.Setup, record: dict, outcomes: dict, *, log=print) -> list[Path]:
     """Write every figure of a Table I run into setup.out_dir and predictions.npz beside them."""
     out = setup.out_dir
-    batch = gather(setup.test, setup.test_idx)
+    batch = gather(setup.test, np.arange(len(setup.test)))
     features = analysis.window_features(batch, setup.dt)
     arrays = {"target": batch["targets"], **{f"feature_{k}": v for k, v in features.items()}}
     for name, o in outcomes.items():

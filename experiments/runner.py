@@ -48,7 +48,7 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
                 extra={"source": setup.source})
     predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
     start = time.perf_counter()
-    pred, target, std = predict_windows(predict, setup.test, setup.test_idx)
+    pred, target, std = predict_windows(predict, setup.test)
     eval_seconds = time.perf_counter() - start
     entry = {"params": count_params(result.variables, len(seeds)), "train_seconds": float(result.train_seconds),
              "eval_seconds": eval_seconds, "members": len(seeds), "best_epoch": list(result.best_epoch)}

@@ -57,9 +57,11 @@ def noise_floor(setup: common.Setup) -> dict | None:
     """MSE of the recorded test targets against the simulator's noise-free truth (built-in flights only)."""
     if setup.truth_test is None:
         return None
+    import numpy as np
+
     from quadtcn.windows import gather
 
-    idx = setup.test_idx
+    idx = np.arange(len(setup.test))
     recorded = gather(setup.test, idx)["targets"]
     truth = gather(setup.truth_test, idx)["targets"]
     mse = metrics.mse_per_step(recorded, truth)

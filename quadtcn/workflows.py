@@ -44,11 +44,10 @@ def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig |
     return Dataset(result.flights, result.truth, source, check_same_rate(result.flights), [])
 
 
-def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None, split=None,
+def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None,
             train_stride: int = 1, eval_stride: int = 1, max_train_windows: int | None = None) -> Prepared:
-    """Split by whole flights (or reuse ``split``), window each part, fit normalisation on train."""
-    names = [f.name for f in dataset.flights]
-    split = split or windows.split_flights(names, seed=seed, test_names=test_names)
+    """Split by whole flights, window each part, fit normalisation on train."""
+    split = windows.split_flights([f.name for f in dataset.flights], seed=seed, test_names=test_names)
     by_name = {f.name: f for f in dataset.flights}
 
     def part(names_, stride, source=by_name):
@@ -72,9 +71,7 @@ def train_command(args) -> int:
     dataset = load_dataset(args.data, seed=args.seed)
     spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
     data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10))
-    config = models.default_config(args.model, size=args.size)
-    if hasattr(config, "dt_s"):
-        config = dataclasses.replace(config, dt_s=dataset.dt)
+    config = models.default_config(args.model, size=args.size, dt_s=dataset.dt)
     train_config = train.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, schedule="cosine", seed=args.seed)
     from pathlib import Path
 

@@ -7,6 +7,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 from ..errors import ConfigError
 from . import common, end2end, hybrid, lstm, reference
 from .base import Model
@@ -37,12 +39,20 @@ def _check_name(name: str) -> None:
         raise ConfigError(f"unknown model '{name}'; allowed: {', '.join(MODEL_NAMES)}")
 
 
-def default_config(name: str, size: str | None = None):
+def default_config(name: str, size: str | None = None, *, dt_s: float | None = None):
     """The default config of ``name``; ``size`` in ``SIZES`` picks a named size (TCN models and LSTM).
 
     Hybrids of a size get the parameter budget and block count of the End2End-TCN of that size.
-    Sizeless models (hold, physics, physics_sysid) accept any size and ignore it.
+    Sizeless models (hold, physics, physics_sysid) accept any size and ignore it. ``dt_s`` sets
+    the sample interval the physics-based models integrate (a dataset's dt); others ignore it.
     """
+    config = _sized_config(name, size)
+    if dt_s is not None and hasattr(config, "dt_s"):
+        config = dataclasses.replace(config, dt_s=dt_s)
+    return config
+
+
+def _sized_config(name: str, size: str | None):
     _check_name(name)
     cls = CONFIG_CLASSES[name]
     if size is None or cls in (reference.HoldConfig, reference.PhysicsConfig):
