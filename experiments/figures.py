@@ -44,7 +44,8 @@ def make_all(setup: common.Setup, record: dict, outcomes: dict, *, log=print) ->
 def from_arrays(out: Path, record: dict, arrays, *, log=print) -> list[Path]:
     dt = record["dataset"]["dt"]
     target = arrays["target"]
-    paths = [plots.error_vs_horizon(record["models"], dt, out / "fig5_error_vs_horizon.png")]
+    paths = [plots.error_vs_horizon(record["models"], dt, out / "fig5_error_vs_horizon.png",
+                                    floor=record.get("predictability_floor"))]
     preds = {k[5:]: arrays[k] for k in arrays if k.startswith("pred_")}
     focus = FOCUS if FOCUS in preds else (next(iter(preds)) if preds else None)
     if focus is None:

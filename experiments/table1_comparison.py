@@ -14,7 +14,7 @@ import dataclasses
 
 from quadtcn import metrics
 
-from . import common, configs, figures
+from . import common, configs, figures, floors
 from .reference import evaluate_untrained
 from .runner import run_model
 
@@ -41,36 +41,18 @@ def main(argv=None) -> int:
             config = dataclasses.replace(config, train_mode=args.hybrid_train_mode)
         outcome = run_model(setup, name, config, train_config)
         entries[name], outcomes[name] = outcome.entry, outcome
-    noise = noise_floor(setup)
+    noise, predictability = floors.noise_floor(setup), floors.predictability_floor(setup)
     table = metrics.markdown_table(entries, dt=setup.dt) + "\n\n" + metrics.detail_table(entries)
-    if noise is not None:
-        table += "\n\n" + noise_line(noise, setup.dt)
+    notes = floors.floor_lines(noise, predictability, setup.dt)
+    if notes:
+        table += "\n\n" + notes
     record = common.results_record(setup, "table1_comparison", entries)
     if noise is not None:
         record["noise_floor"] = noise
+        record["predictability_floor"] = predictability
     common.write_outputs(setup, record, table)
     figures.make_all(setup, record, outcomes, log=print)
     return 0
-
-
-def noise_floor(setup: common.Setup) -> dict | None:
-    """MSE of the recorded test targets against the simulator's noise-free truth (built-in flights only)."""
-    if setup.truth_test is None:
-        return None
-    import numpy as np
-
-    from quadtcn.windows import gather
-
-    idx = np.arange(len(setup.test))
-    recorded = gather(setup.test, idx)["targets"]
-    truth = gather(setup.truth_test, idx)["targets"]
-    mse = metrics.mse_per_step(recorded, truth)
-    return {"mse_velocity": float(mse["velocity"].mean()), "mse_body_rate": float(mse["body_rate"].mean())}
-
-
-def noise_line(noise: dict, dt: float) -> str:
-    return (f"Noise floor of the recorded targets (MSE against the simulator's noise-free truth): "
-            f"velocity {noise['mse_velocity']:.3g} (m/s)^2, body rate {noise['mse_body_rate']:.3g} (rad/s)^2.")
 
 
 if __name__ == "__main__":

@@ -33,7 +33,8 @@ from .flight import Flight
 from .params import COMMAND_MAX, hover_command, nominal_params
 
 # Bump when the generated data would change for the same config (invalidates caches).
-GENERATOR_VERSION = "sim-1"
+# sim-2: caches also hold the hidden plant states (PlantTrace); sim-1 caches could predate a change.
+GENERATOR_VERSION = "sim-2"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,11 +89,22 @@ class SimConfig:
     noise_vel_ms: float = 0.01
 
 
+class PlantTrace(NamedTuple):
+    """What the truth plant hides from the recording, per sample ([N, ...] one flight, [n, N, ...] all)."""
+
+    rotor_thrust: jax.Array  # [N, 4] rotor thrusts (motor-lag states), N
+    gust1: jax.Array  # [N, 3] first gust filter state, m/s
+    gust2: jax.Array  # [N, 3] second gust filter state (the gust is sqrt(2) * gust2), m/s
+    wind_mean: jax.Array  # [3] steady wind, m/s
+    battery0: jax.Array  # [] thrust scale at take-off
+
+
 class SimResult(NamedTuple):
-    """flights: what a user records (noisy states); truth: noise-free states, same u."""
+    """flights: what a user records (noisy states); truth: noise-free states, same u; plant: hidden states."""
 
     flights: list[Flight]
     truth: list[Flight]
+    plant: PlantTrace  # numpy arrays with a leading flight axis
 
 
 # ----------------------------------------------------------------------------- references
@@ -284,6 +296,11 @@ def simulate_one(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Arra
     Sample 0 is a steady start on the reference with the hover command; then each step the
     controller reads the recorded state k-1, sends u_k, and the plant integrates k-1 -> k.
     """
+    return simulate_traced(key, config)[:3]
+
+
+def simulate_traced(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Array, jax.Array, PlantTrace]:
+    """``simulate_one`` plus the plant's hidden states (``PlantTrace``)."""
     n, dt = int(round(config.seconds / config.dt)), config.dt
     nominal, truth = nominal_params(), truth_params(config)
     k_ref, k_dist = jax.random.split(key)
@@ -305,7 +322,7 @@ def simulate_one(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Arra
         args = (truth, u, dist.wind_mean + jnp.sqrt(2.0) * g2, battery)
         state, rotor = physics.integrate_interval(field, (state, rotor), args, dt, substeps=config.substeps)
         measured = state + meas_noise
-        return (state, rotor, measured, integrals, (g1, g2)), (measured, state, u)
+        return (state, rotor, measured, integrals, (g1, g2)), (measured, state, u, (rotor, g1, g2))
 
     pos0, vel0, _, yaw0, _, _ = reference_at(ref, 0.0, center)
     u0 = jnp.round(jnp.full(4, hover_command(nominal)))
@@ -314,11 +331,69 @@ def simulate_one(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Arra
     zeros3 = jnp.zeros(3)
     carry0 = (state0, rotor0, state0 + dist.noise[0], (jnp.zeros(()), zeros3), (zeros3, zeros3))
     inputs = (jnp.arange(1, n), dist.noise[1:], dist.gust_input[1:])
-    _, (noisy, clean, commands) = jax.lax.scan(one_sample, carry0, inputs)
-    noisy = jnp.concatenate([(state0 + dist.noise[0])[None], noisy])
-    clean = jnp.concatenate([state0[None], clean])
-    commands = jnp.concatenate([u0[None], commands])
-    return noisy, clean, commands
+    _, (noisy, clean, commands, hidden) = jax.lax.scan(one_sample, carry0, inputs)
+    first = lambda x0, xs: jnp.concatenate([x0[None], xs])  # noqa: E731
+    trace = PlantTrace(first(rotor0, hidden[0]), first(zeros3, hidden[1]), first(zeros3, hidden[2]),
+                       dist.wind_mean, dist.battery0)
+    return first(state0 + dist.noise[0], noisy), first(state0, clean), first(u0, commands), trace
+
+
+# ----------------------------------------------------------------------------- predictability floor
+def gust_free_rollout(config: SimConfig, start: jax.Array, trace: PlantTrace, t0: jax.Array,
+                      future_u: jax.Array) -> jax.Array:
+    """[F, 6] body rate (rad/s), velocity (m/s) at t0+1 .. t0+F from the truth plant itself.
+
+    Starts from the true state [12] and hidden plant state at sample t0 (``trace`` holds that one
+    sample) and applies the recorded commands ``future_u`` [F, 4]; only the future gust inputs are
+    unknown, so the gust filters relax to their conditional mean (zero input). No model can expect
+    to beat this on average: it is the floor set by the unpredictable part of the flights.
+    """
+    truth, dt = truth_params(config), config.dt
+    decay = jnp.exp(-dt / config.gust_time_constant_s)
+    field = functools.partial(truth_field, config=config)
+
+    def one_step(carry, inputs):
+        state, rotor, g1, g2 = carry
+        j, u = inputs
+        g1 = decay * g1
+        g2 = decay * g2 + (1 - decay) * g1
+        battery = trace.battery0 * (1 - config.battery_decay_per_min * (t0 + j - 1) * dt / 60.0)
+        args = (truth, u, trace.wind_mean + jnp.sqrt(2.0) * g2, battery)
+        state, rotor = physics.integrate_interval(field, (state, rotor), args, dt, substeps=config.substeps)
+        return (state, rotor, g1, g2), state[6:12]
+
+    carry0 = (start, trace.rotor_thrust, trace.gust1, trace.gust2)
+    steps = jnp.arange(1, future_u.shape[0] + 1)
+    return jax.lax.scan(one_step, carry0, (steps, future_u))[1]
+
+
+def predictability_floor(config: SimConfig, clean: np.ndarray, commands: np.ndarray, plant: PlantTrace,
+                         t0: np.ndarray, horizon: int) -> np.ndarray:
+    """[W, F, 6] ``gust_free_rollout`` of one flight from each sample in ``t0`` [W].
+
+    clean [N, 12] and commands [N, 4] are the flight's truth states and commands, ``plant`` its
+    hidden states ([N, ...] per sample, as ``SimResult.plant`` indexed by the flight).
+    """
+    n = clean.shape[0]
+    t0 = np.asarray(t0, dtype=np.int64)
+    if t0.size and (t0.min() < 0 or t0.max() + horizon >= n):
+        raise ConfigError(f"predictability_floor: window starts must lie in 0..{n - 1 - horizon}, "
+                          f"got {t0.min()}..{t0.max()}")
+    floor = _compiled_floor(dataclasses.replace(config, seed=0), int(horizon))
+    return np.asarray(floor(jnp.asarray(clean), jnp.asarray(commands), jax.tree.map(jnp.asarray, plant), jnp.asarray(t0)))
+
+
+@functools.lru_cache(maxsize=8)
+def _compiled_floor(config: SimConfig, horizon: int):
+    def run(clean, commands, plant, t0):
+        def one(t):
+            future_u = jax.lax.dynamic_slice_in_dim(commands, t + 1, horizon)
+            at = PlantTrace(plant.rotor_thrust[t], plant.gust1[t], plant.gust2[t], plant.wind_mean, plant.battery0)
+            return gust_free_rollout(config, clean[t], at, t, future_u)
+
+        return jax.vmap(one)(t0)
+
+    return jax.jit(run)
 
 
 def check_config(config: SimConfig) -> None:
@@ -339,21 +414,22 @@ def check_config(config: SimConfig) -> None:
 @functools.lru_cache(maxsize=8)
 def compiled_simulator(config: SimConfig):
     """The jitted, flight-vmapped simulator for a config (seed ignored: keys are its input)."""
-    return jax.jit(jax.vmap(lambda key: simulate_one(key, config)))
+    return jax.jit(jax.vmap(lambda key: simulate_traced(key, config)))
 
 
-def generate_arrays(config: SimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(noisy [n, N, 12], truth [n, N, 12], u [n, N, 4]) float64 arrays for all flights, one program."""
+def generate_arrays(config: SimConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, PlantTrace]:
+    """(noisy [n, N, 12], truth [n, N, 12], u [n, N, 4], plant) float64 arrays for all flights, one program."""
     check_config(config)
     keys = jax.random.split(jax.random.PRNGKey(config.seed), config.n_flights)
-    noisy, clean, commands = compiled_simulator(dataclasses.replace(config, seed=0))(keys)
+    noisy, clean, commands, plant = compiled_simulator(dataclasses.replace(config, seed=0))(keys)
     found = physics.first_divergence(np.asarray(clean))
     if found is not None:
         raise DivergenceError(
             f"simulator (seed {config.seed}): flight sim_{found[0]:02d} diverged at sample {found[1]} "
             f"(t = {found[1] * config.dt:.2f} s); check the effect magnitudes and substeps"
         )
-    return tuple(np.asarray(a, dtype=np.float64) for a in (noisy, clean, commands))
+    as64 = lambda a: np.asarray(a, dtype=np.float64)  # noqa: E731
+    return as64(noisy), as64(clean), as64(commands), PlantTrace(*map(as64, plant))
 
 
 def to_flights(states: np.ndarray, commands: np.ndarray, dt: float) -> list[Flight]:
@@ -375,9 +451,12 @@ def to_flights(states: np.ndarray, commands: np.ndarray, dt: float) -> list[Flig
 
 
 def simulate_flights(config: SimConfig = SimConfig()) -> SimResult:
-    """Generate the synthetic dataset (no cache): noisy flights and their noise-free truth."""
-    noisy, clean, commands = generate_arrays(config)
-    return SimResult(to_flights(noisy, commands, config.dt), to_flights(clean, commands, config.dt))
+    """Generate the synthetic dataset (no cache): noisy flights, their noise-free truth, hidden states."""
+    return _result(config, *generate_arrays(config))
+
+
+def _result(config: SimConfig, noisy, clean, commands, plant: PlantTrace) -> SimResult:
+    return SimResult(to_flights(noisy, commands, config.dt), to_flights(clean, commands, config.dt), plant)
 
 
 # ----------------------------------------------------------------------------- cache
@@ -398,11 +477,11 @@ def builtin_flights(config: SimConfig = SimConfig(), *, cache_dir: str | os.Path
     path = directory / f"sim_{config_key(config)}.npz"
     try:
         with np.load(path) as data:
-            noisy, clean, commands = data["noisy"], data["truth"], data["u"]
+            arrays = (data["noisy"], data["truth"], data["u"], PlantTrace(*(data[f] for f in PlantTrace._fields)))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile):  # absent or unreadable: regenerate
-        noisy, clean, commands = generate_arrays(config)
-        write_cache(path, noisy=noisy, truth=clean, u=commands)
-    return SimResult(to_flights(noisy, commands, config.dt), to_flights(clean, commands, config.dt))
+        arrays = generate_arrays(config)
+        write_cache(path, noisy=arrays[0], truth=arrays[1], u=arrays[2], **arrays[3]._asdict())
+    return _result(config, *arrays)
 
 
 def write_cache(path: Path, **arrays: np.ndarray) -> None:

@@ -52,7 +52,19 @@ def test_first_step_moves_one_ramp_step_from_the_last_state(constant_batch):
     assert np.abs(free_pred - batch["targets"]).max() > 1e-2  # the untrained net is not already right
 
 
-@pytest.mark.parametrize("form", ["blend", "learned"])
+def test_integrated_form_sums_the_network_increments(constant_batch):
+    batch, norm = constant_batch
+    integrated, free = _model(True, ramp=4, form="integrated"), _model(False)
+    variables = free.init(jax.random.PRNGKey(3), batch, norm=norm)
+    scale = norm["target_std"]
+    last = batch["targets"][:, :1] / scale  # constant flight: the last state equals every target
+    net = np.asarray(free.predict(variables, batch)) / scale
+    mean = norm["target_mean"] / scale
+    expected = last + np.cumsum(net - mean, axis=1) / 4  # increments in normalised units
+    np.testing.assert_allclose(np.asarray(integrated.predict(variables, batch)) / scale, expected, rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("form", ["blend", "learned", "integrated"])
 def test_constant_flight_predicts_itself_after_training(constant_batch, form):
     batch, norm = constant_batch
     model = _model(True, ramp=5, form=form)

@@ -48,6 +48,13 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
     assert record["future_steps"] == 30
     e2e = record["models"]["end2end_tcn"]
     assert len(e2e["coverage_2sigma"]["velocity"]) == 30 and "spread_scale" in e2e
+    floor = record["predictability_floor"]
+    assert len(floor["mse_velocity"]) == 30 and len(floor["mse_body_rate"]) == 30
+    # the truth plant beats every model, and cannot beat the recording noise
+    for q in ("velocity", "body_rate"):
+        assert np.mean(floor[f"mse_{q}"]) < min(np.mean(m[f"mse_{q}"]) for m in record["models"].values())
+        assert min(floor[f"mse_{q}"]) > 0.5 * record["noise_floor"][f"mse_{q}"]
+    assert "Predictability floor" in (out / "table.md").read_text()
     for fig in ("fig5_error_vs_horizon.png", "fig6_body_rate_error_distribution.png", "fig7_sample_predictions.png",
                 "fig_p90_features.png", "fig_coverage.png", "fig_error_by_regime.png"):
         assert (out / fig).stat().st_size > 1000

@@ -150,3 +150,27 @@ def test_cache_dir_from_environment(tmp_path, monkeypatch):
 def test_bad_config_raises_config_error(change):
     with pytest.raises(ConfigError, match="SimConfig"):
         sim.simulate_flights(dataclasses.replace(SMALL, **change))
+
+
+def _floor_and_truth(result, config, flight=0, starts=(10, 200, 400), horizon=60):
+    truth = result.truth[flight]
+    plant = sim.PlantTrace(*(np.asarray(a)[flight] for a in result.plant))
+    pred = sim.predictability_floor(config, truth.states, truth.u, plant, np.asarray(starts), horizon)
+    actual = np.stack([np.concatenate([truth.body_rate, truth.vel], 1)[t + 1:t + 1 + horizon] for t in starts])
+    return pred, actual
+
+
+def test_predictability_floor_replays_the_plant_when_nothing_is_random():
+    config = dataclasses.replace(SMALL, n_flights=1, gust_std_ms=0.0)  # every effect but the gusts
+    pred, actual = _floor_and_truth(sim.simulate_flights(config), config)
+    assert pred.shape == (3, 60, 6)
+    np.testing.assert_allclose(pred, actual, atol=2e-4)  # the same plant, only float32 rounding apart
+
+
+def test_predictability_floor_grows_with_the_unknown_gusts(small):
+    pred, actual = _floor_and_truth(small, SMALL)
+    error = ((pred - actual) ** 2)[..., 3:].mean(axis=(0, 2))  # velocity, per horizon step
+    assert error[0] < 1e-5 < error[-1] and error[-1] > 10 * error[0]
+    with pytest.raises(ConfigError, match="window starts"):
+        sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u,
+                                 sim.PlantTrace(*(np.asarray(a)[0] for a in small.plant)), np.array([790]), 60)

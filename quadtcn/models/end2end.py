@@ -20,7 +20,7 @@ from .base import Model
 
 IN_DIM = 16
 OUT_DIM = 6
-ANCHOR_FORMS = ("blend", "residual", "learned")
+ANCHOR_FORMS = ("blend", "residual", "learned", "integrated")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -49,6 +49,8 @@ class End2EndConfig:
     #   anchor_form "residual": pred_k = last + r_k * net_k           (the network predicts the change)
     #   anchor_form "learned":  pred_k = last + r_k * (net_k - b_k * last), b = sigmoid(params) per
     #                           horizon step and output, starting at 0.5: training picks between the two
+    #   anchor_form "integrated": pred_k = last + (1 / anchor_ramp_steps) * sum_{j<=k} net_j (the network
+    #                           predicts per-step increments, integrated from the last state)
     # Either way step 1 moves only 1/anchor_ramp_steps of the network's output away from the last
     # state, so it starts at hold-last-state accuracy or better.
     # On by default: on the built-in flights it cuts the first-step error 30-75x (to hold-last-state
@@ -131,13 +133,19 @@ def anchor_ramp(horizon: int, ramp_steps: int, dtype=jnp.float32) -> jax.Array:
     return jnp.minimum(1.0, jnp.arange(1, horizon + 1, dtype=dtype) / ramp_steps)
 
 
-def anchor_delta(form: str, net: jax.Array, last: jax.Array, params: dict) -> jax.Array:
-    """[B, F, 6] the anchored correction before the ramp (normalised units)."""
-    if form == "blend":
-        return net - last
-    if form == "residual":
-        return net
-    return net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
+def anchor(config: End2EndConfig, net: jax.Array, last: jax.Array, params: dict) -> jax.Array:
+    """[B, F, 6] anchored prediction from the network output ``net`` [B, F, 6] and the last state
+    ``last`` [B, 6], both in normalised units (see ``End2EndConfig.anchor_form``)."""
+    last = last[:, None, :]
+    if config.anchor_form == "integrated":
+        return last + jnp.cumsum(net, axis=1) / config.anchor_ramp_steps
+    if config.anchor_form == "blend":
+        delta = net - last
+    elif config.anchor_form == "residual":
+        delta = net
+    else:
+        delta = net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
+    return last + anchor_ramp(net.shape[1], config.anchor_ramp_steps, net.dtype)[None, :, None] * delta
 
 
 def make_model(config: End2EndConfig | None = None) -> Model:
@@ -178,9 +186,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         pred = out[:, -horizon:]
         if config.anchored:
             last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
-            ramp = anchor_ramp(horizon, config.anchor_ramp_steps, pred.dtype)[None, :, None]
-            delta = anchor_delta(config.anchor_form, pred, last[:, None, :], variables["params"])
-            pred = last[:, None, :] + ramp * delta
+            pred = anchor(config, pred, last, variables["params"])
         if not train:
             new_stats = variables["batch_stats"]
         return common.denormalize_targets(pred, norm), new_stats

@@ -1,0 +1,58 @@
+"""What no model can beat on the built-in flights: the recording noise and the unpredictable gusts."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from quadtcn import metrics, sim
+from quadtcn.windows import gather
+
+from . import common
+
+
+def noise_floor(setup: common.Setup) -> dict | None:
+    """MSE of the recorded test targets against the simulator's noise-free truth (built-in flights only)."""
+    if setup.truth_test is None:
+        return None
+    idx = np.arange(len(setup.test))
+    recorded = gather(setup.test, idx)["targets"]
+    truth = gather(setup.truth_test, idx)["targets"]
+    mse = metrics.mse_per_step(recorded, truth)
+    return {"mse_velocity": float(mse["velocity"].mean()), "mse_body_rate": float(mse["body_rate"].mean())}
+
+
+def predictability_floor(setup: common.Setup) -> dict | None:
+    """Per-step MSE [F] against the recorded test targets of the truth plant itself, rolled out from
+    each window's true state with the future gusts unknown (``sim.gust_free_rollout``); built-in flights only."""
+    if setup.sim_config is None:
+        return None
+    result = sim.builtin_flights(setup.sim_config)
+    index = {f.name: i for i, f in enumerate(result.truth)}
+    test = setup.test
+    local_t0 = test.starts - test.offsets[test.flight_ids]
+    pred = np.zeros((len(test), test.spec.future_steps, 6))
+    for fid, name in enumerate(test.names):
+        rows = np.flatnonzero(test.flight_ids == fid)
+        i = index[name]
+        truth = result.truth[i]
+        plant = sim.PlantTrace(*(np.asarray(a)[i] for a in result.plant))
+        pred[rows] = sim.predictability_floor(setup.sim_config, truth.states, truth.u, plant, local_t0[rows],
+                                              test.spec.future_steps)
+    mse = metrics.mse_per_step(pred, gather(test, np.arange(len(test)))["targets"])
+    return {"mse_velocity": mse["velocity"].tolist(), "mse_body_rate": mse["body_rate"].tolist()}
+
+
+def floor_lines(noise: dict | None, predictability: dict | None, dt: float) -> str:
+    """The table's notes on both floors ('' when there are none)."""
+    lines = []
+    if noise is not None:
+        lines.append(f"Noise floor of the recorded targets (MSE against the simulator's noise-free truth): "
+                     f"velocity {noise['mse_velocity']:.3g} (m/s)^2, body rate {noise['mse_body_rate']:.3g} (rad/s)^2.")
+    if predictability is not None:
+        steps = metrics.horizon_steps(dt, (0.01, 0.45, 0.90), len(predictability["mse_velocity"]))
+        at = lambda q: ", ".join(f"{predictability[q][k]:.3g}" for k in steps)  # noqa: E731
+        times = " / ".join(f"{(k + 1) * dt:.2f}" for k in steps)
+        lines.append(f"Predictability floor (the truth plant from the true state, future gusts unknown, "
+                     f"scored like the models) at {times} s: velocity {at('mse_velocity')} (m/s)^2, "
+                     f"body rate {at('mse_body_rate')} (rad/s)^2.")
+    return "\n\n".join(lines)
