@@ -8,7 +8,8 @@ from quadtcn.train import TrainConfig
 from .common import Budget, Setup
 
 # Per-model training settings on top of the budget's epochs and batch size.
-LEARNING_RATE = {"physics_sysid": 3e-3}
+# End2End-TCN: 3e-3 reached a lower validation loss than 1e-3 at the quick budget (README).
+LEARNING_RATE = {"physics_sysid": 3e-3, "end2end_tcn": 3e-3}
 # Quick budget: where the CPU minutes go. End2End-TCN gets the budget's epochs; the sequential
 # models are capped in steps (the paper's finding does not hinge on them: they are the baselines).
 QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600,

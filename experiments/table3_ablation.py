@@ -9,8 +9,10 @@ The paper's six rows, all at the comparison size and training budget:
     bn_sg     batch norm + shortened gradient path (future commands join at the middle block), L2
     bn_wl2    batch norm, weighted L2 (body-rate outputs weighted 2x, later horizon steps more: linear)
     bn_l1     batch norm, L1 loss (the paper's final model)
-and quadtcn's addition:
-    bn_l1_anchored  bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
+and quadtcn's additions (the paper's rows see world-frame states, unanchored):
+    bn_l1_anchored          bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
+    bn_l1_anchored_heading  bn_l1_anchored in the last state's heading frame (End2EndConfig.frame;
+                            quadtcn's default End2End-TCN)
 Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
 """
 
@@ -32,6 +34,7 @@ ROWS = {
     "bn_wl2": dict(model=dict(), train=dict(loss="wl2", output_weights=WL2_OUTPUT_WEIGHTS, horizon_weighting="linear")),
     "bn_l1": dict(model=dict(), train=dict(loss="l1")),
     "bn_l1_anchored": dict(model=dict(anchored=True), train=dict(loss="l1")),
+    "bn_l1_anchored_heading": dict(model=dict(anchored=True, frame="heading"), train=dict(loss="l1")),
 }
 
 
@@ -46,7 +49,7 @@ def main(argv=None) -> int:
     entries = {}
     for row in rows:
         change = ROWS[row]
-        model_config = dataclasses.replace(base_model, **{"anchored": False, **change["model"]})
+        model_config = dataclasses.replace(base_model, **{"anchored": False, "frame": "world", **change["model"]})
         train_config = dataclasses.replace(base_train, **change["train"])
         outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
         entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}

@@ -207,7 +207,7 @@ def load(path: str | os.PathLike, *, model: Model | None = None) -> Predictor:
         from . import models as models_lib
 
         name = metadata["model_name"]
-        model = models_lib.build(name, models_lib.config_from_dict(name, metadata["config"]))
+        model = models_lib.build(name, models_lib.config_from_dict(name, metadata["config"], complete=True))
     variables_path = path / VARIABLES_DIR
     if not variables_path.is_dir():
         raise DataError(f"load: {variables_path} not found")

@@ -53,7 +53,8 @@ class TrainConfig:
         wl2  weighted L2: sum(w_h * w_o * e**2) / sum(w_h * w_o), with per-output weights w_o
              (``output_weights``, body_rate p q r then vel x y z) and per-horizon weights w_h
              (``horizon_weighting``: uniform, or linear w_h = h / F to stress long horizons).
-    The paper does not give its WL2 weights; the defaults make wl2 equal to l2.
+    The paper does not give its WL2 weights; the defaults make wl2 equal to l2. Setting weights
+    with another loss is an error (they would be ignored).
     """
 
     epochs: int = 30  # passes over the training windows
@@ -98,6 +99,9 @@ class TrainConfig:
                 f"got {self.output_weights!r}"
             )
         object.__setattr__(self, "output_weights", weights)
+        if self.loss != "wl2" and (weights != (1.0,) * TARGET_DIM or self.horizon_weighting != "uniform"):
+            raise ConfigError(f"TrainConfig: output_weights and horizon_weighting apply to loss 'wl2' only, "
+                              f"not '{self.loss}'; set loss='wl2' or leave them at their defaults")
 
     def to_dict(self) -> dict[str, Any]:
         values = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}

@@ -21,7 +21,7 @@ def _constant_flight(n=80, dt=0.01):
 
 
 def _model(anchored, ramp=10, form="blend"):
-    config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored,
+    config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored, frame="world",
                                  anchor_ramp_steps=ramp, anchor_form=form)
     return models.build("end2end_tcn", config)
 

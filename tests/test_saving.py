@@ -80,6 +80,11 @@ def test_save_load_predicts_identically(data, tmp_path):
     assert meta["quadtcn_version"] == quadtcn.__version__ and meta["extra"] == {"note": "test"}
     assert train.TrainConfig.from_dict(meta["train_config"]) == train.TrainConfig(epochs=3)
     np.testing.assert_array_equal(predictor.norm["target_std"], data.norm["target_std"])
+    # a model.json from before a config field existed must not silently pick up its new default
+    del meta["config"]["frame"]
+    (path / saving.MODEL_FILE).write_text(json.dumps(meta))
+    with pytest.raises(ConfigError, match="lacks End2EndConfig field.s. frame"):
+        quadtcn.saving.load(path)
 
 
 def test_fit_result_of_parameterless_model_round_trips(data, tmp_path):

@@ -253,6 +253,10 @@ def test_config_round_trip_and_checks():
     assert train.TrainConfig.from_dict(config.to_dict()) == config
     with pytest.raises(ConfigError, match="output_weights"):
         train.TrainConfig(output_weights=(1.0, 1.0))
+    with pytest.raises(ConfigError, match="apply to loss 'wl2' only, not 'l1'"):
+        train.TrainConfig(loss="l1", output_weights=(1, 1, 1, 2, 2, 2))
+    with pytest.raises(ConfigError, match="not 'l2'"):
+        train.TrainConfig(loss="l2", horizon_weighting="linear")
     with pytest.raises(ConfigError, match="unknown field"):
         train.TrainConfig.from_dict({"epoch": 3})
     with pytest.raises(ConfigError, match="batch_size"):

@@ -67,10 +67,11 @@ def _sized_config(name: str, size: str | None):
     return lstm.LSTMConfig(**LSTM_SIZES.get(size, {}))
 
 
-def config_from_dict(name: str, data: dict):
-    """Rebuild ``name``'s config from a JSON dict (``common.config_to_dict``)."""
+def config_from_dict(name: str, data: dict, *, complete: bool = False):
+    """Rebuild ``name``'s config from a JSON dict (``common.config_to_dict``); ``complete``: every
+    field must be present (saved models)."""
     _check_name(name)
-    return common.config_from_dict(CONFIG_CLASSES[name], data, where=f"{name} config")
+    return common.config_from_dict(CONFIG_CLASSES[name], data, where=f"{name} config", complete=complete)
 
 
 def config_to_dict(config) -> dict:

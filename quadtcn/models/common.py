@@ -132,8 +132,9 @@ def _tuplify(value):
     return value
 
 
-def config_from_dict(cls, data: dict, *, where: str = "config"):
-    """Rebuild a config dataclass from ``config_to_dict`` output; unknown keys raise ConfigError."""
+def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool = False):
+    """Rebuild a config dataclass from ``config_to_dict`` output; unknown keys raise ConfigError,
+    and so do missing ones when ``complete`` (a saved model must not silently gain new defaults)."""
     if isinstance(data, cls):
         return data
     if not isinstance(data, dict):
@@ -142,6 +143,10 @@ def config_from_dict(cls, data: dict, *, where: str = "config"):
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"{where}: unknown {cls.__name__} field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(names))}")
+    missing = sorted(names - set(data)) if complete else []
+    if missing:
+        raise ConfigError(f"{where}: lacks {cls.__name__} field(s) {', '.join(missing)} (saved by an older "
+                          f"quadtcn, whose defaults differed); add them to model.json to load it")
     try:
         return cls(**{k: _tuplify(v) for k, v in data.items()})
     except TypeError as err:

@@ -15,12 +15,13 @@ import jax.numpy as jnp
 
 from .. import tcn
 from ..errors import ConfigError
-from . import common
+from . import common, frames
 from .base import Model
 
 IN_DIM = 16
 OUT_DIM = 6
 ANCHOR_FORMS = ("blend", "residual", "learned", "integrated")
+FRAMES = ("world", "heading")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +61,14 @@ class End2EndConfig:
     anchor_form: str = "learned"
     # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
+    # "world": the network sees states as recorded (the paper); "heading": in the frame of the last
+    # position and heading (quadtcn.models.frames), its velocity output rotated back to the world
+    # frame. Default: on the built-in flights it cuts the 0.45 s velocity MSE 2.6x at equal budget (README).
+    frame: str = "heading"
 
     def __post_init__(self):
         common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
+        common.check_choice(self.frame, FRAMES, "End2EndConfig.frame")
         if self.anchor_ramp_steps < 1:
             raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
@@ -166,6 +172,9 @@ def make_model(config: End2EndConfig | None = None) -> Model:
     def apply(variables, batch, *, train=False, rng=None):
         common.require_keys(batch, ("inputs", "future_commands", "last_state"), "end2end_tcn")
         norm = variables["consts"]["norm"]
+        world_last = jnp.asarray(batch["last_state"], jnp.float32)
+        if config.frame == "heading":
+            batch, norm = frames.batch_to_heading(batch), frames.heading_norm(norm)
         x = normalized_inputs(batch, norm)
         horizon = batch["future_commands"].shape[1]
         rngs = jax.random.split(rng, len(nets)) if rng is not None else [None] * len(nets)
@@ -189,6 +198,9 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             pred = anchor(config, pred, last, variables["params"])
         if not train:
             new_stats = variables["batch_stats"]
-        return common.denormalize_targets(pred, norm), new_stats
+        pred = common.denormalize_targets(pred, norm)
+        if config.frame == "heading":
+            pred = frames.velocity_to_world(pred, world_last)
+        return pred, new_stats
 
     return Model("end2end_tcn", config, init, apply)
