@@ -33,7 +33,7 @@ from .flight import Flight
 from .params import COMMAND_MAX, hover_command, nominal_params
 
 # Bump when the generated data would change for the same config (invalidates caches).
-# sim-2: caches also hold the hidden plant states (PlantTrace); sim-1 caches could predate a change.
+# sim-2: caches also hold the hidden plant states (PlantTrace); the flights are bit-identical to sim-1.
 GENERATOR_VERSION = "sim-2"
 
 
