@@ -31,6 +31,7 @@ class Budget:
     epochs: int  # passes over the (strided) training windows
     batch_size: int
     end2end_size: str  # named End2End-TCN size for the comparison
+    learning_rate: float = 1e-3  # peak Adam learning rate of the learned models (cosine decay)
     max_steps_per_epoch: int | None = None
     scaling_width_divisor: int = 1  # Table II trains each size with its widths divided by this
     scaling_steps: int | None = None  # Table II: training steps per size (None: the budget's epochs)
@@ -42,7 +43,7 @@ class Budget:
 BUDGET_SETTINGS = {
     # A whole Table I in about 15 minutes on a 2-core CPU.
     "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=6, batch_size=64,
-                    end2end_size="quick", scaling_width_divisor=8, scaling_steps=400, ablation_epochs=1),
+                    end2end_size="quick", learning_rate=3e-3, scaling_width_divisor=8, scaling_steps=400, ablation_epochs=1),
     # The paper's settings, for a GPU: every window, the 5-layer model.
     "paper": Budget("paper", train_stride=1, max_train_windows=None, test_stride=1, epochs=50, batch_size=64,
                     end2end_size="5"),

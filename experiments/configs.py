@@ -7,9 +7,9 @@ from quadtcn.train import TrainConfig
 
 from .common import Budget, Setup
 
-# Per-model training settings on top of the budget's epochs and batch size.
-# End2End-TCN: 3e-3 reached a lower validation loss than 1e-3 at the quick budget (README).
-LEARNING_RATE = {"physics_sysid": 3e-3, "end2end_tcn": 3e-3}
+# Per-model learning rates on top of the budget's (README: at the quick budget 3e-3 reached a
+# lower validation loss than 1e-3 for every learned model).
+LEARNING_RATE = {"physics_sysid": 3e-3}
 # Quick budget: where the CPU minutes go. End2End-TCN gets the budget's epochs; the sequential
 # models are capped in steps (the paper's finding does not hinge on them: they are the baselines).
 QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600,
@@ -29,7 +29,7 @@ def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None
     return TrainConfig(
         epochs=epochs,
         batch_size=budget.batch_size,
-        learning_rate=LEARNING_RATE.get(name, 1e-3),
+        learning_rate=LEARNING_RATE.get(name, budget.learning_rate),
         weight_decay=1e-4,
         schedule="cosine",
         loss="l1",

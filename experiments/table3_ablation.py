@@ -10,6 +10,7 @@ The paper's six rows, all at the comparison size and training budget:
     bn_wl2    batch norm, weighted L2 (body-rate outputs weighted 2x, later horizon steps more: linear)
     bn_l1     batch norm, L1 loss (the paper's final model)
 and quadtcn's additions (the paper's rows see world-frame states, unanchored):
+    bn_l1_heading           bn_l1 seeing states in the last state's heading frame (End2EndConfig.frame)
     bn_l1_anchored          bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
     bn_l1_anchored_heading  bn_l1_anchored in the last state's heading frame (End2EndConfig.frame;
                             quadtcn's default End2End-TCN)
@@ -33,6 +34,7 @@ ROWS = {
     "bn_sg": dict(model=dict(sg=True), train=dict(loss="l2")),
     "bn_wl2": dict(model=dict(), train=dict(loss="wl2", output_weights=WL2_OUTPUT_WEIGHTS, horizon_weighting="linear")),
     "bn_l1": dict(model=dict(), train=dict(loss="l1")),
+    "bn_l1_heading": dict(model=dict(frame="heading"), train=dict(loss="l1")),
     "bn_l1_anchored": dict(model=dict(anchored=True), train=dict(loss="l1")),
     "bn_l1_anchored_heading": dict(model=dict(anchored=True, frame="heading"), train=dict(loss="l1")),
 }
