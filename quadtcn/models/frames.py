@@ -16,10 +16,12 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 # Channels that are relative in the heading frame (mean 0 there): yaw, pos, vel x / y.
-_STATE_ZERO_MEAN = jnp.array([0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 1, 0], bool)
-_TARGET_ZERO_MEAN = jnp.array([0, 0, 0, 1, 1, 0], bool)
+# (numpy, not jnp: importing quadtcn must not start a JAX backend)
+_STATE_ZERO_MEAN = np.array([0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 1, 0], bool)
+_TARGET_ZERO_MEAN = np.array([0, 0, 0, 1, 1, 0], bool)
 
 
 def rotate_xy(v: jax.Array, yaw: jax.Array) -> jax.Array:

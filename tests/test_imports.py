@@ -1,0 +1,18 @@
+"""Importing quadtcn must not start a JAX backend: users (and the multi-device tests) set device
+options such as jax_num_cpu_devices after importing it."""
+
+import subprocess
+import sys
+
+CODE = """
+import jax
+import quadtcn, quadtcn.models, quadtcn.models.frames, quadtcn.sim, quadtcn.train, quadtcn.cli
+import experiments.table1_comparison, experiments.table3_ablation, experiments.floors
+jax.config.update("jax_num_cpu_devices", 2)
+assert len(jax.devices()) == 2, jax.devices()
+"""
+
+
+def test_import_leaves_the_backend_unstarted():
+    result = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]
