@@ -6,6 +6,7 @@ and reports the median (and p99 where asked) of repeated calls.
 
 from __future__ import annotations
 
+import argparse
 import datetime
 import json
 import os
@@ -176,6 +177,16 @@ def header() -> dict[str, Any]:
     """Fields every benchmark JSON starts with."""
     return {"machine": machine(), "device": device(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
             "load_average": load_average()}
+
+
+def parser(doc: str, quick_help: str) -> argparse.ArgumentParser:
+    """The flags every window benchmark shares: --quick, --json, --past, --future."""
+    p = argparse.ArgumentParser(description=doc.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help=quick_help)
+    p.add_argument("--json", metavar="PATH", help="write the results here")
+    p.add_argument("--past", type=int, default=PAST_STEPS)
+    p.add_argument("--future", type=int, default=FUTURE_STEPS)
+    return p
 
 
 def write_json(path: str | os.PathLike | None, data: dict) -> None:

@@ -11,7 +11,6 @@ on a 2-core CPU.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -97,14 +96,10 @@ def report(out: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="trim the big sizes (<= 3 min on 2 CPU cores)")
-    parser.add_argument("--json", metavar="PATH", help="write the results here")
+    parser = common.parser(__doc__, "trim the big sizes (<= 3 min on 2 CPU cores)")
     parser.add_argument("--sizes", default=",".join(SIZES), help="comma-separated End2End-TCN sizes")
     parser.add_argument("--calls", type=int, default=200, help="batch-1 calls per size (>= 200 for the table)")
     parser.add_argument("--batch", type=int, default=BATCH, help="throughput batch size")
-    parser.add_argument("--past", type=int, default=common.PAST_STEPS)
-    parser.add_argument("--future", type=int, default=common.FUTURE_STEPS)
     parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
     args = parser.parse_args(argv)
     out = run(tuple(s for s in args.sizes.split(",") if s), quick=args.quick, calls=args.calls, batch=args.batch,

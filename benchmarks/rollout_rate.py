@@ -11,7 +11,6 @@ hybrids (physics keeps it) and times fewer calls.
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -78,14 +77,10 @@ def report(out: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="skip batch 4096 for hybrids, fewer calls")
-    parser.add_argument("--json", metavar="PATH", help="write the results here")
+    parser = common.parser(__doc__, "skip batch 4096 for hybrids, fewer calls")
     parser.add_argument("--batches", default=",".join(map(str, BATCHES)), help="comma-separated batch sizes")
     parser.add_argument("--models", default=",".join(HYBRIDS), help="comma-separated hybrids (physics always runs)")
     parser.add_argument("--sizes", default=",".join(HYBRID_SIZES), help="comma-separated hybrid sizes")
-    parser.add_argument("--past", type=int, default=common.PAST_STEPS)
-    parser.add_argument("--future", type=int, default=common.FUTURE_STEPS)
     parser.add_argument("--budget", type=float, default=None,
                         help="seconds of timed calls per case, at least 3 calls (default 4, quick 1)")
     args = parser.parse_args(argv)

@@ -10,7 +10,6 @@ step excluded). Uses the step ``quadtcn.train.fit`` runs (same optimiser, loss, 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
@@ -119,15 +118,11 @@ def report(out: dict) -> str:
 
 
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--quick", action="store_true", help="2 timed steps per K (<= 3 min on 2 CPU cores)")
-    parser.add_argument("--json", metavar="PATH", help="write the results here")
+    parser = common.parser(__doc__, "2 timed steps per K (<= 3 min on 2 CPU cores)")
     parser.add_argument("--size", default="5", help="End2End-TCN size")
     parser.add_argument("--batch", type=int, default=256, help="windows per step")
     parser.add_argument("--steps", type=int, default=None, help="timed steps per K (default 5, quick 2)")
     parser.add_argument("--ensemble", default=",".join(map(str, ENSEMBLE)), help="comma-separated K values")
-    parser.add_argument("--past", type=int, default=common.PAST_STEPS)
-    parser.add_argument("--future", type=int, default=common.FUTURE_STEPS)
     parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
     args = parser.parse_args(argv)
     out = run(quick=args.quick, size=args.size, batch_size=args.batch, steps=args.steps,

@@ -70,6 +70,7 @@ class Setup(NamedTuple):
     out_dir: Path
     truth_test: windows.Windows | None  # noise-free test windows (built-in flights only)
     sim_config: sim.SimConfig | None = None  # the built-in flights' simulator settings (None with --data)
+    plant: dict | None = None  # built-in flights: name -> sim.PlantTrace, the hidden plant states
 
 
 def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
@@ -122,7 +123,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         f"P={spec.past_steps}, F={spec.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
         f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
     return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
-                 data.norm, out_dir, data.truth_test, None if args.data else sim_config)
+                 data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant)
 
 
 def dataset_record(setup: Setup) -> dict:

@@ -24,21 +24,17 @@ def noise_floor(setup: common.Setup) -> dict | None:
 def predictability_floor(setup: common.Setup) -> dict | None:
     """Per-step MSE [F] against the recorded test targets of the truth plant itself, rolled out from
     each window's true state with the future gusts unknown (``sim.gust_free_rollout``); built-in flights only."""
-    if setup.sim_config is None:
+    if setup.sim_config is None or setup.plant is None or setup.truth_test is None:
         return None
-    result = sim.builtin_flights(setup.sim_config)
-    index = {f.name: i for i, f in enumerate(result.truth)}
-    test = setup.test
-    local_t0 = test.starts - test.offsets[test.flight_ids]
-    pred = np.zeros((len(test), test.spec.future_steps, 6))
-    for fid, name in enumerate(test.names):
-        rows = np.flatnonzero(test.flight_ids == fid)
-        i = index[name]
-        truth = result.truth[i]
-        plant = sim.PlantTrace(*(np.asarray(a)[i] for a in result.plant))
-        pred[rows] = sim.predictability_floor(setup.sim_config, truth.states, truth.u, plant, local_t0[rows],
-                                              test.spec.future_steps)
-    mse = metrics.mse_per_step(pred, gather(test, np.arange(len(test)))["targets"])
+    truth = setup.truth_test  # the test windows over the noise-free flights, same starts as setup.test
+    local_t0 = truth.starts - truth.offsets[truth.flight_ids]
+    pred = np.zeros((len(truth), truth.spec.future_steps, 6))
+    for fid, name in enumerate(truth.names):
+        rows = np.flatnonzero(truth.flight_ids == fid)
+        flight = slice(truth.offsets[fid], truth.offsets[fid + 1])
+        pred[rows] = sim.predictability_floor(setup.sim_config, truth.states[flight], truth.commands[flight],
+                                              setup.plant[name], local_t0[rows], truth.spec.future_steps)
+    mse = metrics.mse_per_step(pred, gather(setup.test, np.arange(len(setup.test)))["targets"])
     return {"mse_velocity": mse["velocity"].tolist(), "mse_body_rate": mse["body_rate"].tolist()}
 
 

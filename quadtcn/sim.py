@@ -98,6 +98,10 @@ class PlantTrace(NamedTuple):
     wind_mean: jax.Array  # [3] steady wind, m/s
     battery0: jax.Array  # [] thrust scale at take-off
 
+    def flight(self, index: int) -> "PlantTrace":
+        """One flight's trace from the all-flights one (leading flight axis)."""
+        return PlantTrace(*(np.asarray(a)[index] for a in self))
+
 
 class SimResult(NamedTuple):
     """flights: what a user records (noisy states); truth: noise-free states, same u; plant: hidden states."""
@@ -290,6 +294,19 @@ def draw_disturbances(key: jax.Array, config: SimConfig, n: int) -> Disturbances
     )
 
 
+def gust_step(gust: tuple[jax.Array, jax.Array], noise, decay) -> tuple[jax.Array, jax.Array]:
+    """One sample of the two cascaded first-order gust filters driven by ``noise`` [3], m/s."""
+    g1 = decay * gust[0] + jnp.sqrt(1 - decay**2) * noise
+    return g1, decay * gust[1] + (1 - decay) * g1
+
+
+def plant_args(config: SimConfig, truth: dict, u, wind_mean, gust2, battery0, t_prev) -> tuple:
+    """``truth_field``'s args for the interval starting at ``t_prev`` (s): the wind is the mean plus
+    sqrt(2) * gust2 (sqrt 2 restores the std the second filter halves); thrust decays with the battery."""
+    battery = battery0 * (1 - config.battery_decay_per_min * t_prev / 60.0)
+    return truth, u, wind_mean + jnp.sqrt(2.0) * gust2, battery
+
+
 def simulate_one(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(noisy states [N, 12], truth states [N, 12], commands [N, 4]) of one flight.
 
@@ -315,11 +332,8 @@ def simulate_traced(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.A
         k, meas_noise, gust_noise = inputs
         t_prev = (k - 1) * dt
         u, integrals = control(nominal, config, measured, reference_at(ref, t_prev, center), integrals, dt)
-        # Two cascaded first-order filters (sqrt 2 restores the std the second one halves).
-        g1 = decay * gust[0] + jnp.sqrt(1 - decay**2) * gust_noise
-        g2 = decay * gust[1] + (1 - decay) * g1
-        battery = dist.battery0 * (1 - config.battery_decay_per_min * t_prev / 60.0)
-        args = (truth, u, dist.wind_mean + jnp.sqrt(2.0) * g2, battery)
+        g1, g2 = gust_step(gust, gust_noise, decay)
+        args = plant_args(config, truth, u, dist.wind_mean, g2, dist.battery0, t_prev)
         state, rotor = physics.integrate_interval(field, (state, rotor), args, dt, substeps=config.substeps)
         measured = state + meas_noise
         return (state, rotor, measured, integrals, (g1, g2)), (measured, state, u, (rotor, g1, g2))
@@ -355,10 +369,8 @@ def gust_free_rollout(config: SimConfig, start: jax.Array, trace: PlantTrace, t0
     def one_step(carry, inputs):
         state, rotor, g1, g2 = carry
         j, u = inputs
-        g1 = decay * g1
-        g2 = decay * g2 + (1 - decay) * g1
-        battery = trace.battery0 * (1 - config.battery_decay_per_min * (t0 + j - 1) * dt / 60.0)
-        args = (truth, u, trace.wind_mean + jnp.sqrt(2.0) * g2, battery)
+        g1, g2 = gust_step((g1, g2), 0.0, decay)
+        args = plant_args(config, truth, u, trace.wind_mean, g2, trace.battery0, (t0 + j - 1) * dt)
         state, rotor = physics.integrate_interval(field, (state, rotor), args, dt, substeps=config.substeps)
         return (state, rotor, g1, g2), state[6:12]
 

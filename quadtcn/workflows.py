@@ -11,13 +11,14 @@ from .flight import Flight, check_same_rate
 
 
 class Dataset(NamedTuple):
-    """Flights of one sample rate, with the simulator's noise-free truth when built in."""
+    """Flights of one sample rate, with the simulator's noise-free truth and hidden states when built in."""
 
     flights: list[Flight]
     truth: list[Flight] | None
     source: str
     dt: float
     skipped: list[tuple[str, str]]
+    plant: dict[str, sim.PlantTrace] | None = None  # built in: each flight's hidden plant states, by name
 
 
 class Prepared(NamedTuple):
@@ -41,7 +42,8 @@ def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig |
     config = sim_config or sim.SimConfig(seed=seed)
     result = sim.builtin_flights(config)
     source = f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed})"
-    return Dataset(result.flights, result.truth, source, check_same_rate(result.flights), [])
+    plant = {f.name: result.plant.flight(i) for i, f in enumerate(result.truth)}
+    return Dataset(result.flights, result.truth, source, check_same_rate(result.flights), [], plant)
 
 
 def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None,

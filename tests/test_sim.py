@@ -154,7 +154,7 @@ def test_bad_config_raises_config_error(change):
 
 def _floor_and_truth(result, config, flight=0, starts=(10, 200, 400), horizon=60):
     truth = result.truth[flight]
-    plant = sim.PlantTrace(*(np.asarray(a)[flight] for a in result.plant))
+    plant = result.plant.flight(flight)
     pred = sim.predictability_floor(config, truth.states, truth.u, plant, np.asarray(starts), horizon)
     actual = np.stack([np.concatenate([truth.body_rate, truth.vel], 1)[t + 1:t + 1 + horizon] for t in starts])
     return pred, actual
@@ -173,4 +173,4 @@ def test_predictability_floor_grows_with_the_unknown_gusts(small):
     assert error[0] < 1e-5 < error[-1] and error[-1] > 10 * error[0]
     with pytest.raises(ConfigError, match="window starts"):
         sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u,
-                                 sim.PlantTrace(*(np.asarray(a)[0] for a in small.plant)), np.array([790]), 60)
+                                 small.plant.flight(0), np.array([790]), 60)
