@@ -45,7 +45,8 @@ def from_arrays(out: Path, record: dict, arrays, *, log=print) -> list[Path]:
     dt = record["dataset"]["dt"]
     target = arrays["target"]
     paths = [plots.error_vs_horizon(record["models"], dt, out / "fig5_error_vs_horizon.png",
-                                    floor=record.get("predictability_floor"))]
+                                    floors={"predictability floor": record.get("predictability_floor"),
+                                            "gust-blind plant": record.get("gust_blind_floor")})]
     preds = {k[5:]: arrays[k] for k in arrays if k.startswith("pred_")}
     focus = FOCUS if FOCUS in preds else (next(iter(preds)) if preds else None)
     if focus is None:

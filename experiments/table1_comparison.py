@@ -42,14 +42,16 @@ def main(argv=None) -> int:
         outcome = run_model(setup, name, config, train_config)
         entries[name], outcomes[name] = outcome.entry, outcome
     noise, predictability = floors.noise_floor(setup), floors.predictability_floor(setup)
+    gust_blind = floors.predictability_floor(setup, gust_known=False)
     table = metrics.markdown_table(entries, dt=setup.dt) + "\n\n" + metrics.detail_table(entries)
-    notes = floors.floor_lines(noise, predictability, setup.dt)
+    notes = floors.floor_lines(noise, predictability, setup.dt, gust_blind)
     if notes:
         table += "\n\n" + notes
     record = common.results_record(setup, "table1_comparison", entries)
     if noise is not None:
         record["noise_floor"] = noise
         record["predictability_floor"] = predictability
+        record["gust_blind_floor"] = gust_blind
     common.write_outputs(setup, record, table)
     figures.make_all(setup, record, outcomes, log=print)
     return 0

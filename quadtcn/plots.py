@@ -19,16 +19,17 @@ from . import metrics  # noqa: E402
 LABELS = {"velocity": "velocity MSE (m/s)$^2$", "body_rate": "body-rate MSE (rad/s)$^2$"}
 
 
-def error_vs_horizon(models: Mapping[str, Mapping], dt: float, path: Path, *, floor: Mapping | None = None) -> Path:
+def error_vs_horizon(models: Mapping[str, Mapping], dt: float, path: Path, *,
+                     floors: Mapping[str, Mapping | None] | None = None) -> Path:
     """Fig. 5: MSE against time ahead, log scale, one line per model. models: results.json "models";
-    floor: an optional {"mse_velocity": [F], "mse_body_rate": [F]} drawn dashed (results.json
-    "predictability_floor")."""
+    floors: optional reference curves by label, each {"mse_velocity": [F], "mse_body_rate": [F]}
+    (results.json "predictability_floor", "gust_blind_floor"), drawn in black, dashed then dotted."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    curves = [(label, f) for label, f in (floors or {}).items() if f is not None]
     for ax, q in zip(axes, ("velocity", "body_rate")):
-        if floor is not None:
+        for (label, floor), style in zip(curves, ("k--", "k:", "k-.")):
             mse = np.asarray(floor[f"mse_{q}"])
-            ax.plot(dt * np.arange(1, len(mse) + 1), np.maximum(mse, 1e-12), "k--", lw=1.0,
-                    label="predictability floor")
+            ax.plot(dt * np.arange(1, len(mse) + 1), np.maximum(mse, 1e-12), style, lw=1.0, label=label)
         for name, m in models.items():
             mse = np.asarray(m[f"mse_{q}"])
             ax.plot(dt * np.arange(1, len(mse) + 1), np.maximum(mse, 1e-12), label=name,

@@ -379,6 +379,11 @@ def gust_free_rollout(config: SimConfig, start: jax.Array, trace: PlantTrace, t0
     return jax.lax.scan(one_step, carry0, (steps, future_u))[1]
 
 
+def without_gust(trace: PlantTrace) -> PlantTrace:
+    """The trace with the gust filter states zero (their mean): the plant does not know the current gust."""
+    return trace._replace(gust1=np.zeros_like(trace.gust1), gust2=np.zeros_like(trace.gust2))
+
+
 def predictability_floor(config: SimConfig, clean: np.ndarray, commands: np.ndarray, plant: PlantTrace,
                          t0: np.ndarray, horizon: int) -> np.ndarray:
     """[W, F, 6] ``gust_free_rollout`` of one flight from each sample in ``t0`` [W].

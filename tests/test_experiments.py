@@ -54,7 +54,11 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
     for q in ("velocity", "body_rate"):
         assert np.mean(floor[f"mse_{q}"]) < min(np.mean(m[f"mse_{q}"]) for m in record["models"].values())
         assert min(floor[f"mse_{q}"]) > 0.5 * record["noise_floor"][f"mse_{q}"]
-    assert "Predictability floor" in (out / "table.md").read_text()
+    # hiding the current gust costs the plant velocity accuracy, not body rate (gusts push, they do not twist)
+    blind = record["gust_blind_floor"]
+    assert np.mean(blind["mse_velocity"]) > np.mean(floor["mse_velocity"])
+    np.testing.assert_allclose(blind["mse_body_rate"], floor["mse_body_rate"], rtol=0.05)
+    assert "Predictability floor" in (out / "table.md").read_text() and "Gust-blind" in (out / "table.md").read_text()
     for fig in ("fig5_error_vs_horizon.png", "fig6_body_rate_error_distribution.png", "fig7_sample_predictions.png",
                 "fig_p90_features.png", "fig_coverage.png", "fig_error_by_regime.png"):
         assert (out / fig).stat().st_size > 1000

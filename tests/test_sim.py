@@ -171,6 +171,11 @@ def test_predictability_floor_grows_with_the_unknown_gusts(small):
     pred, actual = _floor_and_truth(small, SMALL)
     error = ((pred - actual) ** 2)[..., 3:].mean(axis=(0, 2))  # velocity, per horizon step
     assert error[0] < 1e-5 < error[-1] and error[-1] > 10 * error[0]
+    blind = small.plant.flight(0)._replace(gust1=0 * small.plant.gust1[0], gust2=0 * small.plant.gust2[0])
+    np.testing.assert_array_equal(sim.without_gust(small.plant.flight(0)).gust2, blind.gust2)
+    pred_blind = sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u, blind,
+                                          np.asarray((10, 200, 400)), 60)
+    assert ((pred_blind - actual) ** 2)[..., 3:].mean() > ((pred - actual) ** 2)[..., 3:].mean()
     with pytest.raises(ConfigError, match="window starts"):
         sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u,
                                  small.plant.flight(0), np.array([790]), 60)
