@@ -11,7 +11,8 @@ from .common import Budget, Setup
 # lower validation loss than 1e-3 for every learned model).
 LEARNING_RATE = {"physics_sysid": 3e-3}
 # Quick budget: where the CPU minutes go. End2End-TCN gets the budget's epochs; the sequential
-# models are capped in steps (the paper's finding does not hinge on them: they are the baselines).
+# models are capped in steps to fit the 15 minutes. The caps decide rankings: LSTM-Hybrid given
+# End2End-TCN's epochs beats it on the built-in flights (README); ``--equal-epochs`` lifts them.
 QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600,
                   "lstm_hybrid": 800, "physics_sysid": 300}
 
@@ -21,10 +22,14 @@ def model_config(name: str, budget: Budget, dt: float):
     return models.default_config(name, size=budget.end2end_size, dt_s=dt)
 
 
-def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None) -> TrainConfig:
-    """Adam with weight decay, cosine schedule, L1 loss (the paper's best) for every learned model."""
+def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None, *,
+                 capped: bool = True) -> TrainConfig:
+    """Adam with weight decay, cosine schedule, L1 loss (the paper's best) for every learned model.
+
+    capped=False: no ``QUICK_STEP_CAP``, every model trains for the same epochs as End2End-TCN.
+    """
     epochs, cap = epochs or budget.epochs, budget.max_steps_per_epoch
-    if budget.name == "quick" and name in QUICK_STEP_CAP:
+    if capped and budget.name == "quick" and name in QUICK_STEP_CAP:
         epochs, cap = 1, QUICK_STEP_CAP[name]
     return TrainConfig(
         epochs=epochs,
@@ -42,4 +47,5 @@ def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None
 def for_model(name: str, setup: Setup):
     """(model config, TrainConfig) of ``name`` in an experiment's setup."""
     return (model_config(name, setup.budget, setup.dt),
-            train_config(name, setup.budget, setup.args.seed, getattr(setup.args, "epochs", None)))
+            train_config(name, setup.budget, setup.args.seed, getattr(setup.args, "epochs", None),
+                         capped=not getattr(setup.args, "equal_epochs", False)))

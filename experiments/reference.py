@@ -30,7 +30,7 @@ def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     predict = jax.jit(lambda b: model.predict(variables, b))
     start = time.perf_counter()
     pred, target, _ = predict_windows(predict, setup.test)
-    entry = {"params": 0, "train_seconds": 0.0, "eval_seconds": time.perf_counter() - start}
+    entry = {"params": 0, "train_seconds": 0.0, "train_steps": 0, "eval_seconds": time.perf_counter() - start}
     entry.update(summarize(pred, target))
     return entry
 

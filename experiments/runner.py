@@ -51,6 +51,7 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     pred, target, std = predict_windows(predict, setup.test)
     eval_seconds = time.perf_counter() - start
     entry = {"params": count_params(result.variables, len(seeds)), "train_seconds": float(result.train_seconds),
+             "train_steps": int(result.history[-1]["step"]) if result.history else 0,
              "eval_seconds": eval_seconds, "members": len(seeds), "best_epoch": list(result.best_epoch)}
     calibrated = None
     if len(seeds) > 1:

@@ -28,6 +28,9 @@ def main(argv=None) -> int:
     p.add_argument("--models", help=f"comma-separated subset of: {', '.join(MODELS)} (default all)")
     p.add_argument("--hybrid-train-mode", choices=("single_step", "multi_step"), default="single_step",
                    help="train the TCN hybrids teacher-forced one step at a time (the paper) or through the rollout")
+    p.add_argument("--equal-epochs", action="store_true",
+                   help="train every learned model for End2End-TCN's epochs (the quick budget otherwise caps the "
+                        "hybrids, LSTM-Hybrid and physics_sysid in steps to fit 15 minutes)")
     args = p.parse_args(argv)
     names = common.parse_models(args.models, MODELS)
     setup = common.prepare(args, "table1_comparison")
@@ -43,7 +46,8 @@ def main(argv=None) -> int:
         entries[name], outcomes[name] = outcome.entry, outcome
     noise, predictability = floors.noise_floor(setup), floors.predictability_floor(setup)
     gust_blind = floors.predictability_floor(setup, gust_known=False)
-    table = metrics.markdown_table(entries, dt=setup.dt) + "\n\n" + metrics.detail_table(entries)
+    table = (metrics.markdown_table(entries, dt=setup.dt, extra_columns=("params", "train_steps", "train_seconds"))
+             + "\n\n" + metrics.detail_table(entries))
     notes = floors.floor_lines(noise, predictability, setup.dt, gust_blind)
     if notes:
         table += "\n\n" + notes

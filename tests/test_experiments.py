@@ -1,12 +1,13 @@
 """Every experiment end to end on the tiny "test" budget; results.json against the schema."""
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 import quadtcn
-from experiments import figures, reference, table1_comparison, table2_scaling, table3_ablation
+from experiments import common, configs, figures, reference, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
 MODEL_KEYS = {"params", "train_seconds", "mse_velocity", "mse_body_rate", "p50_velocity", "p90_velocity",
@@ -47,6 +48,8 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
     record = _check_schema(out, "table1_comparison", table1_comparison.MODELS)
     assert record["future_steps"] == 30
     e2e = record["models"]["end2end_tcn"]
+    assert e2e["train_steps"] > 0 and record["models"]["hold"]["train_steps"] == 0
+    assert "train_steps" in (out / "table.md").read_text().splitlines()[0]
     assert len(e2e["coverage_2sigma"]["velocity"]) == 30 and "spread_scale" in e2e
     floor = record["predictability_floor"]
     assert len(floor["mse_velocity"]) == 30 and len(floor["mse_body_rate"]) == 30
@@ -69,6 +72,20 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
     (out / "fig5_error_vs_horizon.png").unlink()
     assert figures.main(["--run", str(out)]) == 0
     assert (out / "fig5_error_vs_horizon.png").exists()
+
+
+def test_quick_budget_caps_the_baselines_unless_equal_epochs():
+    quick = common.BUDGET_SETTINGS["quick"]
+    capped = configs.train_config("lstm_hybrid", quick, 0)
+    assert (capped.epochs, capped.max_steps_per_epoch) == (1, configs.QUICK_STEP_CAP["lstm_hybrid"])
+    e2e = configs.train_config("end2end_tcn", quick, 0)
+    for name in configs.QUICK_STEP_CAP:
+        equal = configs.train_config(name, quick, 0, capped=False)
+        assert (equal.epochs, equal.max_steps_per_epoch) == (e2e.epochs, e2e.max_steps_per_epoch) == (quick.epochs, None)
+    # table1's --equal-epochs reaches the train config; without it (other experiments) the caps hold
+    setup = lambda **flags: SimpleNamespace(budget=quick, dt=0.01, args=SimpleNamespace(seed=0, epochs=None, **flags))  # noqa: E731
+    assert configs.for_model("lstm_hybrid", setup(equal_epochs=True))[1].max_steps_per_epoch is None
+    assert configs.for_model("lstm_hybrid", setup())[1].max_steps_per_epoch == configs.QUICK_STEP_CAP["lstm_hybrid"]
 
 
 def test_table2_scaling(tmp_path):
