@@ -41,8 +41,8 @@ class Budget:
 
 
 BUDGET_SETTINGS = {
-    # A whole Table I in about 15 minutes on a 2-core CPU.
-    "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=6, batch_size=64,
+    # A whole Table I in about 15 minutes on a 2-core CPU (End2End-TCN and LSTM-Hybrid 5 epochs each).
+    "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=5, batch_size=64,
                     end2end_size="quick", learning_rate=3e-3, scaling_width_divisor=8, scaling_steps=400, ablation_epochs=1),
     # The paper's settings, for a GPU: every window, the 5-layer model.
     "paper": Budget("paper", train_stride=1, max_train_windows=None, test_stride=1, epochs=50, batch_size=64,
@@ -84,7 +84,8 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--past", default="0.64s", help="past window: steps (64) or seconds with an s suffix (0.64s, the default)")
     p.add_argument("--future", default="0.90s", help="prediction horizon: steps (90) or seconds (0.90s, the default)")
     p.add_argument("--seeds", type=int, default=1, help="ensemble members trained together per model (default 1)")
-    p.add_argument("--epochs", type=int, help="override the budget's epochs for End2End-TCN (and every model in the paper budget)")
+    p.add_argument("--epochs", type=int, help="override the budget's epochs for End2End-TCN and LSTM-Hybrid (every learned model in the paper "
+                        "budget or with table1's --equal-epochs)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the synthetic flights and the initialisation")
     p.add_argument("--test-flights", help="comma-separated flight names to hold out as test (default: ~10%% by seed)")
     p.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")

@@ -10,11 +10,12 @@ from .common import Budget, Setup
 # Per-model learning rates on top of the budget's (README: at the quick budget 3e-3 reached a
 # lower validation loss than 1e-3 for every learned model).
 LEARNING_RATE = {"physics_sysid": 3e-3}
-# Quick budget: where the CPU minutes go. End2End-TCN gets the budget's epochs; the sequential
-# models are capped in steps to fit the 15 minutes. The caps decide rankings: LSTM-Hybrid given
-# End2End-TCN's epochs beats it on the built-in flights (README); ``--equal-epochs`` lifts them.
-QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600,
-                  "lstm_hybrid": 800, "physics_sysid": 300}
+# Quick budget: where the CPU minutes go. End2End-TCN and LSTM-Hybrid (the paper's state of the
+# art, the comparison its headline is about) get the budget's epochs: a cap decides that ranking
+# (README: LSTM-Hybrid capped at 800 steps trailed End2End-TCN at 0.45 s, given the same epochs it
+# leads). The TCN hybrids (slow sequential rollouts) and physics_sysid are capped in steps to fit
+# the 15 minutes; table1's ``--equal-epochs`` lifts the caps.
+QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600, "physics_sysid": 300}
 
 
 def model_config(name: str, budget: Budget, dt: float):

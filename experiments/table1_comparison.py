@@ -30,7 +30,7 @@ def main(argv=None) -> int:
                    help="train the TCN hybrids teacher-forced one step at a time (the paper) or through the rollout")
     p.add_argument("--equal-epochs", action="store_true",
                    help="train every learned model for End2End-TCN's epochs (the quick budget otherwise caps the "
-                        "hybrids, LSTM-Hybrid and physics_sysid in steps to fit 15 minutes)")
+                        "TCN hybrids and physics_sysid in steps to fit 15 minutes)")
     args = p.parse_args(argv)
     names = common.parse_models(args.models, MODELS)
     setup = common.prepare(args, "table1_comparison")

@@ -76,16 +76,18 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
 
 def test_quick_budget_caps_the_baselines_unless_equal_epochs():
     quick = common.BUDGET_SETTINGS["quick"]
-    capped = configs.train_config("lstm_hybrid", quick, 0)
-    assert (capped.epochs, capped.max_steps_per_epoch) == (1, configs.QUICK_STEP_CAP["lstm_hybrid"])
+    capped = configs.train_config("combined_hybrid", quick, 0)
+    assert (capped.epochs, capped.max_steps_per_epoch) == (1, configs.QUICK_STEP_CAP["combined_hybrid"])
     e2e = configs.train_config("end2end_tcn", quick, 0)
+    lstm = configs.train_config("lstm_hybrid", quick, 0)  # the paper's state of the art: never capped
+    assert (lstm.epochs, lstm.max_steps_per_epoch) == (e2e.epochs, e2e.max_steps_per_epoch)
     for name in configs.QUICK_STEP_CAP:
         equal = configs.train_config(name, quick, 0, capped=False)
         assert (equal.epochs, equal.max_steps_per_epoch) == (e2e.epochs, e2e.max_steps_per_epoch) == (quick.epochs, None)
     # table1's --equal-epochs reaches the train config; without it (other experiments) the caps hold
     setup = lambda **flags: SimpleNamespace(budget=quick, dt=0.01, args=SimpleNamespace(seed=0, epochs=None, **flags))  # noqa: E731
-    assert configs.for_model("lstm_hybrid", setup(equal_epochs=True))[1].max_steps_per_epoch is None
-    assert configs.for_model("lstm_hybrid", setup())[1].max_steps_per_epoch == configs.QUICK_STEP_CAP["lstm_hybrid"]
+    assert configs.for_model("motor_hybrid", setup(equal_epochs=True))[1].max_steps_per_epoch is None
+    assert configs.for_model("motor_hybrid", setup())[1].max_steps_per_epoch == configs.QUICK_STEP_CAP["motor_hybrid"]
 
 
 def test_table2_scaling(tmp_path):
