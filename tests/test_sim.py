@@ -152,9 +152,9 @@ def test_bad_config_raises_config_error(change):
         sim.simulate_flights(dataclasses.replace(SMALL, **change))
 
 
-def _floor_and_truth(result, config, flight=0, starts=(10, 200, 400), horizon=60):
+def _floor_and_truth(result, config, flight=0, starts=(10, 200, 400), horizon=60, gust_known=True):
     truth = result.truth[flight]
-    plant = result.plant.flight(flight)
+    plant = result.plant.flight(flight) if gust_known else sim.without_gust(result.plant.flight(flight))
     pred = sim.predictability_floor(config, truth.states, truth.u, plant, np.asarray(starts), horizon)
     actual = np.stack([np.concatenate([truth.body_rate, truth.vel], 1)[t + 1:t + 1 + horizon] for t in starts])
     return pred, actual
@@ -171,10 +171,10 @@ def test_predictability_floor_grows_with_the_unknown_gusts(small):
     pred, actual = _floor_and_truth(small, SMALL)
     error = ((pred - actual) ** 2)[..., 3:].mean(axis=(0, 2))  # velocity, per horizon step
     assert error[0] < 1e-5 < error[-1] and error[-1] > 10 * error[0]
-    blind = small.plant.flight(0)._replace(gust1=0 * small.plant.gust1[0], gust2=0 * small.plant.gust2[0])
-    np.testing.assert_array_equal(sim.without_gust(small.plant.flight(0)).gust2, blind.gust2)
-    pred_blind = sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u, blind,
-                                          np.asarray((10, 200, 400)), 60)
+    blind = sim.without_gust(small.plant.flight(0))  # only the gust states go (to zero, their mean)
+    assert not blind.gust1.any() and not blind.gust2.any() and small.plant.flight(0).gust2.any()
+    np.testing.assert_array_equal(blind.rotor_thrust, small.plant.flight(0).rotor_thrust)
+    pred_blind, _ = _floor_and_truth(small, SMALL, gust_known=False)
     assert ((pred_blind - actual) ** 2)[..., 3:].mean() > ((pred - actual) ** 2)[..., 3:].mean()
     with pytest.raises(ConfigError, match="window starts"):
         sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u,
