@@ -29,15 +29,12 @@ ENSEMBLE = (1, 2, 4, 8)
 
 def member_program(model, train_config: train.TrainConfig, k: int, batch: dict):
     """(step(state) -> (state, loss), initial state, compiled-step FLOPs) for K = k members."""
-    norm = {key: np.asarray(v) for key, v in model_common.norm_from_batch(batch).items()}
-    tx, train_step, _ = train._steps(model, train_config, total_steps=1_000)
-    variables, dropout_keys = train._init_members(model, tuple(range(k)), batch, norm)
-    state = train._initial_state(variables, dropout_keys, tx)
-    target_std = jnp.asarray(norm["target_std"])
-    weights = jnp.asarray(train.loss_weights(train_config, batch["targets"].shape[1]))
+    norm = model_common.norm_from_batch(batch)
+    program = train.step_program(model, None, train_config, range(k), batch, norm, total_steps=1_000)
     data = {key: jnp.asarray(v) for key, v in batch.items()}
-    compiled, flops = common.compile_with_flops(train_step, state, data, target_std, weights)
-    return (lambda s: compiled(s, data, target_std, weights)), state, flops
+    args = (data, program.target_std, program.weights)
+    compiled, flops = common.compile_with_flops(program.step, program.state, *args)
+    return (lambda s: compiled(s, *args)), program.state, flops
 
 
 def time_steps(step, state, steps: int, matmul=None):

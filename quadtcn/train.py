@@ -601,6 +601,33 @@ def _initial_state(variables: Variables, dropout_keys: jax.Array, tx: optax.Grad
     }
 
 
+class StepProgram(NamedTuple):
+    """The compiled train step ``fit`` runs, with a fresh state (for benchmarks and custom loops).
+
+    state: the stacked training state of a fresh run (leading member axis K on every leaf but step).
+    step: jit-compiled (state, batch, target_std, weights) -> (new state, loss [K]); one optimiser
+        step of every member on the shared batch (keys of ``windows.gather`` plus "targets").
+    target_std: [6] normalisation of the loss; weights: [F, 6] wl2 weights (its last two arguments).
+    """
+
+    state: dict
+    step: Callable
+    target_std: jax.Array
+    weights: jax.Array
+
+
+def step_program(model: str | Model, config: Any, train_config: TrainConfig, seeds: Sequence[int],
+                 example: dict, norm: dict, total_steps: int) -> StepProgram:
+    """The single-device train step of ``fit`` for K = len(seeds) members, initialised on
+    ``example`` (a batch) with normalisation ``norm``; ``total_steps`` sets the schedule's length."""
+    model = _resolve_model(model, config)
+    norm = {k: np.asarray(v, np.float32) for k, v in norm.items()}
+    variables, dropout_keys = _init_members(model, _check_seeds(seeds), example, norm)
+    tx, train_step, _ = _steps(model, train_config, total_steps)
+    weights = jnp.asarray(loss_weights(train_config, example["targets"].shape[1]))
+    return StepProgram(_initial_state(variables, dropout_keys, tx), train_step, jnp.asarray(norm["target_std"]), weights)
+
+
 def _sharded_rows(rows: Callable[[slice], Any], global_rows: int, *, sharding) -> Any:
     """The multi-device loader: this process gathers its rows only; the result is global arrays."""
     return distributed.global_batch(rows, global_rows, sharding)

@@ -64,7 +64,24 @@ def test_integrated_form_sums_the_network_increments(constant_batch):
     np.testing.assert_allclose(np.asarray(integrated.predict(variables, batch)) / scale, expected, rtol=1e-4, atol=1e-4)
 
 
-@pytest.mark.parametrize("form", ["blend", "learned", "integrated"])
+def test_learned_gain_starts_at_the_ramp_and_scales_each_step(constant_batch):
+    batch, norm = constant_batch
+    learned, gain = _model(True, ramp=4, form="learned"), _model(True, ramp=4, form="learned_gain")
+    variables = gain.init(jax.random.PRNGKey(2), batch, norm=norm)
+    assert variables["params"]["anchor_log_gain"].shape == (10, 6)
+    plain = {**variables, "params": {k: v for k, v in variables["params"].items() if k != "anchor_log_gain"}}
+    last = batch["targets"][:, :1]
+    step_from_last = np.asarray(learned.predict(plain, batch)) - last
+    np.testing.assert_allclose(np.asarray(gain.predict(variables, batch)) - last, step_from_last, rtol=1e-5, atol=1e-6)
+    log_gain = np.zeros((10, 6), np.float32)
+    log_gain[7] = np.log(3.0)  # triple the 8th step's move away from the last state, nothing else
+    bent = {**variables, "params": {**variables["params"], "anchor_log_gain": log_gain}}
+    expected = step_from_last.copy()
+    expected[:, 7] *= 3.0
+    np.testing.assert_allclose(np.asarray(gain.predict(bent, batch)) - last, expected, rtol=1e-4, atol=1e-5)
+
+
+@pytest.mark.parametrize("form", ["blend", "learned", "learned_gain", "integrated"])
 def test_constant_flight_predicts_itself_after_training(constant_batch, form):
     batch, norm = constant_batch
     model = _model(True, ramp=5, form=form)

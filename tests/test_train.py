@@ -118,6 +118,20 @@ def test_loss_falls(data):
     assert result.variables["params"]["Dense_0"]["kernel"].shape[0] == 1  # K = 1 leading axis
 
 
+def test_step_program_is_the_step_fit_runs(data):
+    """Three steps of the public step program reach the parameters of a 3-step fit (no validation)."""
+    options = train.TrainConfig(**dict(FAST, epochs=1, max_steps_per_epoch=3))
+    fitted = train.fit(TINY, None, data._replace(val=None), options, (0, 1), progress=False)
+    example = windows.gather(data.train, np.arange(16))
+    program = train.step_program(TINY, None, options, (0, 1), example, data.norm, total_steps=3)
+    state = program.state
+    for idx in list(windows.iterate_batches(data.train, 16, seed=0, epoch=0))[:3]:
+        state, loss = program.step(state, windows.gather(data.train, idx), program.target_std, program.weights)
+    assert loss.shape == (2,) and int(state["step"]) == 3
+    assert_trees_close(state["params"], fitted.variables["params"])
+    assert not np.allclose(jax.tree.leaves(state["params"])[0], jax.tree.leaves(program.state["params"])[0])
+
+
 def test_progress_bar_only_when_asked(data, capfd):
     run(data)
     assert capfd.readouterr() == ("", "")  # progress=False: nothing printed, no logging noise

@@ -20,7 +20,7 @@ from .base import Model
 
 IN_DIM = 16
 OUT_DIM = 6
-ANCHOR_FORMS = ("blend", "residual", "learned", "integrated")
+ANCHOR_FORMS = ("blend", "residual", "learned", "learned_gain", "integrated")
 FRAMES = ("world", "heading")
 
 
@@ -50,6 +50,10 @@ class End2EndConfig:
     #   anchor_form "residual": pred_k = last + r_k * net_k           (the network predicts the change)
     #   anchor_form "learned":  pred_k = last + r_k * (net_k - b_k * last), b = sigmoid(params) per
     #                           horizon step and output, starting at 0.5: training picks between the two
+    #   anchor_form "learned_gain": as "learned" with r_k * exp(g_k) in place of r_k, g per horizon step
+    #                           and output, starting at 0 (the ramp): the network's output head is the
+    #                           same at every position, so a fixed ramp asks it for a corner at step
+    #                           anchor_ramp_steps; a learned gain lets the head stay smooth
     #   anchor_form "integrated": pred_k = last + (1 / anchor_ramp_steps) * sum_{j<=k} net_j (the network
     #                           predicts per-step increments, integrated from the last state)
     # Either way step 1 moves only 1/anchor_ramp_steps of the network's output away from the last
@@ -57,7 +61,7 @@ class End2EndConfig:
     # On by default: on the built-in flights it cuts the first-step error 30-75x (to hold-last-state
     # level) and keeps the 0.45 s / 0.90 s errors (README, "Anchored outputs").
     anchored: bool = True
-    # "blend", "residual" or "learned" (see above).
+    # "blend", "residual", "learned", "learned_gain" or "integrated" (see above).
     anchor_form: str = "learned"
     # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
@@ -119,7 +123,8 @@ def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
 
 
 def param_count(config: End2EndConfig) -> int:
-    """Trainable TCN parameters (no allocation); the learned anchor gate adds F x 6 more."""
+    """Trainable TCN parameters (no allocation); the learned anchor gate adds F x 6 more
+    (F x 12 with its learned gain)."""
     return sum(net.param_count() for net in networks(config))
 
 
@@ -151,7 +156,10 @@ def anchor(config: End2EndConfig, net: jax.Array, last: jax.Array, params: dict)
         delta = net
     else:
         delta = net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
-    return last + anchor_ramp(net.shape[1], config.anchor_ramp_steps, net.dtype)[None, :, None] * delta
+    gain = anchor_ramp(net.shape[1], config.anchor_ramp_steps, net.dtype)[:, None]
+    if config.anchor_form == "learned_gain":
+        gain = gain * jnp.exp(params["anchor_log_gain"])
+    return last + gain[None] * delta
 
 
 def make_model(config: End2EndConfig | None = None) -> Model:
@@ -164,8 +172,11 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         keys = jax.random.split(key, len(nets))
         parts = [net.init(k) for net, k in zip(nets, keys)]
         params = {f"stage_{i}": v["params"] for i, v in enumerate(parts)}
-        if config.anchored and config.anchor_form == "learned":
-            params["anchor_logit"] = jnp.zeros((example_batch["future_commands"].shape[1], OUT_DIM), jnp.float32)
+        gate_shape = (example_batch["future_commands"].shape[1], OUT_DIM)
+        if config.anchored and config.anchor_form in ("learned", "learned_gain"):
+            params["anchor_logit"] = jnp.zeros(gate_shape, jnp.float32)
+        if config.anchored and config.anchor_form == "learned_gain":
+            params["anchor_log_gain"] = jnp.zeros(gate_shape, jnp.float32)
         stats = {f"stage_{i}": v["batch_stats"] for i, v in enumerate(parts)}
         return common.make_variables(params, stats, {"norm": norm})
 
