@@ -28,6 +28,9 @@ def main(argv=None) -> int:
     p.add_argument("--models", help=f"comma-separated subset of: {', '.join(MODELS)} (default all)")
     p.add_argument("--hybrid-train-mode", choices=("single_step", "multi_step"), default="single_step",
                    help="train the TCN hybrids teacher-forced one step at a time (the paper) or through the rollout")
+    p.add_argument("--hybrid-frame", choices=("world", "heading"), default="world",
+                   help="what the networks inside the TCN hybrids and LSTM-Hybrid see: world-frame states (the papers', "
+                        "the default) or the heading frame of the window's last state (End2End-TCN's default)")
     p.add_argument("--equal-epochs", action="store_true",
                    help="train every learned model for End2End-TCN's epochs (the quick budget otherwise caps the "
                         "TCN hybrids and physics_sysid in steps to fit 15 minutes)")
@@ -42,6 +45,8 @@ def main(argv=None) -> int:
         config, train_config = configs.for_model(name, setup)
         if hasattr(config, "train_mode"):
             config = dataclasses.replace(config, train_mode=args.hybrid_train_mode)
+        if hasattr(config, "frame") and name != "end2end_tcn":
+            config = dataclasses.replace(config, frame=args.hybrid_frame)
         outcome = run_model(setup, name, config, train_config)
         entries[name], outcomes[name] = outcome.entry, outcome
     noise, predictability = floors.noise_floor(setup), floors.predictability_floor(setup)

@@ -14,8 +14,8 @@ and quadtcn's additions (the paper's rows see world-frame states, unanchored):
     bn_l1_anchored          bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
     bn_l1_anchored_heading  bn_l1_anchored in the last state's heading frame (End2EndConfig.frame;
                             quadtcn's default End2End-TCN)
-    bn_l1_anchored_heading_gain  the default with a learned per-step anchor gain
-                            (End2EndConfig.anchor_form="learned_gain")
+    bn_l1_anchored_heading_ramp  the default with the fixed anchor ramp, the earlier
+                            default (anchor_form="learned" instead of "learned_gain")
 Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
 """
 
@@ -39,7 +39,7 @@ ROWS = {
     "bn_l1_heading": dict(model=dict(frame="heading"), train=dict(loss="l1")),
     "bn_l1_anchored": dict(model=dict(anchored=True), train=dict(loss="l1")),
     "bn_l1_anchored_heading": dict(model=dict(anchored=True, frame="heading"), train=dict(loss="l1")),
-    "bn_l1_anchored_heading_gain": dict(model=dict(anchored=True, frame="heading", anchor_form="learned_gain"),
+    "bn_l1_anchored_heading_ramp": dict(model=dict(anchored=True, frame="heading", anchor_form="learned"),
                                         train=dict(loss="l1")),
 }
 

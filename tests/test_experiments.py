@@ -44,7 +44,7 @@ def test_reference(tmp_path):
 def test_table1_all_models_figures_and_saved_models(tmp_path):
     out = tmp_path / "t1"
     assert table1_comparison.main(["--budget", "test", "--out", str(out), "--no-progress", "--seeds", "2",
-                                   "--future", "0.3s"]) == 0
+                                   "--future", "0.3s", "--hybrid-frame", "heading"]) == 0
     record = _check_schema(out, "table1_comparison", table1_comparison.MODELS)
     assert record["future_steps"] == 30
     e2e = record["models"]["end2end_tcn"]
@@ -68,6 +68,8 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
     assert "features" in json.loads((out / "p90_features.json").read_text())
     predictor = quadtcn.load(out / "models" / "end2end_tcn")
     assert predictor.members == 2
+    assert quadtcn.load(out / "models" / "lstm_hybrid").config.frame == "heading"
+    assert quadtcn.load(out / "models" / "combined_hybrid").config.frame == "heading"
     # figures regenerate from the run directory alone
     (out / "fig5_error_vs_horizon.png").unlink()
     assert figures.main(["--run", str(out)]) == 0

@@ -5,6 +5,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from quadtcn import models, windows
 from quadtcn.models import frames
@@ -28,7 +29,8 @@ def _moved(batch, yaw, shift):
     inputs = np.array(batch["inputs"])
     past = inputs.shape[1] - batch["future_commands"].shape[1]
     inputs[:, :past, :12] = move(inputs[:, :past, :12])
-    return dict(batch, inputs=inputs, last_state=move(batch["last_state"][:, None])[:, 0])
+    return dict(batch, inputs=inputs, last_state=move(batch["last_state"][:, None])[:, 0],
+                past_states=move(batch["past_states"]), future_states=move(batch["future_states"]))
 
 
 def test_heading_frame_starts_at_the_origin_facing_x(make_flight):
@@ -53,4 +55,37 @@ def test_heading_model_is_invariant_to_where_and_which_way_it_flies(make_flight)
     np.testing.assert_allclose(moved[..., 3:6], rotated, atol=2e-4)  # velocity: rotated with the world
     world = models.build("end2end_tcn", dataclasses.replace(config, frame="world"))
     moved_world = np.asarray(world.predict(variables, _moved(batch, yaw, np.array([3.0, -1.0, 0.5]))))
+    assert np.abs(moved_world[..., :3] - np.asarray(world.predict(variables, batch))[..., :3]).max() > 1e-3
+
+
+def _nonzero_heads(variables):
+    """Every all-zero parameter (the hybrids' output heads start at zero) made random, so the
+    networks change the prediction."""
+    leaves, tree = jax.tree.flatten(variables["params"])
+    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
+    leaves = [0.3 * jax.random.normal(k, v.shape) if not np.any(np.asarray(v)) else v for k, v in zip(keys, leaves)]
+    return {**variables, "params": jax.tree.unflatten(tree, leaves)}
+
+
+@pytest.mark.parametrize("name, overrides", [("lstm_hybrid", {"output": "thrust"}),
+                                             ("lstm_hybrid", {"output": "accel_error"}),
+                                             ("accel_error_hybrid", {}), ("combined_hybrid", {})])
+def test_heading_hybrids_turn_with_the_world(make_flight, name, overrides):
+    """Physics and networks together: a heading-frame hybrid flown elsewhere with another heading
+    predicts the same body rates and a rotated velocity (the nominal model has no wind), in its
+    free rollout and (TCN hybrids) in its teacher-forced training pass."""
+    batch, norm = _batch(make_flight)
+    config = dataclasses.replace(models.default_config(name, size="tiny"), frame="heading", **overrides)
+    model = models.build(name, config)
+    variables = _nonzero_heads(model.init(jax.random.PRNGKey(0), batch, norm=norm))
+    yaw, shift = -2.5, np.array([-4.0, 2.0, 1.0])
+    moved_batch = _moved(batch, yaw, shift)
+    for train in (False, True):
+        pred = np.asarray(model.apply(variables, batch, train=train)[0])
+        moved = np.asarray(model.apply(variables, moved_batch, train=train)[0])
+        np.testing.assert_allclose(moved[..., :3], pred[..., :3], atol=2e-4)
+        rotated = np.asarray(frames.rotate_xy(jnp.asarray(pred[..., 3:6]), jnp.full(pred.shape[0], yaw)))
+        np.testing.assert_allclose(moved[..., 3:6], rotated, atol=2e-4)
+    world = models.build(name, dataclasses.replace(config, frame="world"))
+    moved_world = np.asarray(world.predict(variables, moved_batch))
     assert np.abs(moved_world[..., :3] - np.asarray(world.predict(variables, batch))[..., :3]).max() > 1e-3

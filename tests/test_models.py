@@ -224,6 +224,18 @@ def test_config_json_round_trip(name):
     assert build(name, data).config == config
 
 
+def test_saved_configs_from_before_a_field_existed():
+    """LSTMConfig.frame came later with the old behaviour as default: an old model.json loads as
+    world frame; End2EndConfig.frame changed the default, so an old file without it is refused."""
+    lstm_data = config_to_dict(default_config("lstm_hybrid", "tiny"))
+    del lstm_data["frame"]
+    assert config_from_dict("lstm_hybrid", lstm_data, complete=True).frame == "world"
+    e2e_data = config_to_dict(default_config("end2end_tcn", "tiny"))
+    del e2e_data["frame"]
+    with pytest.raises(ConfigError, match="lacks End2EndConfig field.s. frame"):
+        config_from_dict("end2end_tcn", e2e_data, complete=True)
+
+
 def test_registry_errors():
     with pytest.raises(ConfigError, match="end2end_tcn"):
         build("transformer")

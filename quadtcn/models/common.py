@@ -134,7 +134,8 @@ def _tuplify(value):
 
 def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool = False):
     """Rebuild a config dataclass from ``config_to_dict`` output; unknown keys raise ConfigError,
-    and so do missing ones when ``complete`` (a saved model must not silently gain new defaults)."""
+    and so do missing ones when ``complete`` (a saved model must not silently gain new defaults),
+    except those in the class's ``SAVED_BEFORE`` {field: the value models saved before it existed had}."""
     if isinstance(data, cls):
         return data
     if not isinstance(data, dict):
@@ -143,6 +144,8 @@ def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool =
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"{where}: unknown {cls.__name__} field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(names))}")
+    if complete:  # fields added later whose missing value means what every model saved before them did
+        data = {**getattr(cls, "SAVED_BEFORE", {}), **data}
     missing = sorted(names - set(data)) if complete else []
     if missing:
         raise ConfigError(f"{where}: lacks {cls.__name__} field(s) {', '.join(missing)} (saved by an older "

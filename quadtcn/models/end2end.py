@@ -21,7 +21,6 @@ from .base import Model
 IN_DIM = 16
 OUT_DIM = 6
 ANCHOR_FORMS = ("blend", "residual", "learned", "learned_gain", "integrated")
-FRAMES = ("world", "heading")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -61,8 +60,10 @@ class End2EndConfig:
     # On by default: on the built-in flights it cuts the first-step error 30-75x (to hold-last-state
     # level) and keeps the 0.45 s / 0.90 s errors (README, "Anchored outputs").
     anchored: bool = True
-    # "blend", "residual", "learned", "learned_gain" or "integrated" (see above).
-    anchor_form: str = "learned"
+    # "blend", "residual", "learned", "learned_gain" or "integrated" (see above). Default
+    # "learned_gain": on the built-in flights it removes "learned"'s error spike at step
+    # anchor_ramp_steps and lowers the 0.01 s body-rate error, 0.45 s / 0.90 s within 5 % (README).
+    anchor_form: str = "learned_gain"
     # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
     # "world": the network sees states as recorded (the paper); "heading": in the frame of the last
@@ -72,7 +73,7 @@ class End2EndConfig:
 
     def __post_init__(self):
         common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
-        common.check_choice(self.frame, FRAMES, "End2EndConfig.frame")
+        common.check_choice(self.frame, frames.FRAMES, "End2EndConfig.frame")
         if self.anchor_ramp_steps < 1:
             raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))

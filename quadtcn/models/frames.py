@@ -18,6 +18,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+FRAMES = ("world", "heading")
+
 # Channels that are relative in the heading frame (mean 0 there): yaw, pos, vel x / y.
 # (numpy, not jnp: importing quadtcn must not start a JAX backend)
 _STATE_ZERO_MEAN = np.array([0, 0, 1, 1, 1, 1, 0, 0, 0, 1, 1, 0], bool)
@@ -74,3 +76,25 @@ def heading_norm(norm: dict) -> dict:
     state_mean, state_std = adjust(norm["state_mean"], norm["state_std"], _STATE_ZERO_MEAN, ((3, 4), (9, 10)))
     target_mean, target_std = adjust(norm["target_mean"], norm["target_std"], _TARGET_ZERO_MEAN, ((3, 4),))
     return dict(norm, state_mean=state_mean, state_std=state_std, target_mean=target_mean, target_std=target_std)
+
+
+def network_view(frame: str, last: jax.Array, norm: dict):
+    """What a hybrid's network sees of windows ending at ``last`` [B, 12] (world frame):
+
+    (view: [B, T, 12] world states -> states in ``frame``,
+     to_world: an accel_error [B, 6] or [B, T, 6] (angular, linear) in ``frame`` or None -> world frame,
+     the normalisation statistics of the states in ``frame``).
+    The physics around the network stays in the world frame.
+    """
+    if frame == "world":
+        return (lambda states: states), (lambda accel: accel), norm
+    yaw0 = last[:, 2]
+
+    def to_world(accel):
+        if accel is None:
+            return None
+        seq = accel if accel.ndim == 3 else accel[:, None]
+        seq = jnp.concatenate([seq[..., :3], rotate_xy(seq[..., 3:], yaw0)], axis=-1)
+        return seq if accel.ndim == 3 else seq[:, 0]
+
+    return (lambda states: states_to_heading(states, last)), to_world, heading_norm(norm)

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 from .. import params as nominal
 from .. import physics, tcn
 from ..errors import ConfigError
-from . import common
+from . import common, frames
 from .base import Model
 
 IN_DIM = 16
@@ -68,9 +69,17 @@ class HybridConfig:
     solver: str = "rk4"
     # Fixed solver steps per interval.
     substeps: int = 1
+    # What the TCN components see: "world" (states as recorded; the paper) or "heading" (states in
+    # the frame of the window's last position and heading, as End2EndConfig.frame; accel_error's
+    # linear outputs are rotated back). The physics integrates in the world frame.
+    frame: str = "world"
+
+    # model.json files written before ``frame`` existed load as world-frame models (what they are).
+    SAVED_BEFORE: ClassVar[dict] = {"frame": "world"}
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
+        common.check_choice(self.frame, frames.FRAMES, "HybridConfig.frame")
         object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
         common.check_choice(self.train_mode, TRAIN_MODES, "HybridConfig.train_mode")
         common.check_choice(self.solver, tuple(physics.SOLVERS), "HybridConfig.solver")
@@ -156,15 +165,16 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
         common.require_keys(batch, ("past_states", "past_commands", "future_commands", "future_states"), kind)
         norm, phys = variables["consts"]["norm"], variables["consts"]["physics"]
         states, commands = common.teacher_sequence(batch)
-        x = common.step_inputs(states, commands, norm)
         start = batch["past_states"].shape[1] - 1
+        view, to_world, net_norm = frames.network_view(config.frame, states[:, start], norm)
+        x = common.step_inputs(view(states), commands, net_norm)
         rngs = dict(zip(nets, jax.random.split(rng, len(nets)))) if rng is not None else {}
         outputs, new_stats = {}, {}
         for name, net in nets.items():
             out, new_stats[name] = net.apply(sub(variables, name), x, train=train, rng=rngs.get(name))
             outputs[name] = out[:, start:]
         thrusts, accel = actuation(outputs, phys, commands[:, start:], config)
-        nxt = batched_step(phys, states[:, start:], thrusts, accel, config)
+        nxt = batched_step(phys, states[:, start:], thrusts, to_world(accel), config)
         return common.state_targets(nxt), new_stats
 
     def rollout(variables, batch, *, train=False, rng=None):
@@ -172,24 +182,25 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
         common.require_keys(batch, ("past_states", "past_commands", "future_commands", "last_state"), kind)
         norm, phys = variables["consts"]["norm"], variables["consts"]["physics"]
         past_states, past_commands = batch["past_states"], batch["past_commands"]
+        view, to_world, net_norm = frames.network_view(config.frame, jnp.asarray(batch["last_state"], jnp.float32), norm)
         caches, new_stats = {}, {}
         rngs = dict(zip(nets, jax.random.split(rng, len(nets)))) if rng is not None else {}
         for name, net in nets.items():
             v = sub(variables, name)
             if past_states.shape[1] > 1:
-                x_past = common.step_inputs(past_states[:, :-1], past_commands[:, 1:], norm)
+                x_past = common.step_inputs(view(past_states[:, :-1]), past_commands[:, 1:], net_norm)
                 _, new_stats[name], caches[name] = net.warm(v, x_past, train=train, rng=rngs.get(name))
             else:
                 caches[name], new_stats[name] = net.init_cache(v, past_states.shape[0]), v["batch_stats"]
 
         def one_step(carry, command):
             state, caches = carry
-            x_t = common.step_inputs(state, command, norm)
+            x_t = common.step_inputs(view(state[:, None])[:, 0], command, net_norm)
             outputs, new_caches = {}, {}
             for name, net in nets.items():
                 outputs[name], new_caches[name] = net.step(sub(variables, name), caches[name], x_t)
             thrusts, accel = actuation(outputs, phys, command, config)
-            nxt = batched_step(phys, state, thrusts, accel, config)
+            nxt = batched_step(phys, state, thrusts, to_world(accel), config)
             return (nxt, new_caches), common.state_targets(nxt)
 
         commands = jnp.swapaxes(batch["future_commands"], 0, 1)

@@ -10,6 +10,7 @@ The output layer starts at zero, so an untrained model predicts like the nominal
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -17,7 +18,7 @@ import jax.numpy as jnp
 from .. import params as nominal
 from .. import physics, tcn
 from ..errors import ConfigError
-from . import common
+from . import common, frames
 from .base import Model
 from .hybrid import actuation, batched_step
 
@@ -49,9 +50,18 @@ class LSTMConfig:
     solver: str = "rk4"
     # Fixed solver steps per interval.
     substeps: int = 1
+    # What the encoder and the LSTM see: "world" (states as recorded; Mohajerin & Waslander) or
+    # "heading" (states in the frame of the last position and heading, as End2EndConfig.frame;
+    # accel_error's linear outputs are rotated back). The physics integrates in the world frame.
+    # On the built-in flights "heading" lowers the 0.45 s / 0.90 s errors 8-26 % (README).
+    frame: str = "world"
+
+    # model.json files written before ``frame`` existed load as world-frame models (what they are).
+    SAVED_BEFORE: ClassVar[dict] = {"frame": "world"}
 
     def __post_init__(self):
         common.check_choice(self.output, tuple(OUTPUTS), "LSTMConfig.output")
+        common.check_choice(self.frame, frames.FRAMES, "LSTMConfig.frame")
         common.check_choice(self.solver, tuple(physics.SOLVERS), "LSTMConfig.solver")
         if min(self.hidden, self.context_steps, self.encoder_hidden, self.substeps) < 1 or self.dt_s <= 0:
             raise ConfigError("LSTMConfig: hidden, context_steps, encoder_hidden, substeps must be >= 1 and dt_s > 0")
@@ -80,9 +90,10 @@ def lstm_cell(p: dict, carry, x):
     return jax.nn.sigmoid(o) * jnp.tanh(c), c
 
 
-def initial_carry(p: dict, batch: dict, norm: dict, config: LSTMConfig):
-    """(h0, c0) [B, H] from the last context_steps normalised past states and commands."""
-    x = common.step_inputs(batch["past_states"], batch["past_commands"], norm)  # [B, P, 16]
+def initial_carry(p: dict, batch: dict, norm: dict, config: LSTMConfig, view=lambda states: states):
+    """(h0, c0) [B, H] from the last context_steps normalised past states and commands; ``view``
+    maps [B, T, 12] states to the frame the network sees."""
+    x = common.step_inputs(view(batch["past_states"]), batch["past_commands"], norm)  # [B, P, 16]
     missing = config.context_steps - x.shape[1]
     if missing > 0:
         x = jnp.pad(x, ((0, 0), (missing, 0), (0, 0)))
@@ -106,15 +117,17 @@ def make_model(config: LSTMConfig | None = None) -> Model:
         del train, rng  # no batch norm, no dropout
         common.require_keys(batch, ("past_states", "past_commands", "future_commands", "last_state"), "lstm_hybrid")
         p, norm, phys = variables["params"], variables["consts"]["norm"], variables["consts"]["physics"]
+        view, to_world, net_norm = frames.network_view(config.frame, jnp.asarray(batch["last_state"], jnp.float32), norm)
 
         def one_step(carry, command):
             state, lstm_carry = carry
-            lstm_carry = lstm_cell(p["cell"], lstm_carry, common.step_inputs(state, command, norm))
+            x_t = common.step_inputs(view(state[:, None])[:, 0], command, net_norm)
+            lstm_carry = lstm_cell(p["cell"], lstm_carry, x_t)
             thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, command, config)
-            nxt = batched_step(phys, state, thrusts, accel, config)
+            nxt = batched_step(phys, state, thrusts, to_world(accel), config)
             return (nxt, lstm_carry), common.state_targets(nxt)
 
-        carry = (batch["last_state"], initial_carry(p, batch, norm, config))
+        carry = (batch["last_state"], initial_carry(p, batch, net_norm, config, view))
         _, preds = jax.lax.scan(one_step, carry, jnp.swapaxes(batch["future_commands"], 0, 1))
         return jnp.swapaxes(preds, 0, 1), variables["batch_stats"]
 
