@@ -206,7 +206,11 @@ def integrate_interval(field, y0, args, dt: float, *, solver: str = "rk4", subst
 
     One cheap ``diffeqsolve`` per sample interval: constant step dt/substeps, save at t1 only,
     max_steps = substeps, no error checking (``throw=False``: a fixed-step solve cannot fail,
-    and non-finite states are reported by ``check_finite_rollout``).
+    and non-finite states are reported by ``check_finite_rollout``). ``DirectAdjoint``: the solve
+    supports reverse mode (``jax.grad``, ``jax.jacrev``), forward mode (``jax.jvp``, ``jax.jacfwd``)
+    and second derivatives (``jax.hessian``), which MPC linearisations need; diffrax's default
+    adjoint allows reverse mode only. For these few fixed steps it costs no more (measured: the
+    same forward rate and gradient time at batch 256 / 4096).
     """
     if not isinstance(substeps, numbers.Integral) or substeps < 1:
         raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
@@ -223,6 +227,7 @@ def integrate_interval(field, y0, args, dt: float, *, solver: str = "rk4", subst
         stepsize_controller=diffrax.ConstantStepSize(),
         max_steps=substeps,
         throw=False,
+        adjoint=diffrax.DirectAdjoint(),
     )
     return jax.tree.map(lambda y: y[-1], solution.ys)
 

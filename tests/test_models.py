@@ -224,6 +224,26 @@ def test_config_json_round_trip(name):
     assert build(name, data).config == config
 
 
+@pytest.mark.parametrize("name", ["physics", "motor_hybrid", "lstm_hybrid"])
+def test_command_jacobians_forward_equals_reverse(batch, name):
+    """d prediction / d future commands, as MPC needs it: jacfwd agrees with jacrev for the models
+    that step the physics (End2End-TCN's custom-gradient convolutions allow reverse mode only)."""
+    model = build(name, tiny(name))
+    variables = model.init(jax.random.PRNGKey(0), batch, norm=None)
+    if name != "physics":  # heads start at zero: give them weights so the network matters
+        variables = {**variables, "params": jax.tree.map(lambda v: v + 0.05, variables["params"])}
+    one = {k: v[:1] for k, v in batch.items()}
+
+    def predict(u):
+        inputs = jnp.asarray(one["inputs"]).at[:, -u.shape[1]:, 12:].set(u)
+        return model.predict(variables, dict(one, future_commands=u, inputs=inputs))
+
+    u = jnp.asarray(one["future_commands"])
+    forward, reverse = np.asarray(jax.jacfwd(predict)(u)), np.asarray(jax.jacrev(predict)(u))
+    assert np.abs(forward).max() > 1e-4
+    np.testing.assert_allclose(forward, reverse, rtol=1e-4, atol=1e-6)
+
+
 def test_saved_configs_from_before_a_field_existed():
     """LSTMConfig.frame came later with the old behaviour as default: an old model.json loads as
     world frame; End2EndConfig.frame changed the default, so an old file without it is refused."""

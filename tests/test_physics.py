@@ -192,6 +192,28 @@ def test_gradient_matches_finite_differences_float64():
         np.testing.assert_allclose(np.asarray(grads[2])[[0, 1, 6, 7, 8, 11]], np.asarray(fd_start), rtol=1e-5, atol=1e-7)
 
 
+def test_forward_and_reverse_jacobians_agree_and_hessians_exist():
+    """MPC linearises the rollout in the commands: jacfwd == jacrev, and second derivatives run."""
+    with jax.enable_x64(True):
+        params = nominal_params(jnp.float64)
+        rng = np.random.default_rng(8)
+        start = jnp.asarray(random_states(rng, 1)[0])
+        commands = jnp.asarray(hover_command(params) + rng.normal(0.0, 5.0, size=(6, 4)))
+        rates = lambda u: physics.rollout(params, start, u, DT)[:, 6:12]  # noqa: E731
+        forward, reverse = jax.jacfwd(rates)(commands), jax.jacrev(rates)(commands)
+        assert forward.shape == (6, 6, 6, 4) and np.abs(np.asarray(forward)).max() > 1e-6
+        np.testing.assert_allclose(np.asarray(forward), np.asarray(reverse), rtol=1e-9, atol=1e-12)
+        # causal: the state after step k does not depend on later commands
+        np.testing.assert_array_equal(np.asarray(forward)[0, :, 1:], 0.0)
+        cost = lambda u: jnp.sum(rates(u) ** 2)  # noqa: E731
+        hessian = jax.hessian(cost)(commands)
+        np.testing.assert_allclose(np.asarray(hessian).reshape(24, 24), np.asarray(hessian).reshape(24, 24).T, rtol=1e-8, atol=1e-12)
+        eps = 1e-5
+        bump = jnp.zeros_like(commands).at[2, 1].set(eps)
+        fd = (jax.grad(cost)(commands + bump) - jax.grad(cost)(commands - bump)) / (2 * eps)
+        np.testing.assert_allclose(np.asarray(hessian)[:, :, 2, 1], np.asarray(fd), rtol=1e-5, atol=1e-9)
+
+
 def test_divergence_is_reported_with_window_and_step():
     states = np.zeros((4, 10, 12))
     assert physics.first_divergence(states) is None
