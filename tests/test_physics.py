@@ -165,12 +165,18 @@ def test_vmap_equals_loop():
         np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(single), rtol=1e-5, atol=1e-5)
 
 
+def _float64_case(seed, steps):
+    """(nominal float64 params, a random start state [12], commands [steps, 4] near hover); call
+    inside ``jax.enable_x64(True)``."""
+    params = nominal_params(jnp.float64)
+    rng = np.random.default_rng(seed)
+    start = jnp.asarray(random_states(rng, 1)[0])
+    return params, start, jnp.asarray(hover_command(params) + rng.normal(0.0, 5.0, size=(steps, 4)))
+
+
 def test_gradient_matches_finite_differences_float64():
     with jax.enable_x64(True):
-        params = nominal_params(jnp.float64)
-        rng = np.random.default_rng(6)
-        start = jnp.asarray(random_states(rng, 1)[0])
-        commands = jnp.asarray(hover_command(params) + rng.normal(0.0, 5.0, size=(15, 4)))
+        params, start, commands = _float64_case(6, 15)
 
         @jax.jit
         def loss(mass, inertia, start):
@@ -195,10 +201,7 @@ def test_gradient_matches_finite_differences_float64():
 def test_forward_and_reverse_jacobians_agree_and_hessians_exist():
     """MPC linearises the rollout in the commands: jacfwd == jacrev, and second derivatives run."""
     with jax.enable_x64(True):
-        params = nominal_params(jnp.float64)
-        rng = np.random.default_rng(8)
-        start = jnp.asarray(random_states(rng, 1)[0])
-        commands = jnp.asarray(hover_command(params) + rng.normal(0.0, 5.0, size=(6, 4)))
+        params, start, commands = _float64_case(8, 6)
         rates = lambda u: physics.rollout(params, start, u, DT)[:, 6:12]  # noqa: E731
         forward, reverse = jax.jacfwd(rates)(commands), jax.jacrev(rates)(commands)
         assert forward.shape == (6, 6, 6, 4) and np.abs(np.asarray(forward)).max() > 1e-6

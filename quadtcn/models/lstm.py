@@ -53,7 +53,7 @@ class LSTMConfig:
     # What the encoder and the LSTM see: "world" (states as recorded; Mohajerin & Waslander) or
     # "heading" (states in the frame of the last position and heading, as End2EndConfig.frame;
     # accel_error's linear outputs are rotated back). The physics integrates in the world frame.
-    # On the built-in flights "heading" lowers the 0.45 s / 0.90 s errors 8-26 % (README).
+    # On the built-in flights "heading" lowers the 0.45 s / 0.90 s errors 7-25 % (README).
     frame: str = "world"
 
     # model.json files written before ``frame`` existed load as world-frame models (what they are).
