@@ -1,5 +1,5 @@
 """quadtcn: multi-step quadrotor motion prediction in JAX."""
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 from .saving import load as load
