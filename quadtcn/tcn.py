@@ -79,7 +79,8 @@ def receptive_field(config: TCNConfig) -> int:
     return 1 + len(config.widths) * per_block
 
 
-def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int) -> jax.Array:
+def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int, *,
+                forward_mode: bool = False) -> jax.Array:
     """Causal dilated 1-D convolution.
 
     Args:
@@ -93,10 +94,15 @@ def causal_conv(x: jax.Array, kernel: jax.Array, bias: jax.Array, dilation: int)
     Under ``jax.vmap`` over ensemble members (batched kernels) every member runs its own plain
     convolution (forward and both gradients) instead of XLA's grouped convolution, which on CPU
     is several times slower per FLOP; a vmap over data only (shared kernel) folds into the batch.
-    Reverse-mode gradients (``jax.grad``, under vmap too) are supported; forward-mode
-    (``jax.jvp``) and second derivatives are not (a ``custom_vjp`` around a ``custom_vmap``).
+    forward_mode=False (training): a ``custom_vjp`` whose backward pass is member-wise too, so
+        reverse mode (``jax.grad``, under vmap too) is supported and forward mode is not.
+    forward_mode=True (``TCN.apply`` in eval mode): a ``custom_jvp`` with the same member-wise
+        forward pass and tangents by plain convolutions, so ``jax.jvp``, ``jacfwd``, ``jacrev``
+        and ``hessian`` all work (gradients of a vmapped ensemble then use XLA's grouped
+        convolution: correct, slower).
     """
-    return _member_conv(int(dilation))(x, kernel) + bias
+    conv = _member_conv_jvp if forward_mode else _member_conv
+    return conv(int(dilation))(x, kernel) + bias
 
 
 def _plain_conv(x: jax.Array, kernel: jax.Array, dilation: int) -> jax.Array:
@@ -144,6 +150,25 @@ def _member_conv(dilation: int):
         return forward(x, kernel)
 
     conv.defvjp(lambda x, kernel: (forward(x, kernel), (x, kernel)), lambda res, g: backward(*res, g))
+    return conv
+
+
+@functools.lru_cache(maxsize=None)
+def _member_conv_jvp(dilation: int):
+    """The causal convolution (no bias) with member-wise vmap in forward and plain-convolution
+    tangents: linear in each argument, so the tangents transpose (reverse mode) and nest (higher order)."""
+    forward = _per_member(lambda x, kernel: _plain_conv(x, kernel, dilation))
+
+    @jax.custom_jvp
+    def conv(x, kernel):
+        return forward(x, kernel)
+
+    @conv.defjvp
+    def conv_jvp(primals, tangents):
+        (x, kernel), (dx, dkernel) = primals, tangents
+        # the primal through ``conv`` itself, so a second derivative comes back to this rule
+        return conv(x, kernel), _plain_conv(dx, kernel, dilation) + _plain_conv(x, dkernel, dilation)
+
     return conv
 
 
@@ -281,7 +306,7 @@ def apply_trunk(config: TCNConfig, params: Params, batch_stats: Params, x: jax.A
     def conv(name, p, z, d):
         if record:
             buffers[name] = _tail_buffer(z, ring_length(config, d), steps)
-        return causal_conv(z, p["kernel"], p["bias"], d)
+        return causal_conv(z, p["kernel"], p["bias"], d, forward_mode=not train)
 
     def norm(name, p, z):
         if train:

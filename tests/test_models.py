@@ -224,10 +224,10 @@ def test_config_json_round_trip(name):
     assert build(name, data).config == config
 
 
-@pytest.mark.parametrize("name", ["physics", "motor_hybrid", "lstm_hybrid"])
+@pytest.mark.parametrize("name", ["physics", "motor_hybrid", "lstm_hybrid", "end2end_tcn"])
 def test_command_jacobians_forward_equals_reverse(batch, name):
-    """d prediction / d future commands, as MPC needs it: jacfwd agrees with jacrev for the models
-    that step the physics (End2End-TCN's custom-gradient convolutions allow reverse mode only)."""
+    """d prediction / d future commands, as MPC needs it: jacfwd agrees with jacrev for every
+    kind of model (End2End-TCN's eval-mode convolutions carry a custom JVP for this)."""
     model = build(name, tiny(name))
     variables = model.init(jax.random.PRNGKey(0), batch, norm=None)
     if name != "physics":  # heads start at zero: give them weights so the network matters
