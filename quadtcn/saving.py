@@ -160,11 +160,20 @@ class Predictor:
 
     def predict(self, batch: Batch) -> jax.Array:
         """[B, F, 6] ensemble-mean prediction."""
-        return self._predict(self.variables, batch)[0]
+        return self.predict_with_spread(batch)[0]
 
     def predict_with_spread(self, batch: Batch) -> tuple[jax.Array, jax.Array]:
         """([B, F, 6] mean, [B, F, 6] std over members, ddof 0)."""
+        self._check_geometry(batch)
         return self._predict(self.variables, batch)
+
+    def _check_geometry(self, batch: Batch) -> None:
+        """DataError unless the batch has the P and F the model was trained with (where saved)."""
+        for key, steps, axis in (("past_states", "past_steps", 1), ("future_commands", "future_steps", 1)):
+            want = self.metadata.get(steps)
+            if want is not None and key in batch and np.shape(batch[key])[axis] != want:
+                raise DataError(f"{self.model.name}: trained with {steps}={want}, but batch {key} has shape "
+                                f"{tuple(np.shape(batch[key]))} (build windows with the saved past_steps/future_steps)")
 
     def __repr__(self) -> str:
         return f"Predictor({self.model.name}, members={self.members})"

@@ -11,6 +11,8 @@ import dataclasses
 import re
 from typing import Iterator, Sequence
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConfigError, DataError
@@ -166,6 +168,47 @@ def gather(windows: Windows, idx) -> dict[str, np.ndarray]:
         "future_states": future_states,
         "targets": targets,
     }
+
+
+def make_batch(past_states, past_commands, future_commands) -> dict:
+    """The model batch of live data (no targets), e.g. inside an MPC or estimator loop.
+
+    Args:
+        past_states: [P, 12] or [B, P, 12] euler (rad), pos (m), body_rate (rad/s), vel (m/s) at
+            t0-P+1 .. t0 (the last row is the current state).
+        past_commands: [P, 4] or [B, P, 4] commands at t0-P+1 .. t0.
+        future_commands: [F, 4] or [B, F, 4] candidate commands at t0+1 .. t0+F.
+    Returns the float32 jax arrays inputs [B, P+F, 16] (future state slots zero), past_states,
+    past_commands, future_commands and last_state [B, 12], as ``gather`` builds them; an
+    unbatched window gets B = 1. Traceable: jit it, or differentiate a prediction through it with
+    respect to ``future_commands``. Wrong shapes raise DataError; so do NaN or inf in concrete
+    (not traced) arrays.
+    """
+    arrays = {"past_states": past_states, "past_commands": past_commands, "future_commands": future_commands}
+    arrays = {k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()}
+    ranks = {v.ndim for v in arrays.values()}
+    if ranks not in ({2}, {3}):
+        shapes = ", ".join(f"{k} {tuple(v.shape)}" for k, v in arrays.items())
+        raise DataError(f"make_batch: expected [P, 12], [P, 4], [F, 4] (or each with a leading batch axis), got {shapes}")
+    lead = arrays["past_states"].shape[:-2]
+    p, f = arrays["past_states"].shape[-2], arrays["future_commands"].shape[-2]
+    expected = {"past_states": lead + (p, STATE_DIM), "past_commands": lead + (p, 4), "future_commands": lead + (f, 4)}
+    for key, shape in expected.items():
+        if arrays[key].shape != shape:
+            raise DataError(f"make_batch: {key} has shape {tuple(arrays[key].shape)}, expected {shape} "
+                            f"(batch and P from past_states)")
+    if p < 1 or f < 1:
+        raise DataError(f"make_batch: need at least one past and one future step, got P={p}, F={f}")
+    for key, value in arrays.items():
+        if not isinstance(value, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(value))):
+            bad = np.argwhere(~np.isfinite(np.asarray(value)))[0].tolist()
+            raise DataError(f"make_batch: {key} has NaN or inf at index {tuple(bad)}")
+    if not lead:
+        arrays = {k: v[None] for k, v in arrays.items()}
+    xs, us, fu = arrays["past_states"], arrays["past_commands"], arrays["future_commands"]
+    future_states = jnp.zeros(fu.shape[:2] + (STATE_DIM,), jnp.float32)
+    inputs = jnp.concatenate([jnp.concatenate([xs, future_states], axis=1), jnp.concatenate([us, fu], axis=1)], axis=2)
+    return {"inputs": inputs, "past_states": xs, "past_commands": us, "future_commands": fu, "last_state": xs[:, -1]}
 
 
 def epoch_permutation(n: int, seed: int, epoch: int) -> np.ndarray:

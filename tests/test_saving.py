@@ -80,6 +80,15 @@ def test_save_load_predicts_identically(data, tmp_path):
     assert meta["quadtcn_version"] == quadtcn.__version__ and meta["extra"] == {"note": "test"}
     assert train.TrainConfig.from_dict(meta["train_config"]) == train.TrainConfig(epochs=3)
     np.testing.assert_array_equal(predictor.norm["target_std"], data.norm["target_std"])
+    # live data: the batch from make_batch predicts the same, a jacobian in the commands runs,
+    # and a window of another length is refused with the saved geometry named
+    live = windows.make_batch(batch["past_states"], batch["past_commands"], batch["future_commands"])
+    np.testing.assert_allclose(predictor.predict(live), predictor.predict(batch), rtol=1e-6, atol=1e-7)
+    xs, us = batch["past_states"][0], batch["past_commands"][0]
+    jac = jax.jacfwd(lambda u: predictor.predict(windows.make_batch(xs, us, u)))(batch["future_commands"][0])
+    assert jac.shape == (1, F, 6, F, 4) and np.abs(np.asarray(jac)).max() > 0
+    with pytest.raises(DataError, match="trained with future_steps=4, but batch future_commands has shape"):
+        predictor.predict(windows.make_batch(xs, us, np.zeros((F + 1, 4))))
     # a model.json from before a config field existed must not silently pick up its new default
     del meta["config"]["frame"]
     (path / saving.MODEL_FILE).write_text(json.dumps(meta))

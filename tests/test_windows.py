@@ -15,6 +15,7 @@ from quadtcn.windows import (
     fit_normalization,
     gather,
     iterate_batches,
+    make_batch,
     make_windows,
     parse_steps,
     split_flights,
@@ -35,6 +36,30 @@ def naive_window(flight, t0, p, f):
         "future_states": states[t0 + 1 : t0 + f + 1],
         "targets": np.concatenate([flight.body_rate, flight.vel], axis=1)[t0 + 1 : t0 + f + 1],
     }
+
+
+def test_make_batch_equals_gather_and_rejects_bad_input(flights):
+    """Live data (no targets) gives the batch gather gives, batched or as one window."""
+    p, f = 12, 9
+    windows = make_windows(flights, WindowSpec(p, f))
+    ref = gather(windows, np.array([3, 70]))
+    live = make_batch(ref["past_states"], ref["past_commands"], ref["future_commands"])
+    assert set(live) == BATCH_KEYS - {"future_states", "targets"}
+    for key, value in live.items():
+        np.testing.assert_array_equal(np.asarray(value), ref[key], err_msg=key)
+    one = make_batch(ref["past_states"][1], ref["past_commands"][1], ref["future_commands"][1])
+    np.testing.assert_array_equal(np.asarray(one["inputs"]), ref["inputs"][1:])
+    xs, us, fu = ref["past_states"][0], ref["past_commands"][0], ref["future_commands"][0]
+    with pytest.raises(DataError, match=r"past_commands has shape \(11, 4\), expected \(12, 4\)"):
+        make_batch(xs, us[1:], fu)
+    with pytest.raises(DataError, match="leading batch axis"):
+        make_batch(xs, us, fu[None])
+    with pytest.raises(DataError, match=r"past_states has shape \(12, 11\)"):
+        make_batch(xs[:, :11], us, fu)
+    bad = fu.copy()
+    bad[4, 2] = np.nan
+    with pytest.raises(DataError, match=r"future_commands has NaN or inf at index \(4, 2\)"):
+        make_batch(xs, us, bad)
 
 
 @pytest.mark.parametrize("p, f, stride", [(8, 5, 1), (16, 30, 7), (1, 1, 3)])
