@@ -239,7 +239,7 @@ def test_command_jacobians_forward_equals_reverse(batch, name):
         return model.predict(variables, dict(one, future_commands=u, inputs=inputs))
 
     u = jnp.asarray(one["future_commands"])
-    forward, reverse = np.asarray(jax.jacfwd(predict)(u)), np.asarray(jax.jacrev(predict)(u))
+    forward, reverse = np.asarray(jax.jit(jax.jacfwd(predict))(u)), np.asarray(jax.jit(jax.jacrev(predict))(u))
     assert np.abs(forward).max() > 1e-4
     np.testing.assert_allclose(forward, reverse, rtol=1e-4, atol=1e-6)
 

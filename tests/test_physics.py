@@ -203,17 +203,18 @@ def test_forward_and_reverse_jacobians_agree_and_hessians_exist():
     with jax.enable_x64(True):
         params, start, commands = _float64_case(8, 6)
         rates = lambda u: physics.rollout(params, start, u, DT)[:, 6:12]  # noqa: E731
-        forward, reverse = jax.jacfwd(rates)(commands), jax.jacrev(rates)(commands)
+        forward, reverse = jax.jit(jax.jacfwd(rates))(commands), jax.jit(jax.jacrev(rates))(commands)
         assert forward.shape == (6, 6, 6, 4) and np.abs(np.asarray(forward)).max() > 1e-6
         np.testing.assert_allclose(np.asarray(forward), np.asarray(reverse), rtol=1e-9, atol=1e-12)
         # causal: the state after step k does not depend on later commands
         np.testing.assert_array_equal(np.asarray(forward)[0, :, 1:], 0.0)
         cost = lambda u: jnp.sum(rates(u) ** 2)  # noqa: E731
-        hessian = jax.hessian(cost)(commands)
+        hessian = jax.jit(jax.hessian(cost))(commands)
         np.testing.assert_allclose(np.asarray(hessian).reshape(24, 24), np.asarray(hessian).reshape(24, 24).T, rtol=1e-8, atol=1e-12)
         eps = 1e-5
         bump = jnp.zeros_like(commands).at[2, 1].set(eps)
-        fd = (jax.grad(cost)(commands + bump) - jax.grad(cost)(commands - bump)) / (2 * eps)
+        grad = jax.jit(jax.grad(cost))
+        fd = (grad(commands + bump) - grad(commands - bump)) / (2 * eps)
         np.testing.assert_allclose(np.asarray(hessian)[:, :, 2, 1], np.asarray(fd), rtol=1e-5, atol=1e-9)
 
 

@@ -128,22 +128,23 @@ def test_eval_network_has_forward_mode_and_second_derivatives():
     """Eval mode (forward_mode convolutions): jacfwd == jacrev, the Hessian matches finite
     differences of the gradient, the outputs equal train-mode convolutions', and a vmap over
     members equals the members one by one."""
-    net = tcn.TCN(CONFIGS[0], IN_DIM, 2)
+    net = tcn.TCN(tcn.TCNConfig(widths=(3, 4), kernel_size=2, dilations=(1, 2), skip_every=2), IN_DIM, 2)
     with jax.enable_x64(True):
         variables = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), randomized_variables(net))
-        x = jax.random.normal(jax.random.PRNGKey(3), (1, 12, IN_DIM), jnp.float64)
+        x = jax.random.normal(jax.random.PRNGKey(3), (1, 8, IN_DIM), jnp.float64)
         out = lambda x: net.apply(variables, x)[0]  # noqa: E731
-        forward, reverse = jax.jacfwd(out)(x), jax.jacrev(out)(x)
+        forward, reverse = jax.jit(jax.jacfwd(out))(x), jax.jit(jax.jacrev(out))(x)
         assert np.abs(np.asarray(forward)).max() > 1e-3
         np.testing.assert_allclose(np.asarray(forward), np.asarray(reverse), rtol=1e-10, atol=1e-12)
         cost = lambda x: jnp.sum(jnp.tanh(out(x)) ** 2)  # noqa: E731
-        hessian = np.asarray(jax.hessian(cost)(x)).reshape(x.size, x.size)
+        hessian = np.asarray(jax.jit(jax.hessian(cost))(x)).reshape(x.size, x.size)
         np.testing.assert_allclose(hessian, hessian.T, atol=1e-10)
         bump = jnp.zeros_like(x).at[0, 5, 1].set(1e-5)
-        fd = (jax.grad(cost)(x + bump) - jax.grad(cost)(x - bump)) / 2e-5
+        grad = jax.jit(jax.grad(cost))
+        fd = (grad(x + bump) - grad(x - bump)) / 2e-5
         np.testing.assert_allclose(hessian[:, 5 * IN_DIM + 1], np.asarray(fd).ravel(), rtol=1e-5, atol=1e-8)
         kernel = variables["params"]["trunk"]["block_0"]["conv_1"]["kernel"]
-        z = jax.random.normal(jax.random.PRNGKey(4), (2, 12, kernel.shape[1]), jnp.float64)
+        z = jax.random.normal(jax.random.PRNGKey(4), (2, 8, kernel.shape[1]), jnp.float64)
         bias = jnp.zeros(kernel.shape[2])
         np.testing.assert_array_equal(tcn.causal_conv(z, kernel, bias, 2, forward_mode=True),
                                       tcn.causal_conv(z, kernel, bias, 2))
