@@ -169,10 +169,13 @@ class Predictor:
 
     def _check_geometry(self, batch: Batch) -> None:
         """DataError unless the batch has the P and F the model was trained with (where saved)."""
-        for key, steps, axis in (("past_states", "past_steps", 1), ("future_commands", "future_steps", 1)):
-            want = self.metadata.get(steps)
-            if want is not None and key in batch and np.shape(batch[key])[axis] != want:
-                raise DataError(f"{self.model.name}: trained with {steps}={want}, but batch {key} has shape "
+        p, f = self.metadata.get("past_steps"), self.metadata.get("future_steps")
+        if p is None or f is None:
+            return
+        for key, want, what in (("past_states", p, f"past_steps={p}"), ("future_commands", f, f"future_steps={f}"),
+                                ("inputs", p + f, f"past_steps + future_steps={p + f}")):
+            if key in batch and (np.ndim(batch[key]) < 2 or np.shape(batch[key])[1] != want):
+                raise DataError(f"{self.model.name}: trained with {what}, but batch {key} has shape "
                                 f"{tuple(np.shape(batch[key]))} (build windows with the saved past_steps/future_steps)")
 
     def __repr__(self) -> str:

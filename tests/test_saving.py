@@ -89,6 +89,9 @@ def test_save_load_predicts_identically(data, tmp_path):
     assert jac.shape == (1, F, 6, F, 4) and np.abs(np.asarray(jac)).max() > 0
     with pytest.raises(DataError, match="trained with future_steps=4, but batch future_commands has shape"):
         predictor.predict(windows.make_batch(xs, us, np.zeros((F + 1, 4))))
+    with pytest.raises(DataError, match="trained with past_steps . future_steps=10, but batch inputs"):
+        predictor.predict({"inputs": batch["inputs"][:, 1:], "future_commands": batch["future_commands"],
+                           "last_state": batch["last_state"]})
     # a model.json from before a config field existed must not silently pick up its new default
     del meta["config"]["frame"]
     (path / saving.MODEL_FILE).write_text(json.dumps(meta))
