@@ -184,8 +184,8 @@ def make_batch(past_states, past_commands, future_commands) -> dict:
     respect to ``future_commands``. Wrong shapes raise DataError; so do NaN or inf in concrete
     (not traced) arrays.
     """
-    arrays = {"past_states": past_states, "past_commands": past_commands, "future_commands": future_commands}
-    arrays = {k: jnp.asarray(v, jnp.float32) for k, v in arrays.items()}
+    given = {"past_states": past_states, "past_commands": past_commands, "future_commands": future_commands}
+    arrays = {k: jnp.asarray(v, jnp.float32) for k, v in given.items()}
     ranks = {v.ndim for v in arrays.values()}
     if ranks not in ({2}, {3}):
         shapes = ", ".join(f"{k} {tuple(v.shape)}" for k, v in arrays.items())
@@ -199,10 +199,12 @@ def make_batch(past_states, past_commands, future_commands) -> dict:
                             f"(batch and P from past_states)")
     if p < 1 or f < 1:
         raise DataError(f"make_batch: need at least one past and one future step, got P={p}, F={f}")
-    for key, value in arrays.items():
-        if not isinstance(value, jax.core.Tracer) and not bool(jnp.all(jnp.isfinite(value))):
-            bad = np.argwhere(~np.isfinite(np.asarray(value)))[0].tolist()
-            raise DataError(f"make_batch: {key} has NaN or inf at index {tuple(bad)}")
+    for key, value in given.items():
+        if isinstance(value, jax.core.Tracer):  # traced: values unknown until run
+            continue
+        finite = np.isfinite(np.asarray(value, np.float32))
+        if not finite.all():
+            raise DataError(f"make_batch: {key} has NaN or inf at index {tuple(np.argwhere(~finite)[0].tolist())}")
     if not lead:
         arrays = {k: v[None] for k, v in arrays.items()}
     xs, us, fu = arrays["past_states"], arrays["past_commands"], arrays["future_commands"]

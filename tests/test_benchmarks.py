@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks import common, forward_rate, rollout_rate, train_rate
+from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, train_rate
 
 TINY_WINDOW = ["--past", "8", "--future", "4"]
 
@@ -60,6 +60,17 @@ def test_rollout_rate_json(tmp_path, capsys):
                                                         ("motor_hybrid@tiny", 3)]
     assert all(positive(r["windows_per_s"]) for r in rows)
     assert "| motor_hybrid@tiny | 3 |" in capsys.readouterr().out
+
+
+def test_jacobian_rate_json(tmp_path, capsys):
+    path = tmp_path / "jacobian.json"
+    jacobian_rate.main(["--models", "physics,end2end_tcn@tiny", "--quick", "--budget", "0.05", "--json", str(path),
+                        *TINY_WINDOW])
+    rows = read(path)["jacobians"]
+    assert [r["model"] for r in rows] == ["physics", "end2end_tcn@tiny"]
+    assert all(positive(r[k]) for r in rows for k in ("predict_ms", "jacfwd_ms", "jacrev_ms"))
+    assert all(0 <= r["jac_max_abs_diff"] < 1e-4 for r in rows)  # forward and reverse mode agree
+    assert "| end2end_tcn@tiny |" in capsys.readouterr().out
 
 
 def test_rollout_quick_skips_big_hybrid_batches_only():

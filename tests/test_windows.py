@@ -2,6 +2,8 @@
 
 import dataclasses
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -60,6 +62,12 @@ def test_make_batch_equals_gather_and_rejects_bad_input(flights):
     bad[4, 2] = np.nan
     with pytest.raises(DataError, match=r"future_commands has NaN or inf at index \(4, 2\)"):
         make_batch(xs, us, bad)
+    with pytest.raises(DataError, match=r"future_commands has NaN or inf at index \(4, 2\)"):
+        make_batch(jnp.asarray(xs), us, jnp.asarray(bad))
+    # inside jit, with the past as captured jax arrays and the commands traced (an MPC loop)
+    jxs, jus = jnp.asarray(xs), jnp.asarray(us)
+    inputs = jax.jit(lambda u: make_batch(jxs, jus, u)["inputs"])(jnp.asarray(fu))
+    np.testing.assert_array_equal(np.asarray(inputs), ref["inputs"][:1])
 
 
 @pytest.mark.parametrize("p, f, stride", [(8, 5, 1), (16, 30, 7), (1, 1, 3)])
