@@ -179,6 +179,17 @@ def header() -> dict[str, Any]:
             "load_average": load_average()}
 
 
+def window_header(past: int, future: int, quick: bool) -> dict[str, Any]:
+    """``configure()``, then the header fields plus the window geometry and --quick, for a window benchmark."""
+    configure()
+    return {**header(), "past_steps": past, "future_steps": future, "quick": quick}
+
+
+def title(out: dict[str, Any]) -> str:
+    """The first line of a report: date, machine, device, load."""
+    return f"{out['date']}  {out['machine']}  [{out['device']}]  load {out['load_average']}"
+
+
 def parser(doc: str, quick_help: str) -> argparse.ArgumentParser:
     """The flags every window benchmark shares: --quick, --json, --past, --future."""
     p = argparse.ArgumentParser(description=doc.split("\n")[0])

@@ -88,7 +88,7 @@ def run(sizes=SIZES, *, quick: bool = False, calls: int = 200, batch: int = BATC
 
 
 def report(out: dict) -> str:
-    lines = [f"{out['date']}  {out['machine']}  [{out['device']}]  load {out['load_average']}",
+    lines = [common.title(out),
              f"float32 matmul {out['matmul_gflops']:.1f} GFLOP/s (after: {out['matmul_gflops_after']:.1f}); "
              f"P={out['past_steps']} F={out['future_steps']}", "",
              common.markdown_table(out["sizes"], COLUMNS)]

@@ -54,16 +54,14 @@ COLUMNS = [("model", "model", "s"), ("predict_ms", "predict ms", ".2f"), ("jacfw
 
 def run(models=MODELS, *, quick: bool = False, past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS,
         budget_s: float | None = None) -> dict:
-    common.configure()
-    out = common.header()
-    out["past_steps"], out["future_steps"], out["quick"] = past, future, quick
+    out = common.window_header(past, future, quick)
     budget = budget_s if budget_s is not None else (0.5 if quick else 2.0)
     out["jacobians"] = [measure(m, budget_s=budget, past=past, future=future) for m in models]
     return out
 
 
 def report(out: dict) -> str:
-    return "\n".join([f"{out['date']}  {out['machine']}  [{out['device']}]  load {out['load_average']}",
+    return "\n".join([common.title(out),
                       f"P={out['past_steps']} F={out['future_steps']}, batch 1, Jacobian [F, 6, F, 4]", "",
                       common.markdown_table(out["jacobians"], COLUMNS)])
 

@@ -61,9 +61,7 @@ COLUMNS = [("model", "model", "s"), ("batch", "batch", "d"), ("windows_per_s", "
 
 def run(batches=BATCHES, *, quick: bool = False, hybrids=HYBRIDS, sizes=HYBRID_SIZES,
         future: int = common.FUTURE_STEPS, past: int = common.PAST_STEPS, budget_s: float | None = None) -> dict:
-    common.configure()
-    out = common.header()
-    out["past_steps"], out["future_steps"], out["quick"] = past, future, quick
+    out = common.window_header(past, future, quick)
     budget = budget_s if budget_s is not None else (1.0 if quick else 4.0)
     out["rollouts"] = [measure(n, s, b, budget_s=budget, future=future, past=past)
                        for n, s, b in cases(batches, quick=quick, hybrids=hybrids, sizes=sizes)]
@@ -71,7 +69,7 @@ def run(batches=BATCHES, *, quick: bool = False, hybrids=HYBRIDS, sizes=HYBRID_S
 
 
 def report(out: dict) -> str:
-    return "\n".join([f"{out['date']}  {out['machine']}  [{out['device']}]  load {out['load_average']}",
+    return "\n".join([common.title(out),
                       f"P={out['past_steps']} F={out['future_steps']}", "",
                       common.markdown_table(out["rollouts"], COLUMNS)])
 

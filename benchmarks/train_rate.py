@@ -104,7 +104,7 @@ COLUMNS = [("k", "K members", "d"), ("wall_s", "wall s", ".2f"), ("wall_vs_k1", 
 def report(out: dict) -> str:
     fmt = lambda x, spec: "-" if x is None else format(x, spec)  # noqa: E731
     return "\n".join([
-        f"{out['date']}  {out['machine']}  [{out['device']}]  load {out['load_average']}",
+        common.title(out),
         f"End2End-TCN size {out['size']}, batch {out['batch_size']}, {out['steps']} timed steps; float32 matmul "
         f"{out['matmul_gflops']:.1f} GFLOP/s (after: {out['matmul_gflops_after']:.1f})",
         f"K=1: {fmt(out['samples_per_s'], ',.0f')} samples/s, {fmt(out['train_gflops'], '.1f')} GFLOP/s "
