@@ -136,9 +136,15 @@ def _per_member(fn):
 
 
 @functools.lru_cache(maxsize=None)
+def _member_forward(dilation: int):
+    """The causal convolution (no bias) of one dilation whose vmap over members runs one plain convolution each."""
+    return _per_member(lambda x, kernel: _plain_conv(x, kernel, dilation))
+
+
+@functools.lru_cache(maxsize=None)
 def _member_conv(dilation: int):
     """The causal convolution (no bias) of one dilation with member-wise vmap in forward and backward."""
-    forward = _per_member(lambda x, kernel: _plain_conv(x, kernel, dilation))
+    forward = _member_forward(dilation)
 
     def grads(x, kernel, g):
         return jax.vjp(lambda x, kernel: _plain_conv(x, kernel, dilation), x, kernel)[1](g)
@@ -157,7 +163,7 @@ def _member_conv(dilation: int):
 def _member_conv_jvp(dilation: int):
     """The causal convolution (no bias) with member-wise vmap in forward and plain-convolution
     tangents: linear in each argument, so the tangents transpose (reverse mode) and nest (higher order)."""
-    forward = _per_member(lambda x, kernel: _plain_conv(x, kernel, dilation))
+    forward = _member_forward(dilation)
 
     @jax.custom_jvp
     def conv(x, kernel):

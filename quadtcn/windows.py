@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConfigError, DataError
-from .flight import BODY_RATE, STATE_DIM, VEL, Flight, check_same_rate
+from .flight import BODY_RATE, COMMAND_DIM, STATE_DIM, VEL, Flight, check_same_rate
 
 # Smallest std a normalisation statistic may have; a channel at or below it (relative to its
 # mean) is treated as constant and gets std 1, so it is only centred, never blown up.
@@ -192,7 +192,8 @@ def make_batch(past_states, past_commands, future_commands) -> dict:
         raise DataError(f"make_batch: expected [P, 12], [P, 4], [F, 4] (or each with a leading batch axis), got {shapes}")
     lead = arrays["past_states"].shape[:-2]
     p, f = arrays["past_states"].shape[-2], arrays["future_commands"].shape[-2]
-    expected = {"past_states": lead + (p, STATE_DIM), "past_commands": lead + (p, 4), "future_commands": lead + (f, 4)}
+    expected = {"past_states": lead + (p, STATE_DIM), "past_commands": lead + (p, COMMAND_DIM),
+                "future_commands": lead + (f, COMMAND_DIM)}
     for key, shape in expected.items():
         if arrays[key].shape != shape:
             raise DataError(f"make_batch: {key} has shape {tuple(arrays[key].shape)}, expected {shape} "
