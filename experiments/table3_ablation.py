@@ -16,6 +16,8 @@ and quadtcn's additions (the paper's rows see world-frame states, unanchored):
                             quadtcn's default End2End-TCN)
     bn_l1_anchored_heading_ramp  the default with the fixed anchor ramp, the earlier
                             default (anchor_form="learned" instead of "learned_gain")
+    bn_l1_anchored_heading_integrals  the default with running sums of the future commands as
+                            extra inputs (End2EndConfig.command_integrals=2; off by default)
 Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
 """
 
@@ -41,6 +43,8 @@ ROWS = {
     "bn_l1_anchored_heading": dict(model=dict(anchored=True, frame="heading"), train=dict(loss="l1")),
     "bn_l1_anchored_heading_ramp": dict(model=dict(anchored=True, frame="heading", anchor_form="learned"),
                                         train=dict(loss="l1")),
+    "bn_l1_anchored_heading_integrals": dict(model=dict(anchored=True, frame="heading", command_integrals=2),
+                                             train=dict(loss="l1")),
 }
 
 

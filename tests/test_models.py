@@ -198,9 +198,10 @@ def test_hybrid_teacher_forcing_agrees_with_rollout_first_step(batch):
     assert not np.allclose(free, nominal, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["end2end_tcn", "motor_hybrid"])
-def test_prediction_ignores_future_truth_and_later_commands(name, batch):
-    model = build(name, tiny(name))
+@pytest.mark.parametrize("name,overrides", [("end2end_tcn", {}), ("end2end_tcn", {"command_integrals": 2}),
+                                            ("motor_hybrid", {})], ids=["end2end_tcn", "end2end_tcn-integrals", "motor_hybrid"])
+def test_prediction_ignores_future_truth_and_later_commands(name, overrides, batch):
+    model = build(name, tiny(name, **overrides))
     variables = model.init(jax.random.PRNGKey(0), batch)
     predict = jax.jit(model.predict)
     pred = predict(variables, batch)
@@ -244,6 +245,31 @@ def test_command_jacobians_forward_equals_reverse(batch, name):
     np.testing.assert_allclose(forward, reverse, rtol=1e-4, atol=1e-6)
 
 
+@pytest.mark.parametrize("order", [1, 2])
+def test_command_integrals_are_running_sums_of_the_future(order):
+    """The extra End2End-TCN inputs: zero over the past; over the future the running sums of the
+    commands and their squares divided by F, then (order 2) the running sums of those sums / F."""
+    past, future = 5, 7
+    commands = jax.random.normal(jax.random.PRNGKey(3), (2, past + future, 4))
+    out = np.asarray(end2end.command_integrals(commands, future, order))
+    assert out.shape == (2, past + future, end2end.INTEGRAL_CHANNELS[order])
+    np.testing.assert_array_equal(out[:, :past], 0.0)
+    u = np.asarray(commands[:, past:], np.float64)
+    first = np.cumsum(np.concatenate([u, u * u], axis=-1), axis=1) / future
+    np.testing.assert_allclose(out[:, past:, :8], first, rtol=1e-5, atol=1e-6)
+    if order == 2:
+        np.testing.assert_allclose(out[:, past:, 8:], np.cumsum(first[..., :4], axis=1) / future, rtol=1e-5, atol=1e-6)
+    config = tiny("end2end_tcn", command_integrals=order)
+    assert end2end.input_dim(config) == 16 + end2end.INTEGRAL_CHANNELS[order]
+    variables = build("end2end_tcn", config).init(jax.random.PRNGKey(0), make_batch())
+    stages = {k: v for k, v in variables["params"].items() if k.startswith("stage")}
+    assert sum(leaf.size for leaf in jax.tree.leaves(stages)) == param_count("end2end_tcn", config)
+    with pytest.raises(ConfigError, match="command_integrals"):
+        tiny("end2end_tcn", command_integrals=3)
+    with pytest.raises(ConfigError, match="sg and command_integrals"):
+        tiny("end2end_tcn", command_integrals=order, sg=True)
+
+
 def test_saved_configs_from_before_a_field_existed():
     """LSTMConfig.frame came later with the old behaviour as default: an old model.json loads as
     world frame; End2EndConfig.frame changed the default, so an old file without it is refused."""
@@ -251,6 +277,8 @@ def test_saved_configs_from_before_a_field_existed():
     del lstm_data["frame"]
     assert config_from_dict("lstm_hybrid", lstm_data, complete=True).frame == "world"
     e2e_data = config_to_dict(default_config("end2end_tcn", "tiny"))
+    del e2e_data["command_integrals"]  # came later: models saved before it had none
+    assert config_from_dict("end2end_tcn", e2e_data, complete=True).command_integrals == 0
     del e2e_data["frame"]
     with pytest.raises(ConfigError, match="lacks End2EndConfig field.s. frame"):
         config_from_dict("end2end_tcn", e2e_data, complete=True)

@@ -9,6 +9,7 @@ commands at an intermediate block.
 from __future__ import annotations
 
 import dataclasses
+from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -21,6 +22,9 @@ from .base import Model
 IN_DIM = 16
 OUT_DIM = 6
 ANCHOR_FORMS = ("blend", "residual", "learned", "learned_gain", "integrated")
+# command_integrals order -> extra input channels
+COMMAND_INTEGRAL_ORDERS = (0, 1, 2)
+INTEGRAL_CHANNELS = {0: 0, 1: 8, 2: 12}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -70,6 +74,14 @@ class End2EndConfig:
     # position and heading (quadtcn.models.frames), its velocity output rotated back to the world
     # frame. Default: on the built-in flights it cuts the 0.45 s velocity MSE 2.6x at equal budget (README).
     frame: str = "heading"
+    # Fixed running sums over the future positions of the normalised commands, extra input
+    # channels (zero over the past, each sum divided by F to stay O(1)): integrators the network
+    # does not have to learn. 0: none (the paper's 16 inputs); 1: sums of the commands and of their
+    # squares (rotor thrust is quadratic in the command and body rates integrate the torques), 8
+    # channels; 2: also the sums of the commands' sums (velocity integrates the attitude), 12.
+    command_integrals: int = 0
+    # Fields added later: the value every model saved before them had (models.config_from_dict).
+    SAVED_BEFORE: ClassVar[dict] = {"command_integrals": 0}
 
     def __post_init__(self):
         common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
@@ -78,6 +90,10 @@ class End2EndConfig:
             raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
+        common.check_choice(self.command_integrals, COMMAND_INTEGRAL_ORDERS, "End2EndConfig.command_integrals")
+        if self.sg and self.command_integrals:
+            raise ConfigError("End2EndConfig: sg and command_integrals cannot be combined (the integrals "
+                              "are future-only channels, which sg keeps from the first stage)")
         if self.sg:
             join = self.join_block
             if not 1 <= join < len(self.widths):
@@ -115,10 +131,11 @@ def sized_config(size: str = "8", **overrides) -> End2EndConfig:
 
 def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
     """The TCN stages: one full network, or (before join, after join) when sg."""
+    in_dim = input_dim(config)
     if not config.sg:
-        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM),)
+        return (tcn.TCN(config.tcn_config(config.widths), in_dim, OUT_DIM),)
     j = config.join_block
-    first = tcn.TCN(config.tcn_config(config.widths[:j]), IN_DIM)
+    first = tcn.TCN(config.tcn_config(config.widths[:j]), in_dim)
     second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM)
     return first, second
 
@@ -127,6 +144,23 @@ def param_count(config: End2EndConfig) -> int:
     """Trainable TCN parameters (no allocation); the learned anchor gate adds F x 6 more
     (F x 12 with its learned gain)."""
     return sum(net.param_count() for net in networks(config))
+
+
+def input_dim(config: End2EndConfig) -> int:
+    """Input channels: the augmented sequence's 16 plus the command integrals' (``INTEGRAL_CHANNELS``)."""
+    return IN_DIM + INTEGRAL_CHANNELS[config.command_integrals]
+
+
+def command_integrals(commands: jax.Array, horizon: int, order: int) -> jax.Array:
+    """[B, P+F, INTEGRAL_CHANNELS[order]] running sums over the last ``horizon`` positions of the
+    normalised commands [B, P+F, 4] and of their squares (order >= 1), then of the commands' sums
+    (order 2), each divided by ``horizon``; zero over the past positions."""
+    is_future = (jnp.arange(commands.shape[1]) >= commands.shape[1] - horizon)[None, :, None]
+    terms = jnp.where(is_future, jnp.concatenate([commands, commands * commands], axis=-1), 0.0)
+    sums = jnp.cumsum(terms, axis=1) / horizon
+    if order == 2:
+        sums = jnp.concatenate([sums, jnp.cumsum(sums[..., :4], axis=1) / horizon], axis=-1)
+    return sums
 
 
 def normalized_inputs(batch: dict, norm: dict) -> jax.Array:
@@ -189,6 +223,8 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             batch, norm = frames.batch_to_heading(batch), frames.heading_norm(norm)
         x = normalized_inputs(batch, norm)
         horizon = batch["future_commands"].shape[1]
+        if config.command_integrals:
+            x = jnp.concatenate([x, command_integrals(x[..., 12:IN_DIM], horizon, config.command_integrals)], axis=-1)
         rngs = jax.random.split(rng, len(nets)) if rng is not None else [None] * len(nets)
         stage = lambda i, h: nets[i].apply(  # noqa: E731
             {"params": variables["params"][f"stage_{i}"], "batch_stats": variables["batch_stats"][f"stage_{i}"]},
@@ -198,7 +234,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             is_future = (jnp.arange(x.shape[1]) >= past)[None, :, None]
             first_in = jnp.where(is_future, 0.0, x)
             h, stats0 = stage(0, first_in)
-            future_commands = jnp.where(is_future, x[..., 12:], 0.0)
+            future_commands = jnp.where(is_future, x[..., 12:IN_DIM], 0.0)
             out, stats1 = stage(1, jnp.concatenate([h, future_commands], axis=-1))
             new_stats = {"stage_0": stats0, "stage_1": stats1}
         else:
