@@ -339,11 +339,33 @@ def apply_trunk(config: TCNConfig, params: Params, batch_stats: Params, x: jax.A
         keep = jax.random.bernoulli(drop_keys[i], 1.0 - config.dropout, z.shape)
         return jnp.where(keep, z / (1.0 - config.dropout), 0.0)
 
+    if train and config.batch_norm:
+        params = _stop_pre_norm_bias_gradients(config, params)
     h = _forward(config, params, x, conv, norm, post)
     if not record:
         return h, new_stats
     cache = {"t": jnp.asarray(steps, jnp.int32), "buffers": buffers, "stats": used_stats}
     return h, new_stats, cache
+
+
+def _stop_pre_norm_bias_gradients(config: TCNConfig, params: Params) -> Params:
+    """``params`` with no gradient through the biases added right before batch norm (each block's
+    last convolution, its projection and its skip connection).
+
+    Training batch norm subtracts the batch mean, which cancels those biases: their true gradient
+    is zero, but in float32 it is rounding noise, and Adam scales noise up to full-size steps (they
+    random-walk, and vmapped members drift ~1e-3 from the same seeds trained alone). Initialised at
+    zero and with a zero gradient, they stay zero under AdamW.
+    """
+    last = f"conv_{len(config.dilations) - 1}"
+    out = {}
+    for name, block in params.items():
+        block = dict(block)
+        for part in (last, "proj", "skip"):
+            if part in block:
+                block[part] = dict(block[part], bias=jax.lax.stop_gradient(block[part]["bias"]))
+        out[name] = block
+    return out
 
 
 def ring_length(config: TCNConfig, dilation: int) -> int:

@@ -112,6 +112,29 @@ def test_train_mode_updates_batch_stats_and_dropout_needs_rng():
         net.apply(variables, x, train=True)
 
 
+def test_biases_right_before_batch_norm_get_no_gradient_in_training():
+    """Batch norm cancels the biases added just before it (each block's last convolution, its
+    projection and skip): their training gradient is exactly zero, every other parameter's is not."""
+    config = tcn.TCNConfig(widths=(4, 6, 6, 5), kernel_size=2, dilations=(1, 2), skip_every=2)
+    net = tcn.TCN(config, IN_DIM, 2)
+    variables = jax.jit(net.init)(jax.random.PRNGKey(0))
+    x = inputs(12) * 3 + 1
+
+    def loss(params, train):
+        v = {**variables, "params": params}
+        return jnp.sum(jnp.sin(net.apply(v, x, train=train)[0]))
+
+    grads = jax.jit(jax.grad(loss), static_argnums=1)(variables["params"], True)
+    flat = {jax.tree_util.keystr(k): np.asarray(g) for k, g in jax.tree_util.tree_flatten_with_path(grads)[0]}
+    pre_norm = [k for k in flat if k.endswith("['bias']") and ("conv_1" in k or "proj" in k or "skip" in k)]
+    assert len(pre_norm) == 4 + 3 + 2  # last conv of 4 blocks, 3 width changes (3-4, 4-6, 6-5), skips into blocks 1 and 3
+    for k, g in flat.items():
+        assert (np.all(g == 0.0) if k in pre_norm else np.abs(g).max() > 0), k
+    # without batch norm (or in eval mode) those biases do matter, and get their gradient
+    eval_grads = jax.jit(jax.grad(loss), static_argnums=1)(variables["params"], False)
+    assert np.abs(eval_grads["trunk"]["block_0"]["conv_1"]["bias"]).max() > 0
+
+
 def test_width_for_budget_hits_target():
     make = lambda w: tcn.TCN(tcn.TCNConfig(widths=(w,) * 3), 16, 6)  # noqa: E731
     width = tcn.width_for_budget(50_000, make)

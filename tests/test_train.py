@@ -233,9 +233,25 @@ def test_model_without_params_is_returned_untrained(data):
     assert result.variables["consts"]["norm"]["target_std"].shape == (2, 6)
 
 
+REAL_TCN = end2end.sized_config("tiny", dropout=0.1)
+REAL_OPTIONS = train.TrainConfig(**dict(FAST, epochs=2, max_steps_per_epoch=3, checkpoint_every=2))
+
+
+def test_real_tcn_vmapped_members_equal_separate_runs(data):
+    """End2End-TCN (batch norm, dropout) trained as a vmapped pair equals each seed trained alone,
+    batch statistics included: nothing but float rounding differs (the biases batch norm cancels
+    get no gradient, so Adam cannot blow their rounding noise up)."""
+    fit = lambda seeds: train.fit("end2end_tcn", REAL_TCN, data, REAL_OPTIONS, seeds, progress=False)  # noqa: E731
+    together = fit((0, 1))
+    for k in (0, 1):
+        member = ensemble.member(together.variables, k)
+        alone = ensemble.member(fit((k,)).variables, 0)
+        assert_trees_close(member["params"], alone["params"], atol=1e-6)
+        assert_trees_close(member["batch_stats"], alone["batch_stats"], atol=1e-6)
+
+
 def test_real_tcn_with_dropout_resumes_exactly(data, tmp_path):
-    config = end2end.sized_config("tiny", dropout=0.1)
-    options = train.TrainConfig(**dict(FAST, epochs=2, max_steps_per_epoch=3, checkpoint_every=2))
+    config, options = REAL_TCN, REAL_OPTIONS
     fit = lambda **kw: train.fit("end2end_tcn", config, data, options, (0, 1), progress=False, **kw)  # noqa: E731
     reference = fit()
 
