@@ -200,6 +200,11 @@ def parser(doc: str, quick_help: str) -> argparse.ArgumentParser:
     return p
 
 
+def comma_list(text: str, kind=str) -> tuple:
+    """The non-empty items of a comma-separated flag value, each converted by ``kind``."""
+    return tuple(kind(item) for item in text.split(",") if item)
+
+
 def write_json(path: str | os.PathLike | None, data: dict) -> None:
     if path is None:
         return

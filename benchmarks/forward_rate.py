@@ -102,7 +102,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--batch", type=int, default=BATCH, help="throughput batch size")
     parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
     args = parser.parse_args(argv)
-    out = run(tuple(s for s in args.sizes.split(",") if s), quick=args.quick, calls=args.calls, batch=args.batch,
+    out = run(common.comma_list(args.sizes), quick=args.quick, calls=args.calls, batch=args.batch,
               past=args.past, future=args.future, matmul_n=args.matmul_n)
     print(report(out))
     common.write_json(args.json, out)

@@ -72,8 +72,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--budget", type=float, default=None,
                         help="seconds of timed calls per function, at least 3 calls (default 2, quick 0.5)")
     args = parser.parse_args(argv)
-    models = tuple(m for m in args.models.split(",") if m)
-    out = run(models, quick=args.quick, past=args.past, future=args.future, budget_s=args.budget)
+    out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, budget_s=args.budget)
     print(report(out))
     common.write_json(args.json, out)
     return out

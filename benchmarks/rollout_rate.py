@@ -82,9 +82,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--budget", type=float, default=None,
                         help="seconds of timed calls per case, at least 3 calls (default 4, quick 1)")
     args = parser.parse_args(argv)
-    split = lambda text: tuple(x for x in text.split(",") if x)  # noqa: E731
-    out = run(tuple(int(b) for b in split(args.batches)), quick=args.quick, hybrids=split(args.models),
-              sizes=split(args.sizes), future=args.future, past=args.past, budget_s=args.budget)
+    out = run(common.comma_list(args.batches, int), quick=args.quick, hybrids=common.comma_list(args.models),
+              sizes=common.comma_list(args.sizes), future=args.future, past=args.past, budget_s=args.budget)
     print(report(out))
     common.write_json(args.json, out)
     return out

@@ -123,7 +123,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
     args = parser.parse_args(argv)
     out = run(quick=args.quick, size=args.size, batch_size=args.batch, steps=args.steps,
-              ensemble=tuple(int(k) for k in args.ensemble.split(",") if k), past=args.past, future=args.future,
+              ensemble=common.comma_list(args.ensemble, int), past=args.past, future=args.future,
               matmul_n=args.matmul_n)
     print(report(out))
     common.write_json(args.json, out)

@@ -23,8 +23,8 @@ IN_DIM = 16
 OUT_DIM = 6
 ANCHOR_FORMS = ("blend", "residual", "learned", "learned_gain", "integrated")
 # command_integrals order -> extra input channels
-COMMAND_INTEGRAL_ORDERS = (0, 1, 2)
 INTEGRAL_CHANNELS = {0: 0, 1: 8, 2: 12}
+COMMAND_INTEGRAL_ORDERS = tuple(INTEGRAL_CHANNELS)
 
 
 @dataclasses.dataclass(frozen=True)
