@@ -95,12 +95,17 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
 
 
 def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
-    """Call an experiment's main; a QuadtcnError becomes one line on stderr and exit status 2."""
+    """Call an experiment's main; a QuadtcnError becomes one line on stderr and exit status 2, an
+    interrupt (Ctrl-C, SIGTERM) one line and status 130."""
     try:
         return main(argv)
     except QuadtcnError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:
+        from quadtcn.cli import interrupted
+
+        return interrupted(err)
 
 
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print) -> Setup:

@@ -30,6 +30,14 @@ def main(argv: list[str] | None = None) -> int:
     except QuadtcnError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt as err:
+        return interrupted(err)
+
+
+def interrupted(err: KeyboardInterrupt) -> int:
+    """One line on stderr for Ctrl-C / SIGTERM (what training saved, when it says) and exit status 130."""
+    print(f"interrupted: {err}" if str(err) else "interrupted", file=sys.stderr)
+    return 130
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -60,7 +68,10 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--stride", type=int, default=1, help="steps between training windows (default 1)")
     t.add_argument("--seeds", type=int, default=1, help="ensemble members (default 1)")
     t.add_argument("--seed", type=int, default=0, help="seed of the split and the initialisation")
+    t.add_argument("--learning-rate", type=float, default=1e-3, help="peak AdamW learning rate, cosine decay (default 1e-3)")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
+    t.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
+    t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--data-parallel", default="auto", choices=("auto", "on", "off"),
                    help="shard training over every visible device (auto: when more than one)")
     t.add_argument("--shard", default="batch", choices=("batch", "members"),

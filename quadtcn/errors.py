@@ -15,3 +15,7 @@ class ConfigError(QuadtcnError, ValueError):
 
 class DivergenceError(QuadtcnError, FloatingPointError):
     """A rollout or a training run produced NaN or inf (message names the step)."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Training stopped by SIGINT or SIGTERM at a step boundary; the message says what was saved."""

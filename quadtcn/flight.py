@@ -12,6 +12,7 @@ Targets (what models predict): body_rate (0:3) then vel (3:6).
 from __future__ import annotations
 
 import dataclasses
+from typing import Sequence
 
 import numpy as np
 
@@ -73,18 +74,20 @@ class Flight:
         return np.concatenate([self.t[:, None], self.states, self.u], axis=1)
 
 
-def from_table(name: str, table: np.ndarray, *, source: str | None = None) -> Flight:
+def from_table(name: str, table: np.ndarray, *, source: str | None = None,
+               lines: Sequence[int] | None = None) -> Flight:
     """Build and validate a flight from an [N, 17] array in ``COLUMNS`` order.
 
-    Raises DataError naming ``source`` (file) and the row or column at fault.
+    Raises DataError naming ``source`` (file) and the row or column at fault: "line L" when
+    ``lines`` gives each row's line in a text file (CSV), else "row R" (1-based data row).
     """
     where = source or name
     table = np.asarray(table, dtype=np.float64)
     if table.ndim != 2 or table.shape[1] != len(COLUMNS):
         raise DataError(f"{where}: expected {len(COLUMNS)} columns {','.join(COLUMNS)}, got shape {table.shape}")
-    check_finite(table, COLUMNS, where)
+    check_finite(table, COLUMNS, where, lines)
     t = table[:, 0]
-    dt = check_uniform_time(t, where)
+    dt = check_uniform_time(t, where, lines)
     return Flight(
         name=name,
         t=t,
@@ -97,29 +100,34 @@ def from_table(name: str, table: np.ndarray, *, source: str | None = None) -> Fl
     )
 
 
-def check_finite(table: np.ndarray, columns, where: str) -> None:
-    """Raise DataError naming the first row (1-based data row) and column holding NaN or inf."""
+def row_label(index: int, lines: Sequence[int] | None = None) -> str:
+    """How an error names data row ``index`` (0-based): "line L" of a text file, else "row index+1"."""
+    return f"line {lines[index]}" if lines is not None else f"row {index + 1}"
+
+
+def check_finite(table: np.ndarray, columns, where: str, lines: Sequence[int] | None = None) -> None:
+    """Raise DataError naming the first row (see ``row_label``) and column holding NaN or inf."""
     bad = ~np.isfinite(table)
     if bad.any():
         row, col = np.argwhere(bad)[0]
         value = table[row, col]
-        raise DataError(f"{where}: row {row + 1}, column '{columns[col]}': {value} is not a finite number")
+        raise DataError(f"{where}: {row_label(row, lines)}, column '{columns[col]}': {value} is not a finite number")
 
 
-def check_uniform_time(t: np.ndarray, where: str) -> float:
+def check_uniform_time(t: np.ndarray, where: str, lines: Sequence[int] | None = None) -> float:
     """Return the sample interval; raise DataError if t is not increasing or not uniform (1 %)."""
     if t.shape[0] < 2:
         raise DataError(f"{where}: a flight needs at least 2 samples, got {t.shape[0]}")
     steps = np.diff(t)
     if (steps <= 0).any():
-        row = int(np.argmax(steps <= 0)) + 2
-        raise DataError(f"{where}: row {row}: time stamps not increasing (t={t[row - 1]} after {t[row - 2]})")
+        row = int(np.argmax(steps <= 0)) + 1
+        raise DataError(f"{where}: {row_label(row, lines)}: time stamps not increasing (t={t[row]} after {t[row - 1]})")
     dt = float(np.median(steps))
     off = np.abs(steps - dt) > DT_TOLERANCE * dt
     if off.any():
-        row = int(np.argmax(off)) + 2
+        row = int(np.argmax(off)) + 1
         raise DataError(
-            f"{where}: row {row}: time step {steps[row - 2]:.6g} s differs from the median {dt:.6g} s "
+            f"{where}: {row_label(row, lines)}: time step {steps[row - 1]:.6g} s differs from the median {dt:.6g} s "
             f"by more than {DT_TOLERANCE:.0%} (sampling not uniform)"
         )
     return dt

@@ -183,23 +183,36 @@ def _read_dir(directory: Path) -> Iterator[_Item]:
 def _read_csv(path: Path) -> Flight:
     """One flight from a CSV file with a header row naming (at least) ``COLUMNS``."""
     try:
-        with open(path, newline="", encoding="utf-8-sig") as handle:
-            rows = [row for row in csv.reader(handle) if row and any(cell.strip() for cell in row)]
+        rows, lines = _csv_rows(path)
     except (OSError, UnicodeDecodeError, csv.Error) as error:
         raise DataError(f"{path}: cannot read as CSV ({_one_line(error)})") from None
     if not rows:
         raise DataError(f"{path}: empty file (expected a header row {','.join(COLUMNS)})")
     header = [cell.strip() for cell in rows[0]]
     positions = _column_positions(header, path)
-    body = rows[1:]
-    for number, row in enumerate(body, start=1):
+    body, lines = rows[1:], lines[1:]
+    for row, line in zip(body, lines):
         if len(row) != len(header):
-            raise DataError(f"{path}: row {number} has {len(row)} cells, the header has {len(header)}")
+            raise DataError(f"{path}: line {line} has {len(row)} cells, the header has {len(header)}")
     table = np.empty((len(body), len(COLUMNS)), dtype=np.float64)
     for j, (name, position) in enumerate(zip(COLUMNS, positions)):
         cells = [row[position] for row in body]
-        table[:, j] = _parse_numbers(cells, path, name)
-    return from_table(path.stem, table, source=str(path))
+        table[:, j] = _parse_numbers(cells, path, name, lines)
+    return from_table(path.stem, table, source=str(path), lines=lines)
+
+
+def _csv_rows(path: Path) -> tuple[list[list[str]], list[int]]:
+    """The non-blank rows of a CSV file and the (1-based) file line each starts on."""
+    rows, lines = [], []
+    with open(path, newline="", encoding="utf-8-sig") as handle:
+        reader = csv.reader(handle)
+        start = 1
+        for row in reader:
+            if row and any(cell.strip() for cell in row):
+                rows.append(row)
+                lines.append(start)
+            start = reader.line_num + 1
+    return rows, lines
 
 
 def _column_positions(header: list[str], path: Path) -> list[int]:
@@ -215,17 +228,17 @@ def _column_positions(header: list[str], path: Path) -> list[int]:
     return [header.index(c) for c in COLUMNS]
 
 
-def _parse_numbers(cells: list[str], path: Path, column: str) -> np.ndarray:
-    """[N] float64 from strings; a non-numeric cell raises naming its (1-based data) row."""
+def _parse_numbers(cells: list[str], path: Path, column: str, lines: list[int]) -> np.ndarray:
+    """[N] float64 from strings; a non-numeric cell raises naming its file line."""
     try:
         return np.asarray(cells, dtype=np.str_).astype(np.float64)
     except ValueError:
         pass
-    for number, cell in enumerate(cells, start=1):
+    for cell, line in zip(cells, lines):
         try:
             float(cell)
         except ValueError:
-            raise DataError(f"{path}: row {number}, column '{column}': {cell!r} is not a number") from None
+            raise DataError(f"{path}: line {line}, column '{column}': {cell!r} is not a number") from None
     return np.array([float(cell) for cell in cells], dtype=np.float64)
 
 

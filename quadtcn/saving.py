@@ -168,15 +168,21 @@ class Predictor:
         return self._predict(self.variables, batch)
 
     def _check_geometry(self, batch: Batch) -> None:
-        """DataError unless the batch has the P and F the model was trained with (where saved)."""
+        """DataError unless each window array is [B, steps, channels] with the P and F the model was
+        trained with (where saved)."""
         p, f = self.metadata.get("past_steps"), self.metadata.get("future_steps")
-        if p is None or f is None:
-            return
-        for key, want, what in (("past_states", p, f"past_steps={p}"), ("future_commands", f, f"future_steps={f}"),
-                                ("inputs", p + f, f"past_steps + future_steps={p + f}")):
-            if key in batch and (np.ndim(batch[key]) < 2 or np.shape(batch[key])[1] != want):
-                raise DataError(f"{self.model.name}: trained with {what}, but batch {key} has shape "
-                                f"{tuple(np.shape(batch[key]))} (build windows with the saved past_steps/future_steps)")
+        for key, steps, channels in (("past_states", p, 12), ("past_commands", p, 4), ("future_commands", f, 4),
+                                     ("inputs", None if p is None or f is None else p + f, 16)):
+            if key not in batch:
+                continue
+            shape = tuple(np.shape(batch[key]))
+            want = f"[B, {steps if steps is not None else 'T'}, {channels}]"
+            if len(shape) != 3 or shape[2] != channels:
+                raise DataError(f"{self.model.name}: batch {key} has shape {shape}, expected {want} "
+                                f"(one window needs a leading batch axis; windows.make_batch adds it)")
+            if steps is not None and shape[1] != steps:
+                raise DataError(f"{self.model.name}: batch {key} has shape {shape}, expected {want}: the model was "
+                                f"trained with past_steps={p}, future_steps={f} (build windows with those)")
 
     def __repr__(self) -> str:
         return f"Predictor({self.model.name}, members={self.members})"

@@ -12,12 +12,15 @@ needed to resume a killed run and finish with exactly the parameters of an unint
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import itertools
 import json
 import math
 import os
+import signal
+import threading
 import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
@@ -31,7 +34,7 @@ from tqdm.auto import tqdm
 
 from . import distributed, ensemble
 from . import windows as windows_lib
-from .errors import ConfigError, DataError, DivergenceError
+from .errors import ConfigError, DataError, DivergenceError, Interrupted
 from .flight import TARGET_DIM
 from .models.base import Model, Variables
 
@@ -510,6 +513,9 @@ def fit(
 
     Raises DivergenceError naming the step and member when a loss is NaN or inf (the last good
     checkpoint stays on disk), ConfigError for inconsistent settings or a mismatched checkpoint.
+    SIGINT (Ctrl-C) or SIGTERM during training stops it after the current step: that step is
+    checkpointed (with ``out_dir``) and ``quadtcn.errors.Interrupted`` (a KeyboardInterrupt) is
+    raised; a second signal interrupts at once.
     """
     model = _resolve_model(model, config)
     seeds = _check_seeds(seeds)
@@ -641,6 +647,14 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
     fix_layout, when given, puts the state back in the train step's layout after each epoch's
     validation bookkeeping.
     """
+    with _deferred_interrupts() as interrupted:
+        return _epochs(state, run, train, val, train_step, eval_step, train_config, steps_per_epoch, manager,
+                       identity, progress, callback, load, fix_layout, interrupted)
+
+
+def _epochs(state, run: _Run, train, val, train_step, eval_step, train_config: TrainConfig, steps_per_epoch: int,
+            manager, identity, progress: bool, callback, load, fix_layout, interrupted) -> tuple[dict, _Run]:
+    """``_loop``'s body; ``interrupted()`` names a signal caught since the last step, or None."""
     eval_batch = train_config.eval_batch_size or train_config.batch_size
     started = time.perf_counter()
     seconds_before = run.train_seconds
@@ -666,7 +680,7 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
                 else:
                     rate = (epoch_steps - 1) * train_config.batch_size / max(time.perf_counter() - epoch_start, 1e-9)
                 bar.update(1)
-                bar.set_postfix(loss=f"{loss.mean():.4g}", samples_s=f"{rate:.0f}")
+                bar.set_postfix(loss=f"{loss.mean():.4g}", samples_s=_rate_text(rate))
                 run = run._replace(step_in_epoch=run.step_in_epoch + 1, epoch_loss_sum=loss_sum.tolist(),
                                    train_seconds=seconds_before + time.perf_counter() - started)
                 if run.step_in_epoch == steps_per_epoch:
@@ -676,12 +690,57 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
                         state = fix_layout(state)
                     if run.history[-1]["val_loss"] is not None:
                         bar.set_postfix(loss=f"{run.history[-1]['train_loss']:.4g}",
-                                        val=f"{run.history[-1]['val_loss']:.4g}", samples_s=f"{rate:.0f}")
+                                        val=f"{run.history[-1]['val_loss']:.4g}", samples_s=_rate_text(rate))
                 if manager is not None and (int(state["step"]) % train_config.checkpoint_every == 0 or run.done):
                     _save(manager, state, run, identity)
                 if callback is not None:
                     callback({"step": int(state["step"]), "epoch": epoch + 1, "loss": loss.tolist()})
+                if interrupted() is not None and not run.done:
+                    _stop(manager, state, run, identity, interrupted(), train_config, steps_per_epoch)
     return state, run
+
+
+@contextlib.contextmanager
+def _deferred_interrupts():
+    """While training, SIGINT (Ctrl-C) and SIGTERM (kill, SLURM preemption) only set a flag that
+    the loop reads after each step, so it stops on a step boundary with a checkpoint; a second
+    signal acts at once. Yields a function naming the caught signal, or returning None. Left to
+    Python's defaults outside the main thread, in multi-process runs (every process must join a
+    save) and for a signal the process ignores."""
+    caught: list[str] = []
+    if threading.current_thread() is not threading.main_thread() or jax.process_count() > 1:
+        yield lambda: None
+        return
+
+    def handler(signum, frame):
+        caught.append(signal.Signals(signum).name)
+        signal.signal(signum, previous[signum])
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        if signal.getsignal(sig) is not signal.SIG_IGN:
+            previous[sig] = signal.signal(sig, handler)
+    try:
+        yield lambda: caught[0] if caught else None
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+def _stop(manager, state, run: _Run, identity: dict, signal_name: str, train_config: TrainConfig,
+          steps_per_epoch: int) -> None:
+    """Save the state of the step just finished (with a checkpoint directory) and raise Interrupted."""
+    step, total = int(state["step"]), train_config.epochs * steps_per_epoch
+    if manager is None:
+        raise Interrupted(f"training stopped by {signal_name} at step {step} of {total}; nothing saved (no out_dir)")
+    _save(manager, state, run, identity)
+    raise Interrupted(f"training stopped by {signal_name} at step {step} of {total}; checkpoint saved in "
+                      f"{manager.directory}; run the same command with --resume (resume=True) to continue")
+
+
+def _rate_text(rate: float) -> str:
+    """Samples/s for the progress bar; "..." until a step after the first has been timed."""
+    return "..." if np.isnan(rate) else f"{rate:.0f}"
 
 
 def _check_finite(loss: np.ndarray, step: int, epoch: int, manager) -> None:

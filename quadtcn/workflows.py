@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import NamedTuple
-
 
 from . import readers, sim, windows
 from .flight import Flight, check_same_rate
@@ -70,17 +70,18 @@ def train_command(args) -> int:
     from . import distributed, models, saving, train
 
     info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
-    dataset = load_dataset(args.data, seed=args.seed)
+    dataset = load_dataset(args.data, seed=args.seed, skip_bad=args.skip_bad)
+    for name, reason in dataset.skipped:
+        print(f"skipped {name}: {reason}")
     spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
     data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10))
     config = models.default_config(args.model, size=args.size, dt_s=dataset.dt)
-    train_config = train.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, schedule="cosine", seed=args.seed)
-    from pathlib import Path
-
+    train_config = train.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.learning_rate,
+                                     schedule="cosine", seed=args.seed)
     out = Path(args.out)
     result = train.fit(args.model, config, train.FitData(data.train, data.val, data.norm), train_config,
                        [args.seed * 1000 + i for i in range(args.seeds)], out_dir=out / "checkpoints", resume=args.resume,
-                       progress=info.process_id == 0, data_parallel=args.data_parallel, shard=args.shard)
+                       progress=info.process_id == 0 and not args.no_progress, data_parallel=args.data_parallel, shard=args.shard)
     saving.save(out / "model", result, split=data.split.to_dict(), overwrite=True,
                 extra={"source": dataset.source})
     if info.process_id != 0:

@@ -1,5 +1,8 @@
 """The quadtcn command: simulate, inspect, errors with exit status 2, the experiment alias."""
 
+import os
+import signal
+
 import pytest
 
 from quadtcn import cli, readers
@@ -40,7 +43,7 @@ def test_inspect_names_the_corrupted_file(sim_dir, tmp_path, capsys):
     out = capsys.readouterr().out
     assert "2 flights" in out
     problem = [line for line in out.splitlines() if line.startswith("problem:")]
-    assert len(problem) == 1 and "sim_01.csv" in problem[0] and "garbage" in problem[0] and "row 5" in problem[0]
+    assert len(problem) == 1 and "sim_01.csv" in problem[0] and "garbage" in problem[0] and "line 6" in problem[0]
 
 
 def test_missing_path_is_one_line_and_exit_2(tmp_path, capsys):
@@ -70,3 +73,24 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys):
     assert "| end2end_tcn |" in table and "vel 0.01 s" in table
     # a finished run resumes to the same end without retraining
     assert cli.main(args + ["--resume"]) == 0
+
+
+def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, monkeypatch):
+    from quadtcn import train
+
+    real_fit = train.fit
+
+    def fit_then_ctrl_c(*args, **kwargs):  # a SIGINT during the second step, as from Ctrl-C
+        kwargs["callback"] = lambda info: info["step"] == 2 and os.kill(os.getpid(), signal.SIGINT)
+        return real_fit(*args, **kwargs)
+
+    monkeypatch.setattr(train, "fit", fit_then_ctrl_c)
+    out = tmp_path / "run"
+    args = ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(sim_dir), "--out", str(out),
+            "--past", "16", "--future", "0.2s", "--epochs", "2", "--batch-size", "8", "--stride", "20", "--no-progress"]
+    assert cli.main(args) == 130
+    err = capsys.readouterr().err
+    assert err.startswith("interrupted: training stopped by SIGINT at step 2 of ") and err.count("\n") == 1
+    assert "--resume" in err and not (out / "model").exists()
+    monkeypatch.setattr(train, "fit", real_fit)
+    assert cli.main(args + ["--resume"]) == 0 and (out / "model" / "model.json").exists()

@@ -66,13 +66,13 @@ def test_overwrite_is_atomic_and_leaves_no_temp(tmp_path, make_flight):
 @pytest.mark.parametrize(
     "edit, message",
     [
-        (lambda t: t.__setitem__((4, COLUMNS.index("x")), np.nan), r"bad.csv: row 5, column 'x': nan is not a finite number"),
-        (lambda t: t.__setitem__((2, 16), np.inf), r"bad.csv: row 3, column 'u4': inf is not a finite number"),
-        (lambda t: t.__setitem__((8, 0), t[6, 0]), r"bad.csv: row 9: time stamps not increasing"),
-        (lambda t: t.__setitem__((slice(9, None), 0), t[9:, 0] + 0.003), r"bad.csv: row 10: .*not uniform"),
+        (lambda t: t.__setitem__((4, COLUMNS.index("x")), np.nan), r"bad.csv: line 6, column 'x': nan is not a finite number"),
+        (lambda t: t.__setitem__((2, 16), np.inf), r"bad.csv: line 4, column 'u4': inf is not a finite number"),
+        (lambda t: t.__setitem__((8, 0), t[6, 0]), r"bad.csv: line 10: time stamps not increasing"),
+        (lambda t: t.__setitem__((slice(9, None), 0), t[9:, 0] + 0.003), r"bad.csv: line 11: .*not uniform"),
     ],
 )
-def test_csv_bad_values_name_file_and_row(tmp_path, edit, message):
+def test_csv_bad_values_name_file_and_line(tmp_path, edit, message):
     table = random_table(20)
     edit(table)
     write_table_csv(tmp_path / "bad.csv", table)
@@ -87,7 +87,7 @@ def test_csv_non_numeric_cell(tmp_path):
     cells[COLUMNS.index("pitch")] = "abc"
     lines[3] = ",".join(cells)
     (tmp_path / "bad.csv").write_text("\n".join(lines))
-    with pytest.raises(DataError, match=r"bad.csv: row 3, column 'pitch': 'abc' is not a number$"):
+    with pytest.raises(DataError, match=r"bad.csv: line 4, column 'pitch': 'abc' is not a number$"):
         load_flights(tmp_path)
 
 
@@ -96,7 +96,7 @@ def test_csv_empty_cell(tmp_path):
     text = (tmp_path / "bad.csv").read_text().splitlines()
     text[1] = "," + text[1].split(",", 1)[1]
     (tmp_path / "bad.csv").write_text("\n".join(text))
-    with pytest.raises(DataError, match=r"bad.csv: row 1, column 't': '' is not a number"):
+    with pytest.raises(DataError, match=r"bad.csv: line 2, column 't': '' is not a number"):
         load_flights(tmp_path)
 
 
@@ -117,7 +117,19 @@ def test_csv_ragged_row(tmp_path):
     write_table_csv(tmp_path / "bad.csv", random_table(10))
     with open(tmp_path / "bad.csv", "a") as handle:
         handle.write("1.0,2.0\n")
-    with pytest.raises(DataError, match=r"bad.csv: row 11 has 2 cells, the header has 17"):
+    with pytest.raises(DataError, match=r"bad.csv: line 12 has 2 cells, the header has 17"):
+        load_flights(tmp_path)
+
+
+def test_csv_errors_name_the_file_line_past_blank_lines(tmp_path):
+    write_table_csv(tmp_path / "bad.csv", random_table(10))
+    lines = (tmp_path / "bad.csv").read_text().splitlines()
+    cells = lines[5].split(",")
+    cells[COLUMNS.index("vx")] = "nan"
+    lines[5] = ",".join(cells)
+    lines[2:2] = ["", ""]  # two blank lines before the bad row: it is now on line 8
+    (tmp_path / "bad.csv").write_text("\n".join(lines))
+    with pytest.raises(DataError, match=r"bad.csv: line 8, column 'vx': nan is not a finite number"):
         load_flights(tmp_path)
 
 

@@ -87,11 +87,16 @@ def test_save_load_predicts_identically(data, tmp_path):
     xs, us = batch["past_states"][0], batch["past_commands"][0]
     jac = jax.jacfwd(lambda u: predictor.predict(windows.make_batch(xs, us, u)))(batch["future_commands"][0])
     assert jac.shape == (1, F, 6, F, 4) and np.abs(np.asarray(jac)).max() > 0
-    with pytest.raises(DataError, match="trained with future_steps=4, but batch future_commands has shape"):
+    with pytest.raises(DataError, match=r"batch future_commands has shape \(1, 5, 4\), expected \[B, 4, 4\]: "
+                                        r"the model was trained with past_steps=6, future_steps=4"):
         predictor.predict(windows.make_batch(xs, us, np.zeros((F + 1, 4))))
-    with pytest.raises(DataError, match="trained with past_steps . future_steps=10, but batch inputs"):
+    with pytest.raises(DataError, match=r"batch inputs has shape \(7, 9, 16\), expected \[B, 10, 16\]"):
         predictor.predict({"inputs": batch["inputs"][:, 1:], "future_commands": batch["future_commands"],
                            "last_state": batch["last_state"]})
+    # one window without its batch axis: named as such, not as a P/F mismatch
+    with pytest.raises(DataError, match=r"batch past_states has shape \(6, 12\), expected \[B, 6, 12\] "
+                                        r"\(one window needs a leading batch axis"):
+        predictor.predict({k: v[0] for k, v in batch.items()})
     # a model.json from before a config field existed must not silently pick up its new default
     del meta["config"]["frame"]
     (path / saving.MODEL_FILE).write_text(json.dumps(meta))

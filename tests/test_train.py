@@ -1,6 +1,8 @@
 """The vmapped training loop: learning, member equivalence, resume, divergence, best-on-val, configs."""
 
 import dataclasses
+import os
+import signal
 
 import flax.linen as nn
 import jax
@@ -12,7 +14,7 @@ from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpoin
 
 from conftest import build_flight
 from quadtcn import ensemble, train, windows
-from quadtcn.errors import ConfigError, DivergenceError
+from quadtcn.errors import ConfigError, DivergenceError, Interrupted
 from quadtcn.models import end2end
 from quadtcn.models.base import Model
 
@@ -187,6 +189,26 @@ def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
     assert resumed.best_epoch == reference.best_epoch
     again = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)  # finished: nothing left to do
     assert_trees_close(again.variables, reference.variables, atol=0)
+
+
+def test_ctrl_c_checkpoints_the_step_and_resumes_exactly(data, tmp_path):
+    options = dict(epochs=3, checkpoint_every=4)
+    reference = run(data, seeds=(0, 1), **options)
+    before = signal.getsignal(signal.SIGINT)
+
+    def ctrl_c(info):  # a real SIGINT, as from Ctrl-C, arriving during step 10
+        if info["step"] == 10:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(Interrupted, match=r"stopped by SIGINT at step 10 of 18; checkpoint saved in .*--resume"):
+        run(data, seeds=(0, 1), out_dir=tmp_path, callback=ctrl_c, **options)
+    assert signal.getsignal(signal.SIGINT) is before  # the handler is put back
+    assert ocp.CheckpointManager(tmp_path / train.CHECKPOINT_DIR).latest_step() == 10  # not 8: nothing lost
+    resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
+    assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
+    with pytest.raises(Interrupted, match="at step 3 of 18; nothing saved"):
+        run(data, seeds=(0, 1), callback=lambda info: info["step"] == 3 and os.kill(os.getpid(), signal.SIGTERM),
+            **options)
 
 
 def first_nan_step(train_windows, batch_size, steps_per_epoch, epochs, seed=0):
