@@ -25,6 +25,11 @@ import time
 from pathlib import Path
 from typing import Any, Callable, NamedTuple, Sequence
 
+try:
+    import fcntl
+except ImportError:  # not POSIX: no run lock
+    fcntl = None
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,6 +48,7 @@ LOSSES = ("l1", "l2", "wl2")
 HORIZON_WEIGHTINGS = ("uniform", "linear")
 CHECKPOINT_DIR = "checkpoints"
 RUN_FILE = "run.json"
+LOCK_FILE = "lock"  # held by the run training into out_dir (_run_lock)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -442,6 +448,26 @@ def _manager(out_dir: Path, train_config: TrainConfig) -> ocp.CheckpointManager:
     return ocp.CheckpointManager((out_dir / CHECKPOINT_DIR).absolute(), options=options)
 
 
+@contextlib.contextmanager
+def _run_lock(out_dir: Path):
+    """Hold an exclusive lock on ``out_dir`` (process 0 of a run) so two runs cannot interleave
+    their checkpoints there; the OS drops it when the process ends, so a killed run leaves none."""
+    if jax.process_index() != 0 or fcntl is None:
+        yield
+        return
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / LOCK_FILE, "a") as handle:
+        try:
+            fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            raise ConfigError(f"fit: another training run is using {out_dir} (it holds {out_dir / LOCK_FILE}); "
+                              "wait for it to end or use another out_dir") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
+
+
 def _save(manager, state, run: _Run, identity: dict) -> None:
     step = int(state["step"])
     if manager.latest_step() == step:
@@ -553,8 +579,9 @@ def fit(
         fix_layout = functools.partial(distributed.reshard, shardings=shardings)
     run = _Run(0, 0, [0.0] * k, [], [0] * k, [0] * k, 0.0, False, False)
     identity = _identity(model, train_config, seeds, steps_per_epoch, n_train)
-    manager = None
+    manager, stack = None, contextlib.ExitStack()
     if out_dir is not None:
+        stack.enter_context(_run_lock(Path(out_dir)))
         manager = _manager(Path(out_dir), train_config)
     elif resume:
         raise ConfigError("fit: resume=True needs out_dir")
@@ -578,6 +605,7 @@ def fit(
     finally:
         if manager is not None:
             manager.close()
+        stack.close()
     final = state["best"] if val is not None else {"params": state["params"], "batch_stats": state["batch_stats"]}
     final = {"params": final["params"], "batch_stats": final["batch_stats"], "consts": state["consts"]}
     if placement is not None:  # whole on every device, so every process can read and save it

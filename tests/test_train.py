@@ -211,6 +211,17 @@ def test_ctrl_c_checkpoints_the_step_and_resumes_exactly(data, tmp_path):
             **options)
 
 
+def test_two_runs_cannot_share_an_out_dir(data, tmp_path):
+    import fcntl  # POSIX, as the lock itself
+
+    with open(tmp_path / train.LOCK_FILE, "a") as other_run:  # as another process training there would
+        fcntl.flock(other_run, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        with pytest.raises(ConfigError, match="another training run is using"):
+            run(data, out_dir=tmp_path, epochs=1)
+        assert not (tmp_path / train.CHECKPOINT_DIR).exists()  # refused before touching checkpoints
+    assert run(data, out_dir=tmp_path, epochs=1).history  # free again once the other run ends
+
+
 def first_nan_step(train_windows, batch_size, steps_per_epoch, epochs, seed=0):
     """1-based step whose batch first contains a NaN, or None."""
     for epoch in range(epochs):
