@@ -86,6 +86,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
     e.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
     e.add_argument("--stride", type=int, default=10, help="steps between evaluated windows (default 10)")
+    e.add_argument("--json", help="also write the errors per horizon step (results.json's model entry) to this file")
     e.set_defaults(func=_evaluate)
 
     x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")

@@ -88,7 +88,7 @@ def markdown_table(models: Mapping[str, Mapping], *, dt: float, seconds: Sequenc
     if not models:
         raise ConfigError("markdown_table: no models to tabulate")
     future = len(next(iter(models.values()))["mse_velocity"])
-    steps = horizon_steps(dt, seconds, future)
+    steps = list(dict.fromkeys(horizon_steps(dt, seconds, future)))  # times past the horizon clip to it once
     cols = [(q, k) for k in steps for q in ("velocity", "body_rate")]
     values = {name: [m[f"mse_{q}"][k] for q, k in cols] for name, m in models.items()}
     best = [min(v[i] for v in values.values()) for i in range(len(cols))]

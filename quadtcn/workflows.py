@@ -94,8 +94,9 @@ def train_command(args) -> int:
 def evaluate_command(args) -> int:
     """``quadtcn evaluate``: a saved model's MSE table on a dataset (its test flights with --test-only)."""
     from . import metrics, saving
-    from .evaluate import predict_windows, summarize
     from .errors import DataError
+    from .evaluate import predict_windows, summarize
+    from .train import write_json_atomic
 
     predictor = saving.load(args.model_dir)
     meta = predictor.metadata
@@ -112,7 +113,14 @@ def evaluate_command(args) -> int:
     test = windows.make_windows(flights, spec)
     pred, target, std = predict_windows(predictor.predict_with_spread if predictor.members > 1 else predictor.predict, test)
     entry = summarize(pred, target, std)
-    print(metrics.markdown_table({meta["model_name"] if "model_name" in meta else "model": entry}, dt=dataset.dt,
-                                 extra_columns=()))
+    name = meta.get("model_name", "model")
+    print(metrics.markdown_table({name: entry}, dt=dataset.dt, extra_columns=()))
     print(f"{len(test)} windows from {len(flights)} flights of {dataset.source}")
+    if args.json:
+        record = {"model_dir": str(args.model_dir), "model": name, "source": dataset.source, "dt": dataset.dt,
+                  "flights": [f.name for f in flights], "n_windows": len(test), "stride": args.stride,
+                  "past_steps": spec.past_steps, "future_steps": spec.future_steps, **entry}
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(Path(args.json), record)
+        print(f"wrote {args.json}")
     return 0

@@ -1,5 +1,6 @@
 """The quadtcn command: simulate, inspect, errors with exit status 2, the experiment alias."""
 
+import json
 import os
 import signal
 
@@ -68,9 +69,15 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys):
     assert cli.main(args) == 0
     assert (out / "model" / "model.json").exists()
     capsys.readouterr()
-    assert cli.main(["evaluate", str(out / "model"), "--data", str(sim_dir), "--stride", "50"]) == 0
+    report = tmp_path / "eval" / "errors.json"
+    assert cli.main(["evaluate", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--json", str(report)]) == 0
     table = capsys.readouterr().out
     assert "| end2end_tcn |" in table and "vel 0.01 s" in table
+    record = json.loads(report.read_text())
+    assert record["model"] == "end2end_tcn" and record["future_steps"] == 20 and record["past_steps"] == 16
+    assert len(record["mse_velocity"]) == 20 and len(record["mse_body_rate"]) == 20
+    assert record["n_windows"] > 0 and record["flights"] == ["sim_00", "sim_01", "sim_02"]
+    assert table.splitlines()[0].count("0.20 s") == 2  # 0.45 s and 0.90 s are past F = 20: one column pair
     # a finished run resumes to the same end without retraining
     assert cli.main(args + ["--resume"]) == 0
 
