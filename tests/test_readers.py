@@ -80,13 +80,21 @@ def test_csv_bad_values_name_file_and_line(tmp_path, edit, message):
         load_flights(tmp_path)
 
 
+def write_csv_with_cell(path, row: int, column: str, text: str, blank_lines_at: int | None = None) -> None:
+    """A valid 10-row CSV with data row ``row`` (0-based) of ``column`` replaced by ``text``,
+    optionally with two blank lines inserted before file line ``blank_lines_at`` (0-based)."""
+    write_table_csv(path, random_table(10))
+    lines = path.read_text().splitlines()
+    cells = lines[row + 1].split(",")
+    cells[COLUMNS.index(column)] = text
+    lines[row + 1] = ",".join(cells)
+    if blank_lines_at is not None:
+        lines[blank_lines_at:blank_lines_at] = ["", ""]
+    path.write_text("\n".join(lines))
+
+
 def test_csv_non_numeric_cell(tmp_path):
-    write_table_csv(tmp_path / "bad.csv", random_table(10))
-    lines = (tmp_path / "bad.csv").read_text().splitlines()
-    cells = lines[3].split(",")
-    cells[COLUMNS.index("pitch")] = "abc"
-    lines[3] = ",".join(cells)
-    (tmp_path / "bad.csv").write_text("\n".join(lines))
+    write_csv_with_cell(tmp_path / "bad.csv", 2, "pitch", "abc")
     with pytest.raises(DataError, match=r"bad.csv: line 4, column 'pitch': 'abc' is not a number$"):
         load_flights(tmp_path)
 
@@ -122,13 +130,7 @@ def test_csv_ragged_row(tmp_path):
 
 
 def test_csv_errors_name_the_file_line_past_blank_lines(tmp_path):
-    write_table_csv(tmp_path / "bad.csv", random_table(10))
-    lines = (tmp_path / "bad.csv").read_text().splitlines()
-    cells = lines[5].split(",")
-    cells[COLUMNS.index("vx")] = "nan"
-    lines[5] = ",".join(cells)
-    lines[2:2] = ["", ""]  # two blank lines before the bad row: it is now on line 8
-    (tmp_path / "bad.csv").write_text("\n".join(lines))
+    write_csv_with_cell(tmp_path / "bad.csv", 4, "vx", "nan", blank_lines_at=2)  # the bad row is now on line 8
     with pytest.raises(DataError, match=r"bad.csv: line 8, column 'vx': nan is not a finite number"):
         load_flights(tmp_path)
 
