@@ -36,7 +36,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def interrupted(err: KeyboardInterrupt) -> int:
     """One line on stderr for Ctrl-C / SIGTERM (what training saved, when it says) and exit status 130."""
-    print(f"interrupted: {err}" if str(err) else "interrupted", file=sys.stderr)
+    print(f"interrupted: {err}" if str(err) else
+          "interrupted outside a training step; checkpoints already written resume with --resume", file=sys.stderr)
     return 130
 
 
