@@ -1,9 +1,10 @@
-"""The ``quadtcn`` command: simulate, inspect, train, evaluate, experiment.
+"""The ``quadtcn`` command: simulate, inspect, train, evaluate, predict, experiment.
 
     quadtcn simulate --out flights/ [--flights 54 --seconds 60 --seed 0]
     quadtcn inspect PATH
     quadtcn train --model end2end_tcn --data PATH --out DIR
     quadtcn evaluate DIR --data PATH
+    quadtcn predict DIR --data PATH --out predictions.npz
     quadtcn experiment table1_comparison [flags]
 
 Bad input prints one line ``error: ...`` and exits with status 2.
@@ -90,6 +91,15 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="also write the errors per horizon step (results.json's model entry) to this file")
     e.set_defaults(func=_evaluate)
 
+    r = sub.add_parser("predict", help="write a trained model's predictions for every window of a dataset to an npz")
+    r.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
+    r.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
+    r.add_argument("--out", required=True, help="npz file: flight, t0_row, t0 (s), pred and target [N, F, 6] "
+                   "(p q r rad/s, vx vy vz m/s), spread for ensembles")
+    r.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
+    r.add_argument("--stride", type=int, default=10, help="steps between windows (default 10)")
+    r.set_defaults(func=_predict)
+
     x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")
     x.add_argument("name", choices=EXPERIMENTS)
     return p
@@ -147,6 +157,12 @@ def _evaluate(args) -> int:
     from .workflows import evaluate_command
 
     return evaluate_command(args)
+
+
+def _predict(args) -> int:
+    from .workflows import predict_command
+
+    return predict_command(args)
 
 
 if __name__ == "__main__":

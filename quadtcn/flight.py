@@ -29,6 +29,7 @@ TARGET_DIM = 6
 STATE_COLUMNS = ("roll", "pitch", "yaw", "x", "y", "z", "p", "q", "r", "vx", "vy", "vz")
 COMMAND_COLUMNS = ("u1", "u2", "u3", "u4")
 COLUMNS = ("t",) + STATE_COLUMNS + COMMAND_COLUMNS
+TARGET_COLUMNS = STATE_COLUMNS[6:]  # what the models predict: body rate p q r (rad/s), velocity vx vy vz (m/s)
 # Relative tolerance on the sample interval.
 DT_TOLERANCE = 0.01
 

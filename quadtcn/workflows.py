@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import NamedTuple
 
 from . import readers, sim, windows
-from .flight import Flight, check_same_rate
+from .flight import TARGET_COLUMNS, Flight, check_same_rate
 
 
 class Dataset(NamedTuple):
@@ -91,12 +91,11 @@ def train_command(args) -> int:
     return 0
 
 
-def evaluate_command(args) -> int:
-    """``quadtcn evaluate``: a saved model's MSE table on a dataset (its test flights with --test-only)."""
-    from . import metrics, saving
+def _saved_model_windows(args):
+    """(predictor, dataset, flights, windows) for ``quadtcn evaluate`` / ``predict``: the saved
+    model, the dataset at its sample rate, its test flights with --test-only, windows every --stride."""
+    from . import saving
     from .errors import DataError
-    from .evaluate import predict_windows, summarize
-    from .train import write_json_atomic
 
     predictor = saving.load(args.model_dir)
     meta = predictor.metadata
@@ -110,17 +109,64 @@ def evaluate_command(args) -> int:
         flights = [f for f in flights if f.name in wanted]
         if not flights:
             raise DataError(f"{dataset.source}: none of the model's test flights {sorted(wanted)} are in this dataset")
-    test = windows.make_windows(flights, spec)
-    pred, target, std = predict_windows(predictor.predict_with_spread if predictor.members > 1 else predictor.predict, test)
-    entry = summarize(pred, target, std)
-    name = meta.get("model_name", "model")
+    return predictor, dataset, flights, windows.make_windows(flights, spec)
+
+
+def _predict_all(predictor, test):
+    from .evaluate import predict_windows
+
+    return predict_windows(predictor.predict_with_spread if predictor.members > 1 else predictor.predict, test)
+
+
+def evaluate_command(args) -> int:
+    """``quadtcn evaluate``: a saved model's MSE table on a dataset (its test flights with --test-only)."""
+    from . import metrics
+    from .evaluate import summarize
+    from .train import write_json_atomic
+
+    predictor, dataset, flights, test = _saved_model_windows(args)
+    entry = summarize(*_predict_all(predictor, test))
+    name = predictor.metadata.get("model_name", "model")
     print(metrics.markdown_table({name: entry}, dt=dataset.dt, extra_columns=()))
     print(f"{len(test)} windows from {len(flights)} flights of {dataset.source}")
     if args.json:
         record = {"model_dir": str(args.model_dir), "model": name, "source": dataset.source, "dt": dataset.dt,
                   "flights": [f.name for f in flights], "n_windows": len(test), "stride": args.stride,
-                  "past_steps": spec.past_steps, "future_steps": spec.future_steps, **entry}
+                  "past_steps": test.spec.past_steps, "future_steps": test.spec.future_steps, **entry}
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         write_json_atomic(Path(args.json), record)
         print(f"wrote {args.json}")
+    return 0
+
+
+def predict_command(args) -> int:
+    """``quadtcn predict``: a saved model's predictions for every window of a dataset, to an npz.
+
+    Arrays per window n: flight name, t0_row (row of the last past sample in its flight) and t0
+    (its time, s); pred, target [N, F, 6] in ``TARGET_COLUMNS`` order, step k at row t0_row + 1 + k;
+    spread (member std) for ensembles; plus columns and dt.
+    """
+    import numpy as np
+
+    predictor, dataset, flights, test = _saved_model_windows(args)
+    pred, target, std = _predict_all(predictor, test)
+    local = test.starts - test.offsets[test.flight_ids]  # each window's t0 as a row of its own flight
+    arrays = {
+        "flight": np.asarray(test.flight_names(np.arange(len(test)))),
+        "t0_row": local.astype(np.int64),
+        "t0": np.array([flights[k].t[r] for k, r in zip(test.flight_ids.tolist(), local.tolist())]),
+        "pred": pred.astype(np.float32),
+        "target": target.astype(np.float32),
+        "columns": np.asarray(TARGET_COLUMNS),
+        "dt": np.float64(dataset.dt),
+    }
+    if std is not None:
+        arrays["spread"] = std.astype(np.float32)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_name(out.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    tmp.replace(out)
+    print(f"wrote {len(test)} windows x {test.spec.future_steps} steps from {len(flights)} flights of "
+          f"{dataset.source} to {out}")
     return 0

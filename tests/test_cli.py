@@ -4,6 +4,7 @@ import json
 import os
 import signal
 
+import numpy as np
 import pytest
 
 from quadtcn import cli, readers
@@ -78,6 +79,18 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys):
     assert len(record["mse_velocity"]) == 20 and len(record["mse_body_rate"]) == 20
     assert record["n_windows"] > 0 and record["flights"] == ["sim_00", "sim_01", "sim_02"]
     assert table.splitlines()[0].count("0.20 s") == 2  # 0.45 s and 0.90 s are past F = 20: one column pair
+    # predict: the same windows' predictions, each placed in its flight, reproducing evaluate's errors
+    preds = tmp_path / "preds.npz"
+    assert cli.main(["predict", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--out", str(preds)]) == 0
+    saved = np.load(preds)
+    assert saved["pred"].shape == (record["n_windows"], 20, 6) and list(saved["columns"]) == ["p", "q", "r", "vx", "vy", "vz"]
+    np.testing.assert_allclose(((saved["pred"] - saved["target"])[..., 3:] ** 2).mean(axis=(0, 2)),
+                               record["mse_velocity"], rtol=1e-4)
+    flight = readers.load_flights(sim_dir).flights[1]
+    n = int(np.flatnonzero(saved["flight"] == flight.name)[0])
+    row = int(saved["t0_row"][n])
+    assert saved["t0"][n] == pytest.approx(flight.t[row])
+    np.testing.assert_allclose(saved["target"][n, :, :3], flight.body_rate[row + 1:row + 21], rtol=1e-6)
     # a finished run resumes to the same end without retraining
     assert cli.main(args + ["--resume"]) == 0
 
