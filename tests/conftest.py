@@ -34,3 +34,14 @@ def make_flight():
 def flights(make_flight):
     """Three flights of different lengths at 100 Hz."""
     return [make_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((150, 230, 310))]
+
+
+@pytest.fixture
+def terminal_sigint():
+    """SIGINT raising KeyboardInterrupt, as in a terminal, even when the test run was started in
+    the background (where the shell leaves SIGINT ignored); the previous handler is put back."""
+    import signal
+
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)

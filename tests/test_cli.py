@@ -95,7 +95,7 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys):
     assert cli.main(args + ["--resume"]) == 0
 
 
-def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, monkeypatch):
+def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, monkeypatch, terminal_sigint):
     from quadtcn import train
 
     real_fit = train.fit

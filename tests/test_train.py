@@ -191,7 +191,7 @@ def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
     assert_trees_close(again.variables, reference.variables, atol=0)
 
 
-def test_ctrl_c_checkpoints_the_step_and_resumes_exactly(data, tmp_path):
+def test_ctrl_c_checkpoints_the_step_and_resumes_exactly(data, tmp_path, terminal_sigint):
     options = dict(epochs=3, checkpoint_every=4)
     reference = run(data, seeds=(0, 1), **options)
     before = signal.getsignal(signal.SIGINT)
