@@ -747,7 +747,7 @@ def _deferred_interrupts():
     previous = {}
     for sig in (signal.SIGINT, signal.SIGTERM):
         if signal.getsignal(sig) is not signal.SIG_IGN:
-            previous[sig] = signal.signal(sig, handler)
+            previous[sig] = signal.signal(sig, handler) or signal.SIG_DFL  # None: set outside Python
     try:
         yield lambda: caught[0] if caught else None
     finally:
