@@ -9,15 +9,17 @@ The paper's six rows, all at the comparison size and training budget:
     bn_sg     batch norm + shortened gradient path (future commands join at the middle block), L2
     bn_wl2    batch norm, weighted L2 (body-rate outputs weighted 2x, later horizon steps more: linear)
     bn_l1     batch norm, L1 loss (the paper's final model)
-and quadtcn's additions (the paper's rows see world-frame states, unanchored):
+and quadtcn's additions (the paper's rows see world-frame states, unanchored, with no linear head):
     bn_l1_heading           bn_l1 seeing states in the last state's heading frame (End2EndConfig.frame)
     bn_l1_anchored          bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
     bn_l1_anchored_heading  bn_l1_anchored in the last state's heading frame (End2EndConfig.frame;
-                            quadtcn's default End2End-TCN)
-    bn_l1_anchored_heading_ramp  the default with the fixed anchor ramp, the earlier
+                            the default End2End-TCN before the linear head)
+    bn_l1_anchored_heading_ramp  that with the fixed anchor ramp, the earlier
                             default (anchor_form="learned" instead of "learned_gain")
-    bn_l1_anchored_heading_integrals  the default with running sums of the future commands as
+    bn_l1_anchored_heading_integrals  that with running sums of the future commands as
                             extra inputs (End2EndConfig.command_integrals=2; off by default)
+    bn_l1_anchored_heading_linear  that with a per-step linear path beside the TCN
+                            (End2EndConfig.linear_head): quadtcn's default End2End-TCN
 Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
 """
 
@@ -31,6 +33,8 @@ from . import common, configs
 from .runner import run_model
 
 WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
+# What every row starts from: the paper's End2End-TCN (quadtcn's additions off).
+PAPER_MODEL = dict(anchored=False, frame="world", linear_head=False)
 ROWS = {
     "plain": dict(model=dict(batch_norm=False), train=dict(loss="l2")),
     "bn": dict(model=dict(), train=dict(loss="l2")),
@@ -45,6 +49,8 @@ ROWS = {
                                         train=dict(loss="l1")),
     "bn_l1_anchored_heading_integrals": dict(model=dict(anchored=True, frame="heading", command_integrals=2),
                                              train=dict(loss="l1")),
+    "bn_l1_anchored_heading_linear": dict(model=dict(anchored=True, frame="heading", linear_head=True),
+                                          train=dict(loss="l1")),
 }
 
 
@@ -59,7 +65,7 @@ def main(argv=None) -> int:
     entries = {}
     for row in rows:
         change = ROWS[row]
-        model_config = dataclasses.replace(base_model, **{"anchored": False, "frame": "world", **change["model"]})
+        model_config = dataclasses.replace(base_model, **{**PAPER_MODEL, **change["model"]})
         train_config = dataclasses.replace(base_train, **change["train"])
         outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
         entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}

@@ -270,6 +270,38 @@ def test_command_integrals_are_running_sums_of_the_future(order):
         tiny("end2end_tcn", command_integrals=order, sg=True)
 
 
+def test_linear_head_reads_fixed_causal_features_and_starts_at_zero(batch):
+    """End2EndConfig.linear_head: the features are the running sums, the lagged commands and the
+    last state; an untrained head changes nothing; a trained one never reads later commands."""
+    past, future = 9, 5
+    x = np.asarray(jax.random.normal(jax.random.PRNGKey(4), (2, past + future, 16)))
+    feats = np.asarray(end2end.linear_features(jnp.asarray(x), future))
+    assert feats.shape == (2, future, end2end.LINEAR_FEATURES)
+    u = x[:, past:, 12:16].astype(np.float64)
+    np.testing.assert_allclose(feats[..., :8], np.cumsum(np.concatenate([u, u * u], -1), 1) / future, rtol=1e-5, atol=1e-6)
+    k, lag = 2, 4  # the command lag steps before future step k sits at position past + k - lag
+    np.testing.assert_array_equal(feats[:, k, 8 + 4 * lag:12 + 4 * lag], x[:, past + k - lag, 12:16])
+    np.testing.assert_array_equal(feats[:, 3, -13:-1], x[:, past - 1, :12])
+    np.testing.assert_array_equal(feats[..., -1], 1.0)
+
+    plain = build("end2end_tcn", tiny("end2end_tcn", linear_head=False))
+    model = build("end2end_tcn", tiny("end2end_tcn"))  # on by default
+    variables = model.init(jax.random.PRNGKey(0), batch)
+    assert variables["params"]["linear_head"].shape == (batch["future_commands"].shape[1], end2end.LINEAR_FEATURES, 6)
+    np.testing.assert_allclose(model.predict(variables, batch),
+                               plain.predict(plain.init(jax.random.PRNGKey(0), batch), batch), rtol=1e-6, atol=1e-6)
+    head = jax.random.normal(jax.random.PRNGKey(5), variables["params"]["linear_head"].shape) * 0.1
+    variables = {**variables, "params": {**variables["params"], "linear_head": head}}
+    pred = np.asarray(model.predict(variables, batch))
+    later = batch["future_commands"].copy()
+    later[:, 3:] += 20.0
+    changed = dict(batch, future_commands=later, inputs=batch["inputs"].copy())
+    changed["inputs"][:, -later.shape[1]:, 12:] = later
+    pred2 = np.asarray(model.predict(variables, changed))
+    np.testing.assert_allclose(pred2[:, :3], pred[:, :3], rtol=1e-6, atol=1e-6)
+    assert not np.allclose(pred2[:, 3:], pred[:, 3:])
+
+
 def test_saved_configs_from_before_a_field_existed():
     """LSTMConfig.frame came later with the old behaviour as default: an old model.json loads as
     world frame; End2EndConfig.frame changed the default, so an old file without it is refused."""
@@ -279,6 +311,8 @@ def test_saved_configs_from_before_a_field_existed():
     e2e_data = config_to_dict(default_config("end2end_tcn", "tiny"))
     del e2e_data["command_integrals"]  # came later: models saved before it had none
     assert config_from_dict("end2end_tcn", e2e_data, complete=True).command_integrals == 0
+    del e2e_data["linear_head"]  # likewise
+    assert config_from_dict("end2end_tcn", e2e_data, complete=True).linear_head is False
     del e2e_data["frame"]
     with pytest.raises(ConfigError, match="lacks End2EndConfig field.s. frame"):
         config_from_dict("end2end_tcn", e2e_data, complete=True)

@@ -80,8 +80,15 @@ class End2EndConfig:
     # squares (rotor thrust is quadratic in the command and body rates integrate the torques), 8
     # channels; 2: also the sums of the commands' sums (velocity integrates the attitude), 12.
     command_integrals: int = 0
+    # A linear path beside the TCN: per horizon step k, a learned linear map (zero at start) of
+    # fixed features of the window (``linear_features``: running sums of the future commands and of
+    # their squares up to k, the last LINEAR_LAGS commands up to k, the last state, a constant) added
+    # to the network's output before anchoring. The TCN then learns what is not linear in them.
+    # On by default: on the built-in flights, at 5 epochs, it lowers every 0.01 s / 0.45 s / 0.90 s
+    # error by 12-41 % on two seeds (README, "Linear head"), for F x 53 x 6 more parameters.
+    linear_head: bool = True
     # Fields added later: the value every model saved before them had (models.config_from_dict).
-    SAVED_BEFORE: ClassVar[dict] = {"command_integrals": 0}
+    SAVED_BEFORE: ClassVar[dict] = {"command_integrals": 0, "linear_head": False}
 
     def __post_init__(self):
         common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
@@ -142,7 +149,7 @@ def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
 
 def param_count(config: End2EndConfig) -> int:
     """Trainable TCN parameters (no allocation); the learned anchor gate adds F x 6 more
-    (F x 12 with its learned gain)."""
+    (F x 12 with its learned gain), the linear head F x LINEAR_FEATURES x 6."""
     return sum(net.param_count() for net in networks(config))
 
 
@@ -161,6 +168,25 @@ def command_integrals(commands: jax.Array, horizon: int, order: int) -> jax.Arra
     if order == 2:
         sums = jnp.concatenate([sums, jnp.cumsum(sums[..., :4], axis=1) / horizon], axis=-1)
     return sums
+
+
+LINEAR_LAGS = 8  # commands up to step k the linear head reads
+LINEAR_FEATURES = 8 + 4 * LINEAR_LAGS + 12 + 1
+
+
+def linear_features(x: jax.Array, horizon: int) -> jax.Array:
+    """[B, F, LINEAR_FEATURES] from the normalised augmented sequence ``x`` [B, P+F, >= 16]: per
+    future step k, the sums over future steps <= k of the commands and of their squares (divided
+    by F), the commands at steps k, k-1, .. k-LINEAR_LAGS+1 (past ones where k is small), the last
+    state, and 1."""
+    past = x.shape[1] - horizon
+    commands = x[..., 12:IN_DIM]
+    future = commands[:, past:]
+    sums = jnp.cumsum(jnp.concatenate([future, future * future], axis=-1), axis=1) / horizon
+    lags = [commands[:, past - i:past + horizon - i] for i in range(LINEAR_LAGS)]
+    last = jnp.broadcast_to(x[:, past - 1:past, :12], (x.shape[0], horizon, 12))
+    ones = jnp.ones((x.shape[0], horizon, 1), x.dtype)
+    return jnp.concatenate([sums, *lags, last, ones], axis=-1)
 
 
 def normalized_inputs(batch: dict, norm: dict) -> jax.Array:
@@ -212,6 +238,8 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             params["anchor_logit"] = jnp.zeros(gate_shape, jnp.float32)
         if config.anchored and config.anchor_form == "learned_gain":
             params["anchor_log_gain"] = jnp.zeros(gate_shape, jnp.float32)
+        if config.linear_head:
+            params["linear_head"] = jnp.zeros((gate_shape[0], LINEAR_FEATURES, OUT_DIM), jnp.float32)
         stats = {f"stage_{i}": v["batch_stats"] for i, v in enumerate(parts)}
         return common.make_variables(params, stats, {"norm": norm})
 
@@ -241,6 +269,8 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             out, stats0 = stage(0, x)
             new_stats = {"stage_0": stats0}
         pred = out[:, -horizon:]
+        if config.linear_head:
+            pred = pred + jnp.einsum("bfd,fdo->bfo", linear_features(x, horizon), variables["params"]["linear_head"])
         if config.anchored:
             last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
             pred = anchor(config, pred, last, variables["params"])
