@@ -14,8 +14,9 @@ LEARNING_RATE = {"physics_sysid": 3e-3}
 # art, the comparison its headline is about) get the budget's epochs: a cap decides that ranking
 # (README: LSTM-Hybrid capped at 800 steps trailed End2End-TCN at 0.45 s, given the same epochs it
 # leads). The TCN hybrids (slow sequential rollouts) and physics_sysid are capped in steps to fit
-# the 15 minutes; table1's ``--equal-epochs`` lifts the caps.
-QUICK_STEP_CAP = {"motor_hybrid": 600, "accel_error_hybrid": 600, "combined_hybrid": 600, "physics_sysid": 300}
+# the 15 minutes (600 / 300 until End2End-TCN's linear head, which left too little margin on a
+# slower host); table1's ``--equal-epochs`` lifts the caps.
+QUICK_STEP_CAP = {"motor_hybrid": 480, "accel_error_hybrid": 480, "combined_hybrid": 480, "physics_sysid": 240}
 
 
 def model_config(name: str, budget: Budget, dt: float):
