@@ -283,6 +283,10 @@ def test_linear_head_reads_fixed_causal_features_and_starts_at_zero(batch):
     np.testing.assert_array_equal(feats[:, k, 8 + 4 * lag:12 + 4 * lag], x[:, past + k - lag, 12:16])
     np.testing.assert_array_equal(feats[:, 3, -13:-1], x[:, past - 1, :12])
     np.testing.assert_array_equal(feats[..., -1], 1.0)
+    short = np.asarray(end2end.linear_features(jnp.asarray(x[:, past - 3:]), future))  # P = 3 < LINEAR_LAGS
+    np.testing.assert_array_equal(short[:, 0, 8 + 4 * 3:8 + 4 * 4], x[:, past - 3, 12:16])  # the oldest past command
+    np.testing.assert_array_equal(short[:, 0, 8 + 4 * 4:], np.concatenate([np.zeros((2, 4 * 4)), x[:, past - 1, :12],
+                                                                           np.ones((2, 1))], axis=1))
 
     plain = build("end2end_tcn", tiny("end2end_tcn", linear_head=False))
     model = build("end2end_tcn", tiny("end2end_tcn"))  # on by default

@@ -177,13 +177,15 @@ LINEAR_FEATURES = 8 + 4 * LINEAR_LAGS + 12 + 1
 def linear_features(x: jax.Array, horizon: int) -> jax.Array:
     """[B, F, LINEAR_FEATURES] from the normalised augmented sequence ``x`` [B, P+F, >= 16]: per
     future step k, the sums over future steps <= k of the commands and of their squares (divided
-    by F), the commands at steps k, k-1, .. k-LINEAR_LAGS+1 (past ones where k is small), the last
-    state, and 1."""
+    by F), the commands at steps k, k-1, .. k-LINEAR_LAGS+1 (past ones where k is small; zero,
+    the mean, before a past shorter than LINEAR_LAGS), the last state, and 1."""
     past = x.shape[1] - horizon
     commands = x[..., 12:IN_DIM]
     future = commands[:, past:]
     sums = jnp.cumsum(jnp.concatenate([future, future * future], axis=-1), axis=1) / horizon
-    lags = [commands[:, past - i:past + horizon - i] for i in range(LINEAR_LAGS)]
+    padded = jnp.pad(commands, ((0, 0), (LINEAR_LAGS, 0), (0, 0)))  # zeros (the mean) before a short past
+    start = LINEAR_LAGS + past
+    lags = [padded[:, start - i:start + horizon - i] for i in range(LINEAR_LAGS)]
     last = jnp.broadcast_to(x[:, past - 1:past, :12], (x.shape[0], horizon, 12))
     ones = jnp.ones((x.shape[0], horizon, 1), x.dtype)
     return jnp.concatenate([sums, *lags, last, ones], axis=-1)
