@@ -431,7 +431,7 @@ def write_csv(flights: list[Flight], directory) -> list[Path]:
         lines = [",".join(COLUMNS)]
         lines += [",".join(map(repr, row)) for row in flight.table().tolist()]
         target = directory / f"{flight.name}.csv"
-        _atomic_write(target, lambda handle, lines=lines: handle.write(("\n".join(lines) + "\n").encode()))
+        atomic_write(target, lambda handle, lines=lines: handle.write(("\n".join(lines) + "\n").encode()))
         paths.append(target)
     return paths
 
@@ -446,7 +446,7 @@ def write_npz(flights: list[Flight], path) -> Path:
         for j, column in enumerate(COLUMNS):
             arrays[f"{flight.name}/{column}"] = table[:, j]
     path.parent.mkdir(parents=True, exist_ok=True)
-    _atomic_write(path, lambda handle: np.savez(handle, **arrays))
+    atomic_write(path, lambda handle: np.savez(handle, **arrays))
     return path
 
 
@@ -462,8 +462,9 @@ def _check_names(flights: list[Flight]) -> None:
         seen.add(flight.name)
 
 
-def _atomic_write(target: Path, write: Callable) -> None:
-    """Write through a temporary file in the same folder, then rename over ``target``."""
+def atomic_write(target: Path, write: Callable) -> None:
+    """Write through a temporary file in the same folder, then rename over ``target``; write(handle)
+    gets the binary file. On any failure the temporary file is removed and ``target`` untouched."""
     fd, temp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as handle:

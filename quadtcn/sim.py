@@ -18,7 +18,6 @@ import functools
 import hashlib
 import json
 import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import NamedTuple
@@ -27,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import physics
+from . import physics, readers
 from .errors import ConfigError, DivergenceError
 from .flight import Flight
 from .params import COMMAND_MAX, hover_command, nominal_params
@@ -504,11 +503,4 @@ def builtin_flights(config: SimConfig = SimConfig(), *, cache_dir: str | os.Path
 def write_cache(path: Path, **arrays: np.ndarray) -> None:
     """Write an npz atomically (temp file in the same folder, then os.replace)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.stem, suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            np.savez(f, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    readers.atomic_write(path, lambda handle: np.savez(handle, **arrays))

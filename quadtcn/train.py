@@ -579,14 +579,13 @@ def fit(
         fix_layout = functools.partial(distributed.reshard, shardings=shardings)
     run = _Run(0, 0, [0.0] * k, [], [0] * k, [0] * k, 0.0, False, False)
     identity = _identity(model, train_config, seeds, steps_per_epoch, n_train)
-    manager, stack = None, contextlib.ExitStack()
-    if out_dir is not None:
-        stack.enter_context(_run_lock(Path(out_dir)))
-        manager = _manager(Path(out_dir), train_config)
-    elif resume:
+    if out_dir is None and resume:
         raise ConfigError("fit: resume=True needs out_dir")
-    try:
-        if manager is not None:
+    with contextlib.ExitStack() as stack:  # closes, in reverse: signal handlers, checkpoints, the run lock
+        manager = None
+        if out_dir is not None:
+            stack.enter_context(_run_lock(Path(out_dir)))
+            manager = stack.enter_context(contextlib.closing(_manager(Path(out_dir), train_config)))
             if manager.latest_step() is not None:
                 if not resume:
                     raise ConfigError(f"fit: {manager.directory} already holds checkpoints; "
@@ -601,11 +600,7 @@ def fit(
                                lambda state, batch: train_step(state, batch, target_std, weights),
                                lambda variables, batch, mask: eval_step(variables, batch, mask, target_std, weights),
                                train_config, steps_per_epoch, manager, identity, progress, callback,
-                               load=load, fix_layout=fix_layout)
-    finally:
-        if manager is not None:
-            manager.close()
-        stack.close()
+                               load=load, fix_layout=fix_layout, interrupted=stack.enter_context(_deferred_interrupts()))
     final = state["best"] if val is not None else {"params": state["params"], "batch_stats": state["batch_stats"]}
     final = {"params": final["params"], "batch_stats": final["batch_stats"], "consts": state["consts"]}
     if placement is not None:  # whole on every device, so every process can read and save it
@@ -668,21 +663,15 @@ def _sharded_rows(rows: Callable[[slice], Any], global_rows: int, *, sharding) -
 
 
 def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: TrainConfig, steps_per_epoch: int,
-          manager, identity, progress: bool, callback, *, load=_host_rows, fix_layout=None) -> tuple[dict, _Run]:
+          manager, identity, progress: bool, callback, *, load=_host_rows, fix_layout=None,
+          interrupted=lambda: None) -> tuple[dict, _Run]:
     """Run epochs from ``run.epoch`` / ``run.step_in_epoch`` until done, checkpointing on the way.
 
     load(rows, n) builds a batch of n windows from rows(slice) (``_host_rows`` or ``_sharded_rows``);
     fix_layout, when given, puts the state back in the train step's layout after each epoch's
-    validation bookkeeping.
+    validation bookkeeping; interrupted() names a signal caught since the last step, or None
+    (``_deferred_interrupts``): the loop then saves that step and raises Interrupted.
     """
-    with _deferred_interrupts() as interrupted:
-        return _epochs(state, run, train, val, train_step, eval_step, train_config, steps_per_epoch, manager,
-                       identity, progress, callback, load, fix_layout, interrupted)
-
-
-def _epochs(state, run: _Run, train, val, train_step, eval_step, train_config: TrainConfig, steps_per_epoch: int,
-            manager, identity, progress: bool, callback, load, fix_layout, interrupted) -> tuple[dict, _Run]:
-    """``_loop``'s body; ``interrupted()`` names a signal caught since the last step, or None."""
     eval_batch = train_config.eval_batch_size or train_config.batch_size
     started = time.perf_counter()
     seconds_before = run.train_seconds

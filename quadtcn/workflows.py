@@ -150,11 +150,10 @@ def predict_command(args) -> int:
 
     predictor, dataset, flights, test = _saved_model_windows(args)
     pred, target, std = _predict_all(predictor, test)
-    local = test.starts - test.offsets[test.flight_ids]  # each window's t0 as a row of its own flight
     arrays = {
         "flight": np.asarray(test.flight_names(np.arange(len(test)))),
-        "t0_row": local.astype(np.int64),
-        "t0": np.array([flights[k].t[r] for k, r in zip(test.flight_ids.tolist(), local.tolist())]),
+        "t0_row": (test.starts - test.offsets[test.flight_ids]).astype(np.int64),  # a row of its own flight
+        "t0": np.concatenate([f.t for f in flights])[test.starts],  # windows index the flights back to back
         "pred": pred.astype(np.float32),
         "target": target.astype(np.float32),
         "columns": np.asarray(TARGET_COLUMNS),
@@ -164,9 +163,7 @@ def predict_command(args) -> int:
         arrays["spread"] = std.astype(np.float32)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    tmp.replace(out)
+    readers.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
     print(f"wrote {len(test)} windows x {test.spec.future_steps} steps from {len(flights)} flights of "
           f"{dataset.source} to {out}")
     return 0
