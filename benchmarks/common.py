@@ -149,7 +149,7 @@ def synthetic_batch(batch: int, past: int = PAST_STEPS, future: int = FUTURE_STE
 
     Speed does not depend on the values; they are kept physical so rollouts stay finite.
     """
-    from quadtcn import params as qparams
+    from quadtcn import vehicles
 
     rng = np.random.default_rng(seed)
     steps = past + future
@@ -158,7 +158,7 @@ def synthetic_batch(batch: int, past: int = PAST_STEPS, future: int = FUTURE_STE
     states[..., 3:6] = rng.normal(0, 1.0, (batch, steps, 3))
     states[..., 6:9] = rng.normal(0, 0.2, (batch, steps, 3))
     states[..., 9:12] = rng.normal(0, 0.3, (batch, steps, 3))
-    hover = float(qparams.hover_command(qparams.nominal_params()))
+    hover = vehicles.PELICAN.hover_command()
     commands = (hover + rng.normal(0, 2.0, (batch, steps, 4))).astype(np.float32)
     inputs = np.concatenate([states, commands], axis=2)
     inputs[:, past:, :12] = 0.0

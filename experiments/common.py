@@ -14,7 +14,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from quadtcn import sim, windows, workflows
+from quadtcn import identify, sim, vehicles, windows, workflows
 from quadtcn.errors import ConfigError, QuadtcnError
 
 BUDGETS = ("quick", "paper", "test")
@@ -71,6 +71,13 @@ class Setup(NamedTuple):
     truth_test: windows.Windows | None  # noise-free test windows (built-in flights only)
     sim_config: sim.SimConfig | None = None  # the built-in flights' simulator settings (None with --data)
     plant: dict | None = None  # built-in flights: name -> sim.PlantTrace, the hidden plant states
+    groups: dict | None = None  # flight name -> group; the split holds out whole groups
+    vehicle: vehicles.Vehicle = vehicles.PELICAN  # the vehicle named by --vehicle (nominal physics)
+    fit: identify.Fit | None = None  # stage-1 identification from it on the training flights
+
+    def vehicle_for(self, model_name: str) -> vehicles.Vehicle | None:
+        """The vehicle ``model_name`` integrates (``workflows.vehicle_for``)."""
+        return workflows.vehicle_for(model_name, self.vehicle, self.fit.vehicle if self.fit else self.vehicle)
 
 
 def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
@@ -87,7 +94,14 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, help="override the budget's epochs for End2End-TCN and LSTM-Hybrid (every learned model in the paper "
                         "budget or with table1's --equal-epochs)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split, the synthetic flights and the initialisation")
-    p.add_argument("--test-flights", help="comma-separated flight names to hold out as test (default: ~10%% by seed)")
+    p.add_argument("--test-flights", help="comma-separated flight or group names to hold out as test (a flight pulls in "
+                   "its whole group; default: ~10%% of the groups by seed)")
+    p.add_argument("--split-by", metavar="REGEX", help="group flights equal once the first match is removed "
+                   "('_rep[0-9]+': the repetitions of a trajectory); segments of one log are always one group")
+    p.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
+    p.add_argument("--vehicle", help="a preset (pelican, crazyflie, generic) or a vehicle TOML file: nominal physics "
+                   "integrates it, physics_sysid and the hybrids start from its least-squares fit on the training "
+                   "flights (default: pelican for the built-in flights, generic with --data)")
     p.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
     p.add_argument("--resume", action="store_true", help="continue the interrupted run in --out from its checkpoints")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
@@ -111,25 +125,36 @@ def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print) -> Setup:
     """Load the data, split by flight, build windows and the output folder."""
     budget = BUDGET_SETTINGS[args.budget]
+    given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
     sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
     if not args.data:
         log(f"data: built-in synthetic flights ({sim_config.n_flights} x {sim_config.seconds:.0f} s, "
             f"seed {sim_config.seed}; cached after the first run)")
-    dataset = workflows.load_dataset(args.data, seed=args.seed, sim_config=sim_config, skip_bad=args.skip_bad)
+    dataset = workflows.load_dataset(args.data, seed=args.seed, sim_config=sim_config, skip_bad=args.skip_bad,
+                                     column_map=args.column_map)
     for name, reason in dataset.skipped:
         log(f"skipped {name}: {reason}")
+    for note in dataset.notes:
+        log(f"note: {note}")
     spec = windows.WindowSpec(past_steps=windows.parse_steps(args.past, dataset.dt),
                               future_steps=windows.parse_steps(args.future, dataset.dt))
     test_names = args.test_flights.split(",") if args.test_flights else None
     data = workflows.prepare(dataset, spec, seed=args.seed, test_names=test_names, train_stride=budget.train_stride,
-                             eval_stride=budget.test_stride, max_train_windows=budget.max_train_windows)
+                             eval_stride=budget.test_stride, max_train_windows=budget.max_train_windows,
+                             split_by=args.split_by)
+    for note in data.notes:
+        log(f"note: {note}")
+    fit = workflows.identify_vehicle(dataset, data.split, given)
+    log(f"vehicle: {given.name}; least squares on the training flights: R^2 "
+        + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items()) + f", motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
     out_dir = Path(args.out or f"runs/{experiment}-{_dt.datetime.now():%Y%m%d-%H%M%S}")
     out_dir.mkdir(parents=True, exist_ok=True)
     log(f"data: {dataset.source}: {len(dataset.flights)} flights at {1 / dataset.dt:.0f} Hz; "
         f"P={spec.past_steps}, F={spec.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
         f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
     return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
-                 data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant)
+                 data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant, data.groups,
+                 given, fit)
 
 
 def dataset_record(setup: Setup) -> dict:
@@ -140,10 +165,20 @@ def dataset_record(setup: Setup) -> dict:
         "train_flights": list(setup.split.train),
         "val_flights": list(setup.split.val),
         "test_flights": list(setup.split.test),
+        **_group_record(setup),
         "n_train_windows": len(setup.train),
         "n_test_windows": len(setup.test),
         "test_stride": setup.budget.test_stride,
     }
+
+
+def _group_record(setup: Setup) -> dict:
+    """The "groups" entry ({group: [flight names]}) and "group_split" ({part: [groups]}); empty without groups."""
+    if not setup.groups:
+        return {}
+    parts = {part: list(dict.fromkeys(setup.groups[n] for n in getattr(setup.split, part)))
+             for part in ("train", "val", "test")}
+    return {"groups": windows.groups_listing(setup.groups), "group_split": parts}
 
 
 def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
@@ -154,6 +189,10 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
         "dataset": dataset_record(setup),
         "past_steps": setup.spec.past_steps,
         "future_steps": setup.spec.future_steps,
+        "vehicle": vehicles.to_dict(setup.vehicle),
+        "identified_vehicle": vehicles.to_dict(setup.fit.vehicle) if setup.fit else None,
+        "identification": {"r2": setup.fit.r2, "delay_steps": setup.fit.delay_steps, "tau_s": setup.fit.tau_s,
+                           "samples": setup.fit.samples} if setup.fit else None,
         "models": entries,
     }
 

@@ -19,9 +19,9 @@ LEARNING_RATE = {"physics_sysid": 3e-3}
 QUICK_STEP_CAP = {"motor_hybrid": 480, "accel_error_hybrid": 480, "combined_hybrid": 480, "physics_sysid": 240}
 
 
-def model_config(name: str, budget: Budget, dt: float):
-    """The config of ``name`` for a budget, integrating at the dataset's sample interval."""
-    return models.default_config(name, size=budget.end2end_size, dt_s=dt)
+def model_config(name: str, budget: Budget, dt: float, vehicle=None):
+    """The config of ``name`` for a budget, integrating ``vehicle`` at the dataset's sample interval."""
+    return models.default_config(name, size=budget.end2end_size, dt_s=dt, vehicle=vehicle)
 
 
 def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None, *,
@@ -48,6 +48,6 @@ def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None
 
 def for_model(name: str, setup: Setup):
     """(model config, TrainConfig) of ``name`` in an experiment's setup."""
-    return (model_config(name, setup.budget, setup.dt),
+    return (model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)),
             train_config(name, setup.budget, setup.args.seed, getattr(setup.args, "epochs", None),
                          capped=not getattr(setup.args, "equal_epochs", False)))

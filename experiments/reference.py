@@ -24,7 +24,7 @@ MODELS = ("hold", "physics")
 
 def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     """Evaluate a predictor with no trainable parameters on the test windows."""
-    model = models.build(name, configs.model_config(name, setup.budget, setup.dt))
+    model = models.build(name, configs.model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)))
     example = gather(setup.test, np.arange(2))
     variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
     predict = jax.jit(lambda b: model.predict(variables, b))

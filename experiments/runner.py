@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from quadtcn import ensemble, metrics, models, saving, train
+from quadtcn import ensemble, metrics, models, saving, train, vehicles
 from quadtcn.evaluate import predict_windows, summarize
 
 from .common import Setup
@@ -45,7 +45,7 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     result = train.fit(model, None, data, train_config, seeds, out_dir=ckpt_dir, resume=resume,
                        progress=not setup.args.no_progress)
     saving.save(save_dir, result, split=setup.split.to_dict(), overwrite=True,
-                extra={"source": setup.source})
+                extra={"source": setup.source, "vehicle": vehicles.to_dict(setup.vehicle_for(name) or setup.vehicle)})
     predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
     start = time.perf_counter()
     pred, target, std = predict_windows(predict, setup.test)

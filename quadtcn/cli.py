@@ -18,6 +18,7 @@ import sys
 
 from .errors import QuadtcnError
 
+VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
 EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures")
 
 
@@ -56,6 +57,7 @@ def _parser() -> argparse.ArgumentParser:
 
     i = sub.add_parser("inspect", help="summarise a dataset and report every problem found")
     i.add_argument("path", help="CSV folder, .npz file or folder, or the Pelican .mat")
+    i.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
     i.set_defaults(func=_inspect)
 
     t = sub.add_parser("train", help="train one model and save it to a directory")
@@ -73,6 +75,10 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--learning-rate", type=float, default=1e-3, help="peak AdamW learning rate, cosine decay (default 1e-3)")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     t.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
+    t.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
+    t.add_argument("--split-by", metavar="REGEX", help="hold out whole groups: flights equal once the first match "
+                   "is removed ('_rep[0-9]+': the repetitions of a trajectory) are one group")
+    t.add_argument("--vehicle", help=VEHICLE_HELP)
     t.add_argument("--no-progress", action="store_true", help="no progress bars")
     t.add_argument("--data-parallel", default="auto", choices=("auto", "on", "off"),
                    help="shard training over every visible device (auto: when more than one)")
@@ -87,6 +93,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
     e.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
     e.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
+    e.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
     e.add_argument("--stride", type=int, default=10, help="steps between evaluated windows (default 10)")
     e.add_argument("--json", help="also write the errors per horizon step (results.json's model entry) to this file")
     e.set_defaults(func=_evaluate)
@@ -97,8 +104,24 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, help="npz file: flight, t0_row, t0 (s), pred and target [N, F, 6] "
                    "(p q r rad/s, vx vy vz m/s), spread for ensembles")
     r.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
+    r.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
     r.add_argument("--stride", type=int, default=10, help="steps between windows (default 10)")
     r.set_defaults(func=_predict)
+
+    d = sub.add_parser("identify", help="identify a vehicle from the training flights and write it as TOML",
+                       description="Stage 1: least squares on the training flights (no good guess needed); stage 2: "
+                       "the gradient fit through the rollout (physics_sysid). Only thrust per unit mass and torque per "
+                       "unit inertia are identifiable: the start vehicle's mass and arm length are kept.")
+    d.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
+    d.add_argument("--vehicle", default="generic", help="start vehicle: preset or TOML file (default generic)")
+    d.add_argument("--out", required=True, help="vehicle TOML file to write")
+    d.add_argument("--steps", type=int, default=300, help="gradient steps of stage 2 (0: least squares only; default 300)")
+    d.add_argument("--past", default="0.64s", help="past window of the stage-2 windows: steps or seconds")
+    d.add_argument("--future", default="0.90s", help="horizon of the stage-2 loss and the report: steps or seconds")
+    d.add_argument("--seed", type=int, default=0, help="seed of the split")
+    d.add_argument("--split-by", metavar="REGEX", help="hold out whole groups (see train)")
+    d.add_argument("--column-map", help="TOML column map for CSV logs")
+    d.set_defaults(func=_identify)
 
     x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")
     x.add_argument("name", choices=EXPERIMENTS)
@@ -133,18 +156,48 @@ def _simulate(args) -> int:
 
 
 def _inspect(args) -> int:
-    from . import readers
+    from . import logs, readers
 
-    result = readers.load_flights(args.path, skip_bad=True)
-    print(f"{result.source}: {len(result.flights)} flights at {1 / result.dt:.4g} Hz (dt {result.dt:.6g} s)")
+    result = readers.load_flights(args.path, skip_bad=True, column_map=args.column_map)
+    logs_read = len(set(result.origin.values()))
+    print(f"{result.source}: {len(result.flights)} flights at {1 / result.dt:.4g} Hz (dt {result.dt:.6g} s) "
+          f"from {logs_read} logs")
     for f in result.flights:
         print(f"  {f.name}: {len(f)} samples, {f.duration_s:.2f} s")
     print("channel ranges:")
     for channel, (lo, hi) in readers.channel_ranges(result.flights).items():
         print(f"  {channel:>6}: {lo:12.5g} .. {hi:12.5g}")
+    if result.notes:
+        print(f"left out or cut ({len(result.notes)} notes: copies, idle rows, out-of-range rows, gaps, segments):")
+    for note in result.notes:
+        print(f"  {note}")
+    for line in logs.body_rate_report(args.path, column_map=args.column_map):
+        print(line)
     for name, reason in result.skipped:
         print(f"problem: {reason}")
     return 2 if result.skipped else 0
+
+
+def _identify(args) -> int:
+    from . import vehicles
+    from .workflows import identify_run
+
+    report = identify_run(args)
+    for note in report["notes"]:
+        print(f"note: {note}")
+    fit = report["fit"]
+    print(f"least squares on {fit.samples} samples: R^2 " + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items())
+          + f"; motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
+    for key, value in vehicles.identifiable(report["vehicle"]).items():
+        print(f"{key}: " + ", ".join(f"{x:.6g}" for x in value))
+    v = report["vehicle"]
+    print(f"command range {v.command_range[0]:g} .. {v.command_range[1]:g}, hover command {v.hover_command():.6g}, "
+          f"rotors at {v.rotor_angles_deg} deg, spin {v.spin}")
+    for stage, errors in report["errors"].items():
+        print(f"{stage}: " + "; ".join(f"{q} MSE step 1 {e[0]:.4g} (hold {e[1]:.4g}), step {report['future_steps']} "
+                                       f"{e[2]:.4g} (hold {e[3]:.4g})" for q, e in errors.items()))
+    print(f"wrote {args.out}")
+    return 0
 
 
 def _train(args) -> int:

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .errors import ConfigError, DivergenceError
-from .params import COMMAND_MAX
+from .vehicles import GRAVITY, Vehicle
 
 Params = dict[str, jax.Array]
 
@@ -59,37 +59,101 @@ def body_rates(euler: jax.Array, euler_rate: jax.Array) -> jax.Array:
 
 
 # ----------------------------------------------------------------------------- actuation
+def vehicle_params(vehicle: Vehicle, dtype=jnp.float32) -> Params:
+    """The parameter pytree the physics model and hybrids consume, from a ``Vehicle``.
+
+    Keys (SI units): mass [], arm_length [], inertia [3] (diagonal, kg m^2),
+    thrust_quad / thrust_lin / thrust_const [4] (N per u^2, u, 1), cq_ct [] (m),
+    k_t [] (1/s), k_r [] (N m s), g [] (m/s^2); geometry rotor_sin / rotor_cos / spin [4];
+    the command range u_min, u_max []. Identification trains some of these; the geometry and
+    range are fixed.
+    """
+    a, b, c = vehicle.thrust_coeffs
+    angles = np.radians(vehicle.rotor_angles_deg)
+    values = {
+        "mass": vehicle.mass_kg, "arm_length": vehicle.arm_length_m, "inertia": vehicle.inertia_kg_m2,
+        "thrust_quad": (a,) * 4, "thrust_lin": (b,) * 4, "thrust_const": (c,) * 4,
+        "cq_ct": vehicle.torque_per_thrust_m, "k_t": vehicle.linear_drag_per_s,
+        "k_r": vehicle.rotational_drag_n_m_s, "g": GRAVITY,
+        "rotor_sin": np.sin(angles), "rotor_cos": np.cos(angles), "spin": vehicle.spin,
+        "u_min": vehicle.command_range[0], "u_max": vehicle.command_range[1],
+        "com_x": vehicle.com_offset_m[0], "com_y": vehicle.com_offset_m[1],
+    }
+    return {k: jnp.asarray(v, dtype=dtype) for k, v in values.items()}
+
+
+def hover_command(params: Params) -> jax.Array:
+    """The equal command u on all motors whose total thrust balances m g (the vehicle's unit).
+
+    A scalar array (traceable under jit); ``float(hover_command(p))`` for a Python number.
+    """
+    a = jnp.sum(params["thrust_quad"])
+    b = jnp.sum(params["thrust_lin"])
+    c = jnp.sum(params["thrust_const"]) - params["mass"] * params["g"]
+    return (-b + jnp.sqrt(b * b - 4.0 * a * c)) / (2.0 * a)
+
+
 def motor_thrusts(params: Params, u: jax.Array) -> jax.Array:
     """[..., 4] rotor thrusts (N) from [..., 4] commands: T_i = a_i u_i^2 + b_i u_i + c_i.
 
-    Commands are clipped to the Pelican's 0..200 range (the motor controllers saturate there)
+    Commands are clipped to the vehicle's command range (the motor controllers saturate there)
     and the thrust to >= 0, so a learned or extrapolated command never pulls the vehicle down.
     """
-    u = jnp.clip(u, 0.0, COMMAND_MAX)
+    u = jnp.clip(u, params["u_min"], params["u_max"])
     thrust = params["thrust_quad"] * u * u + params["thrust_lin"] * u + params["thrust_const"]
     return jnp.maximum(thrust, 0.0)
+
+
+def actuator_thrusts(params: Params, commands: jax.Array, dt: float, *, tau_s: float = 0.0,
+                     delay_s: float = 0.0) -> jax.Array:
+    """[..., T, 4] rotor thrusts (N) over a command sequence [..., T, 4] with motor dynamics.
+
+    Thrust k acts over the interval that command k drives (base.py's convention). A dead time
+    ``delay_s`` shifts the commands back by delay_s / dt samples (linear interpolation between
+    samples, the first command held before the start); a first-order lag ``tau_s`` then filters
+    the steady thrusts, starting at the first one. Neither depends on the state, so the whole
+    sequence is computed before the rollout; ``tau_s`` and ``delay_s`` are static (Python floats),
+    so a vehicle without motor dynamics pays nothing.
+    """
+    steady = motor_thrusts(params, commands)
+    if delay_s > 0:
+        steady = _delayed(steady, delay_s / dt)
+    if tau_s <= 0:
+        return steady
+    alpha = math.exp(-dt / tau_s)
+
+    def lag(state, thrust):
+        state = alpha * state + (1.0 - alpha) * thrust
+        return state, state
+
+    seq = jnp.moveaxis(steady, -2, 0)
+    _, out = jax.lax.scan(lag, seq[0], seq)
+    return jnp.moveaxis(out, 0, -2)
+
+
+def _delayed(values: jax.Array, shift: float) -> jax.Array:
+    """values[..., k - shift, :] along axis -2 by linear interpolation, holding values[..., 0, :] before it."""
+    whole, frac = int(math.floor(shift)), shift - math.floor(shift)
+    n = values.shape[-2]
+    index = np.clip(np.arange(n) - whole, 0, n - 1)
+    before = np.clip(np.arange(n) - whole - 1, 0, n - 1)
+    return (1.0 - frac) * values[..., index, :] + frac * values[..., before, :]
 
 
 def mixer(params: Params) -> jax.Array:
     """[4, 4] map from rotor thrusts (N) to (T_total N, tau_roll, tau_pitch, tau_yaw N m).
 
-    X configuration, rotors at (+a, +a), (+a, -a), (-a, -a), (-a, +a) in body x-y with
-    a = d / sqrt 2, rotors 1 and 3 spinning the same way. The paper's eq. 4 prints the roll row
-    as (T1 - T2 + T3 - T4), which makes it minus the yaw row times a constant (a singular
-    mixer: roll and yaw could not be told apart); the geometry the paper describes, with its
-    pitch and yaw rows, gives the roll row used here, (T1 - T2 - T3 + T4).
+    Rotor i sits at arm (cos, sin) of its azimuth in body x-y; about a centre of mass at
+    (com_x, com_y) its roll torque is (y - com_y) times the thrust, pitch -(x - com_x), yaw
+    spin_i * cq_ct. The Pelican's X layout has rotors at
+    (+a, +a), (+a, -a), (-a, -a), (-a, +a), a = d / sqrt 2, rotors 1 and 3 spinning the same
+    way. The paper's eq. 4 prints the roll row as (T1 - T2 + T3 - T4), which makes it minus the
+    yaw row times a constant (a singular mixer: roll and yaw could not be told apart); the
+    geometry the paper describes, with its pitch and yaw rows, gives (T1 - T2 - T3 + T4).
     """
-    a = params["arm_length"] / math.sqrt(2.0)
-    k = params["cq_ct"]
-    one = jnp.ones_like(a)
-    return jnp.stack(
-        [
-            jnp.stack([one, one, one, one]),
-            jnp.stack([a, -a, -a, a]),
-            jnp.stack([-a, -a, a, a]),
-            jnp.stack([-k, k, -k, k]),
-        ]
-    )
+    arm, k = params["arm_length"], params["cq_ct"]
+    return jnp.stack([jnp.ones_like(params["spin"]), arm * params["rotor_sin"] - params["com_y"],
+                      -arm * params["rotor_cos"] + params["com_x"], k * params["spin"]])
 
 
 # ----------------------------------------------------------------------------- dynamics
@@ -242,8 +306,24 @@ def step(
     solver: str = "rk4",
     substeps: int = 1,
 ) -> jax.Array:
-    """[12] state one sample interval dt (s) later, thrusts [4] (N) and accel_error held constant."""
-    return integrate_interval(vector_field, state, (params, thrusts, accel_error), dt, solver=solver, substeps=substeps)
+    """[12] state one sample interval dt (s) later, thrusts [4] (N) and accel_error held constant.
+
+    The result is kept inside ``STATE_LOW``..``STATE_HIGH`` (``guard``).
+    """
+    return guard(integrate_interval(vector_field, state, (params, thrusts, accel_error), dt, solver=solver,
+                                    substeps=substeps))
+
+
+# A diverging prediction (a wrong identified torque, an untrained hybrid) would reach the Euler
+# singularity at pitch +-90 deg and then inf/NaN, which poisons a whole batch's gradient; flights
+# stay far inside these bounds, so clipping there changes no sensible prediction.
+STATE_HIGH = np.array([np.inf, 1.45, np.inf] + [np.inf] * 3 + [60.0] * 3 + [60.0] * 3, np.float32)
+STATE_LOW = -STATE_HIGH
+
+
+def guard(state: jax.Array) -> jax.Array:
+    """[..., 12] state clipped to pitch +-1.45 rad, body rates +-60 rad/s, velocities +-60 m/s."""
+    return jnp.clip(state, STATE_LOW, STATE_HIGH)
 
 
 def rollout(
@@ -257,15 +337,23 @@ def rollout(
 ) -> jax.Array:
     """[F, 12] states at t0+1 .. t0+F from last_state [12] (t0) and future_commands [F, 4].
 
-    future_commands[k] is held over the interval from t0+k to t0+k+1 (base.py's convention).
+    future_commands[k] is held over the interval from t0+k to t0+k+1 (base.py's convention), its
+    thrust reached at once (``rollout_thrusts`` takes ``actuator_thrusts`` for motor dynamics).
     vmap for batches; differentiable w.r.t. params and last_state.
     """
+    return rollout_thrusts(params, last_state, motor_thrusts(params, future_commands), dt, solver=solver,
+                           substeps=substeps)
 
-    def one_interval(state, command):
-        nxt = step(params, state, motor_thrusts(params, command), dt, solver=solver, substeps=substeps)
+
+def rollout_thrusts(params: Params, last_state: jax.Array, thrusts: jax.Array, dt: float, *,
+                    solver: str = "rk4", substeps: int = 1) -> jax.Array:
+    """[F, 12] states at t0+1 .. t0+F from last_state [12] and rotor thrusts [F, 4] (N) per interval."""
+
+    def one_interval(state, thrust):
+        nxt = step(params, state, thrust, dt, solver=solver, substeps=substeps)
         return nxt, nxt
 
-    _, states = jax.lax.scan(one_interval, last_state, future_commands)
+    _, states = jax.lax.scan(one_interval, last_state, thrusts)
     return states
 
 

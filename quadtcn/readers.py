@@ -1,7 +1,11 @@
 """Reading and writing flight datasets.
 
 ``load_flights(path)`` picks the reader from what ``path`` is:
-    folder      every ``*.csv`` (one flight per file) and ``*.npz`` file in it, sorted by file name
+    folder      every ``*.csv`` (one flight per file) and ``*.npz`` file in it, sorted by file name;
+                a byte- or content-identical copy of an earlier file is dropped (with a note)
+    ``.csv``    quadtcn's own layout (header ``flight.COLUMNS``) or a log a column map describes:
+                given (``column_map=``) or recognised from its header (``columns.recognise``:
+                NanoBench); mapped logs are trimmed, cut and split into segments (``quadtcn.logs``)
     ``.npz``    one flight (keys = ``flight.COLUMNS``) or many flights written by ``write_npz``
                 (keys ``"<name>/<column>"`` plus ``"__flights__"``, the names in order)
     ``.mat``    the WAVE Lab AscTec Pelican dataset (``flights`` cell array of structs; v7.3 via h5py)
@@ -12,7 +16,6 @@ With ``skip_bad=True`` a bad flight or file is recorded in ``LoadResult.skipped`
 
 from __future__ import annotations
 
-import csv
 import os
 import tempfile
 import zipfile
@@ -21,8 +24,10 @@ from typing import Callable, Iterator, NamedTuple
 
 import numpy as np
 
+from . import logs
 from .errors import DataError
 from .flight import COLUMNS, COMMAND_COLUMNS, STATE_COLUMNS, Flight, check_same_rate, from_table
+from .logs import Item as _Item, Note, one_line as _one_line
 
 # The Pelican dataset is sampled at 100 Hz and has no time column.
 PELICAN_DT_S = 0.01
@@ -30,41 +35,49 @@ PELICAN_DT_S = 0.01
 NPZ_NAMES_KEY = "__flights__"
 # Pelican struct fields feeding each block of ``COLUMNS`` (after ``t``), with their widths.
 PELICAN_FIELDS = (("Euler", 3), ("Pos", 3), ("pqr", 3), ("Vel", 3), ("Motors_CMD", 4))
-
-# One reader result: a label (file or flight name) and a flight, or the reason it is unusable.
-_Item = tuple[str, "Flight | DataError"]
+# How many reasons the "no usable flights" message lists.
+_REASONS_SHOWN = 8
 
 
 class LoadResult(NamedTuple):
     """A loaded dataset.
 
-    flights: the usable flights, in file / dataset order.
+    flights: the usable flights (segments of mapped logs), in file / dataset order.
     skipped: (file or flight name, reason) for each flight left out with ``skip_bad=True``.
     source: the path read, as given.
     dt: the common sample interval, s.
+    notes: messages about data left out or cut (copies, idle rows, out-of-range rows, gaps, short segments).
+    origin: flight name -> the flight (file stem or dataset name) it came from; a segment -> its log.
     """
 
     flights: list[Flight]
     skipped: list[tuple[str, str]]
     source: str
     dt: float
+    notes: list[str] = []
+    origin: dict[str, str] = {}
 
 
-def load_flights(path, *, skip_bad: bool = False, min_samples: int = 0) -> LoadResult:
+def load_flights(path, *, skip_bad: bool = False, min_samples: int = 0, column_map=None) -> LoadResult:
     """Read a dataset (CSV folder, npz file or folder, Pelican .mat) and validate every flight.
 
     Args:
-        path: a folder of ``*.csv`` / ``*.npz`` files, an ``.npz`` file or a Pelican ``.mat`` file.
+        path: a folder of ``*.csv`` / ``*.npz`` files, a ``.csv``, an ``.npz`` or a Pelican ``.mat`` file.
         skip_bad: record bad flights in ``skipped`` instead of raising (a missing path or a
             dataset with no usable flight still raises).
-        min_samples: the fewest samples a flight may have (the window length ``P + F``).
+        min_samples: the fewest samples a flight may have (the window length ``P + F``); a shorter
+            segment of a mapped log is dropped with a note, a shorter flight is an error.
+        column_map: a ``columns.ColumnMap`` or a map TOML file for the CSV logs (default: recognise).
     Raises:
-        DataError: one line naming the file and the problem.
+        DataError: one line naming the file and the problem (ConfigError for a bad column map).
     """
+    from .columns import as_column_map
+
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file or directory")
-    return _collect(_read_any(path), str(path), skip_bad=skip_bad, min_samples=min_samples)
+    reader = logs.LogReader(as_column_map(column_map), min_samples)
+    return _collect(_read_any(path, reader), str(path), skip_bad=skip_bad, min_samples=min_samples)
 
 
 def read_pelican_mat(path, *, skip_bad: bool = False, min_samples: int = 0) -> LoadResult:
@@ -97,8 +110,13 @@ def _collect(items: Iterator[_Item], source: str, *, skip_bad: bool, min_samples
     """Apply the per-flight checks shared by all readers and the dataset-level ones."""
     flights: list[Flight] = []
     skipped: list[tuple[str, str]] = []
+    notes: list[str] = []
+    origin: dict[str, str] = {}
     seen: dict[str, str] = {}
-    for label, value in items:
+    for label, value, came_from in items:
+        if isinstance(value, Note):
+            notes.append(str(value))
+            continue
         try:
             flight = _checked(label, value, flights, seen, min_samples)
         except DataError as error:
@@ -107,15 +125,25 @@ def _collect(items: Iterator[_Item], source: str, *, skip_bad: bool, min_samples
             skipped.append((label, str(error)))
             continue
         seen[flight.name] = label
+        origin[flight.name] = came_from or flight.name
         flights.append(flight)
     if not flights:
-        if len(skipped) == 1:
-            raise DataError(skipped[0][1])
-        if skipped:
-            raise DataError(f"{source}: no usable flights ({len(skipped)} skipped; first: {skipped[0][1]})")
-        hint = " (expected *.csv or *.npz files)" if Path(source).is_dir() else ""
-        raise DataError(f"{source}: no flights found{hint}")
-    return LoadResult(flights=flights, skipped=skipped, source=source, dt=flights[0].dt)
+        _raise_nothing_usable(source, skipped, notes)
+    return LoadResult(flights=flights, skipped=skipped, source=source, dt=flights[0].dt, notes=notes, origin=origin)
+
+
+def _raise_nothing_usable(source: str, skipped: list[tuple[str, str]], notes: list[str]) -> None:
+    """One line naming the files and why nothing of them is left."""
+    reasons = [reason for _, reason in skipped] + notes
+    if len(skipped) == 1 and not notes:
+        raise DataError(skipped[0][1])
+    if skipped and not notes:
+        raise DataError(f"{source}: no usable flights ({len(skipped)} skipped; first: {skipped[0][1]})")
+    if reasons:
+        more = f"; and {len(reasons) - _REASONS_SHOWN} more" if len(reasons) > _REASONS_SHOWN else ""
+        raise DataError(f"{source}: no usable flights: {'; '.join(reasons[:_REASONS_SHOWN])}{more}")
+    hint = " (expected *.csv or *.npz files)" if Path(source).is_dir() else ""
+    raise DataError(f"{source}: no flights found{hint}")
 
 
 def _checked(label: str, value, accepted: list[Flight], seen: dict[str, str], min_samples: int) -> Flight:
@@ -141,105 +169,43 @@ def _checked(label: str, value, accepted: list[Flight], seen: dict[str, str], mi
 def _attempt(label: str, build: Callable[[], Flight]) -> _Item:
     """Run one flight's reader, turning its DataError into the item's value."""
     try:
-        return label, build()
+        return label, build(), None
     except DataError as error:
-        return label, error
+        return label, error, None
 
 
 # ---------------------------------------------------------------- dispatch
 
 
-def _read_any(path: Path) -> Iterator[_Item]:
+def _read_any(path: Path, reader: logs.LogReader) -> Iterator[_Item]:
     if path.is_dir():
-        return _read_dir(path)
+        return _read_dir(path, reader)
     suffix = path.suffix.lower()
     if suffix == ".npz":
         return _read_npz(path)
     if suffix == ".mat":
         return _read_mat(path)
     if suffix == ".csv":
-        return iter([_attempt(str(path), lambda: _read_csv(path))])
+        return iter(reader.csv(path))
     raise DataError(f"{path}: unsupported file type '{path.suffix}' (expected a folder, .csv, .npz or .mat)")
 
 
-def _read_dir(directory: Path) -> Iterator[_Item]:
+def _read_dir(directory: Path, reader: logs.LogReader) -> Iterator[_Item]:
     files = sorted(
         (p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in (".csv", ".npz")),
         key=lambda p: p.name,
     )
     for file in files:
-        if file.suffix.lower() == ".csv":
-            yield _attempt(str(file), lambda file=file: _read_csv(file))
-            continue
-        try:
-            yield from _read_npz(file)
-        except DataError as error:
-            yield str(file), error
-
-
-# ---------------------------------------------------------------- CSV
-
-
-def _read_csv(path: Path) -> Flight:
-    """One flight from a CSV file with a header row naming (at least) ``COLUMNS``."""
-    try:
-        rows, lines = _csv_rows(path)
-    except (OSError, UnicodeDecodeError, csv.Error) as error:
-        raise DataError(f"{path}: cannot read as CSV ({_one_line(error)})") from None
-    if not rows:
-        raise DataError(f"{path}: empty file (expected a header row {','.join(COLUMNS)})")
-    header = [cell.strip() for cell in rows[0]]
-    positions = _column_positions(header, path)
-    body, lines = rows[1:], lines[1:]
-    for row, line in zip(body, lines):
-        if len(row) != len(header):
-            raise DataError(f"{path}: line {line} has {len(row)} cells, the header has {len(header)}")
-    table = np.empty((len(body), len(COLUMNS)), dtype=np.float64)
-    for j, (name, position) in enumerate(zip(COLUMNS, positions)):
-        cells = [row[position] for row in body]
-        table[:, j] = _parse_numbers(cells, path, name, lines)
-    return from_table(path.stem, table, source=str(path), lines=lines)
-
-
-def _csv_rows(path: Path) -> tuple[list[list[str]], list[int]]:
-    """The non-blank rows of a CSV file and the (1-based) file line each starts on."""
-    rows, lines = [], []
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        reader = csv.reader(handle)
-        start = 1
-        for row in reader:
-            if row and any(cell.strip() for cell in row):
-                rows.append(row)
-                lines.append(start)
-            start = reader.line_num + 1
-    return rows, lines
-
-
-def _column_positions(header: list[str], path: Path) -> list[int]:
-    duplicates = sorted({c for c in header if header.count(c) > 1 and c in COLUMNS})
-    if duplicates:
-        raise DataError(f"{path}: column(s) {', '.join(map(repr, duplicates))} appear more than once in the header")
-    missing = [c for c in COLUMNS if c not in header]
-    if missing:
-        raise DataError(
-            f"{path}: missing column(s) {', '.join(map(repr, missing))} (header has: {','.join(header)}; "
-            f"needs {','.join(COLUMNS)})"
-        )
-    return [header.index(c) for c in COLUMNS]
-
-
-def _parse_numbers(cells: list[str], path: Path, column: str, lines: list[int]) -> np.ndarray:
-    """[N] float64 from strings; a non-numeric cell raises naming its file line."""
-    try:
-        return np.asarray(cells, dtype=np.str_).astype(np.float64)
-    except ValueError:
-        pass
-    for cell, line in zip(cells, lines):
-        try:
-            float(cell)
-        except ValueError:
-            raise DataError(f"{path}: line {line}, column '{column}': {cell!r} is not a number") from None
-    return np.array([float(cell) for cell in cells], dtype=np.float64)
+        copy = reader.byte_copy(file)
+        if copy:
+            yield copy
+        elif file.suffix.lower() == ".csv":
+            yield from reader.csv(file)
+        else:
+            try:
+                yield from _read_npz(file)
+            except DataError as error:
+                yield str(file), error, None
 
 
 # ---------------------------------------------------------------- npz
@@ -474,8 +440,3 @@ def atomic_write(target: Path, write: Callable) -> None:
         if os.path.exists(temp):
             os.remove(temp)
         raise
-
-
-def _one_line(error: BaseException) -> str:
-    text = " ".join(str(error).split()) or type(error).__name__
-    return f"{type(error).__name__}: {text}"

@@ -151,6 +151,17 @@ class Predictor:
         return self.model.config
 
     @property
+    def vehicle(self):
+        """The vehicle the model integrates (physics-based models) or was trained for (``extra``);
+        None for a model saved without one."""
+        from . import vehicles
+
+        if hasattr(self.config, "vehicle"):
+            return self.config.vehicle
+        saved = (self.metadata.get("extra") or {}).get("vehicle")
+        return vehicles.from_dict(saved, where="model.json extra.vehicle") if saved else None
+
+    @property
     def members(self) -> int:
         return ensemble.num_members(self.variables)
 

@@ -26,10 +26,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import physics, readers
+from . import physics, readers, vehicles
 from .errors import ConfigError, DivergenceError
 from .flight import Flight
-from .params import COMMAND_MAX, hover_command, nominal_params
 
 # Bump when the generated data would change for the same config (invalidates caches).
 # sim-2: caches also hold the hidden plant states (PlantTrace); the flights are bit-identical to sim-1.
@@ -41,6 +40,9 @@ class SimConfig:
     """Everything that shapes the synthetic dataset; magnitudes in SI units unless noted."""
 
     n_flights: int = 54  # number of flights (the Pelican dataset has 54)
+    # The nominal vehicle the controller knows and the truth plant perturbs: a preset name
+    # (quadtcn.vehicles.PRESETS) or a Vehicle. The effect magnitudes below are Pelican-sized.
+    vehicle: "str | vehicles.Vehicle" = "pelican"
     seconds: float = 60.0  # duration of each flight, s
     dt: float = 0.01  # sample interval, s (100 Hz, as the dataset)
     seed: int = 0  # one seed determines every flight bit for bit
@@ -172,11 +174,14 @@ def wrap_angle(angle: jax.Array) -> jax.Array:
     return jnp.arctan2(jnp.sin(angle), jnp.cos(angle))
 
 
-def thrust_to_command(params: dict, thrust: jax.Array) -> jax.Array:
-    """[4] integer commands 0..200 whose nominal thrust is closest to thrust [4] (N)."""
+def thrust_to_command(params: dict, thrust: jax.Array, resolution: float = 1.0) -> jax.Array:
+    """[4] commands in range whose nominal thrust is closest to thrust [4] (N), rounded to ``resolution``."""
     a, b, c = params["thrust_quad"], params["thrust_lin"], params["thrust_const"]
-    u = (-b + jnp.sqrt(jnp.maximum(b * b - 4 * a * (c - thrust), 0.0))) / (2 * a)
-    return jnp.clip(jnp.round(u), 0.0, COMMAND_MAX)
+    root = jnp.sqrt(jnp.maximum(b * b - 4 * a * (c - thrust), 0.0))
+    u = jnp.where(jnp.abs(a) > 1e-30, (-b + root) / (2 * a + 1e-30), (thrust - c) / b)
+    if resolution > 0:
+        u = jnp.round(u / resolution) * resolution
+    return jnp.clip(u, params["u_min"], params["u_max"])
 
 
 def position_loop(params, config: SimConfig, measured, ref_t, z_int, dt):
@@ -226,13 +231,18 @@ def control(params, config: SimConfig, measured, ref_t, integrals, dt):
     omega_d = attitude_loop(config, measured[0:3], force, ref_t)
     torque, rate_int = rate_loop(params, config, measured[6:9], omega_d, rate_int, dt)
     thrusts = jnp.linalg.solve(physics.mixer(params), jnp.concatenate([thrust_total[None], torque]))
-    return thrust_to_command(params, thrusts), (z_int, rate_int)
+    return thrust_to_command(params, thrusts, sim_vehicle(config).command_resolution), (z_int, rate_int)
 
 
 # ----------------------------------------------------------------------------- truth plant
+def sim_vehicle(config: SimConfig) -> vehicles.Vehicle:
+    """The nominal vehicle of a simulation."""
+    return vehicles.resolve(config.vehicle)
+
+
 def truth_params(config: SimConfig) -> dict:
     """The truth vehicle: nominal parameters perturbed by the config's errors."""
-    p = nominal_params()
+    p = physics.vehicle_params(sim_vehicle(config))
     return dict(
         p,
         mass=p["mass"] * (1 + config.mass_error),
@@ -318,7 +328,7 @@ def simulate_one(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Arra
 def simulate_traced(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.Array, jax.Array, PlantTrace]:
     """``simulate_one`` plus the plant's hidden states (``PlantTrace``)."""
     n, dt = int(round(config.seconds / config.dt)), config.dt
-    nominal, truth = nominal_params(), truth_params(config)
+    nominal, truth = physics.vehicle_params(sim_vehicle(config)), truth_params(config)
     k_ref, k_dist = jax.random.split(key)
     ref = draw_reference(k_ref, config, n)
     dist = draw_disturbances(k_dist, config, n)
@@ -338,7 +348,7 @@ def simulate_traced(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.A
         return (state, rotor, measured, integrals, (g1, g2)), (measured, state, u, (rotor, g1, g2))
 
     pos0, vel0, _, yaw0, _, _ = reference_at(ref, 0.0, center)
-    u0 = jnp.round(jnp.full(4, hover_command(nominal)))
+    u0 = thrust_to_command(nominal, jnp.full(4, nominal["mass"] * nominal["g"] / 4), sim_vehicle(config).command_resolution)
     state0 = jnp.concatenate([jnp.zeros(2), yaw0[None], pos0, jnp.zeros(3), vel0])
     rotor0 = dist.battery0 * (1 + jnp.asarray(config.motor_mismatch)) * physics.motor_thrusts(truth, u0)
     zeros3 = jnp.zeros(3)
@@ -478,7 +488,10 @@ def _result(config: SimConfig, noisy, clean, commands, plant: PlantTrace) -> Sim
 # ----------------------------------------------------------------------------- cache
 def config_key(config: SimConfig) -> str:
     """Short hash of the config and the generator version: the cache file's identity."""
-    text = json.dumps(dataclasses.asdict(config), sort_keys=True) + GENERATOR_VERSION
+    fields = dataclasses.asdict(config)
+    if fields["vehicle"] == "pelican":  # flights made before vehicles existed keep their cache
+        del fields["vehicle"]
+    text = json.dumps(fields, sort_keys=True) + GENERATOR_VERSION
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

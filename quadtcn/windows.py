@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
-from typing import Iterator, Sequence
+from typing import Iterator, Mapping, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -283,12 +283,16 @@ def split_flights(
     val_fraction: float = 0.1,
     test_names: Sequence[str] | None = None,
     val_names: Sequence[str] | None = None,
+    groups: Mapping[str, str] | None = None,
 ) -> Split:
-    """Split flights by name into train / val / test.
+    """Split flights by name into train / val / test, holding out whole groups.
 
-    By default test is ``round(test_fraction * n)`` flights (at least 1) drawn with ``seed``, and
-    val is ``round(val_fraction * rest)`` of the rest (at least 1 when there are >= 3 flights).
-    ``test_names`` / ``val_names`` fix a part explicitly. Parts keep the order of ``names``.
+    ``groups`` maps a flight name to its group (default: every flight its own group; see
+    ``group_flights``); a group's flights always land in one part. By default test is
+    ``round(test_fraction * n_groups)`` groups (at least 1) drawn with ``seed``, and val is
+    ``round(val_fraction * rest)`` of the other groups (at least 1 when there are >= 3 groups).
+    ``test_names`` / ``val_names`` fix a part explicitly: each entry a group or a flight (which
+    pulls in its whole group). Parts keep the order of ``names``.
     """
     names = [str(n) for n in names]
     duplicates = sorted({n for n in names if names.count(n) > 1})
@@ -297,42 +301,76 @@ def split_flights(
     for label, fraction in (("test_fraction", test_fraction), ("val_fraction", val_fraction)):
         if not 0.0 <= fraction < 1.0:
             raise ConfigError(f"split: {label} must be in [0, 1), got {fraction}")
+    group_of = {n: str((groups or {}).get(n, n)) for n in names}
+    members: dict[str, list[str]] = {}
+    for n in names:
+        members.setdefault(group_of[n], []).append(n)
     rng = np.random.default_rng(int(seed))
-    test = _explicit(test_names, names, "test")
-    val = _explicit(val_names, names, "val")
+    test = _explicit(test_names, names, group_of, "test")
+    val = _explicit(val_names, names, group_of, "val")
     if test is not None and val is not None and set(test) & set(val):
-        raise DataError(f"split: flight(s) in both test and val: {', '.join(sorted(set(test) & set(val)))}")
-    if test is None and test_fraction > 0 and len(names) < 2:
-        raise DataError(f"split: need at least 2 flights to hold one out for test, got {len(names)}")
+        raise DataError(f"split: group(s) in both test and val: {', '.join(sorted(set(test) & set(val)))}")
+    if test is None and test_fraction > 0 and len(members) < 2:
+        raise DataError(f"split: need at least 2 flights (groups) to hold one out for test, got {len(members)}")
     if test is None:
-        pool = [n for n in sorted(names) if n not in set(val or ())]
-        count = max(1, round(test_fraction * len(names))) if test_fraction > 0 else 0
+        pool = [g for g in sorted(members) if g not in set(val or ())]
+        count = max(1, round(test_fraction * len(members))) if test_fraction > 0 else 0
         test = _draw(pool, min(count, len(pool)), rng)
     if val is None:
-        pool = [n for n in sorted(names) if n not in set(test)]
-        count = max(1 if len(names) >= 3 else 0, round(val_fraction * len(pool))) if val_fraction > 0 else 0
+        pool = [g for g in sorted(members) if g not in set(test)]
+        count = max(1 if len(members) >= 3 else 0, round(val_fraction * len(pool))) if val_fraction > 0 else 0
         val = _draw(pool, min(count, len(pool) - 1), rng)
     held = set(test) | set(val)
-    train = [n for n in names if n not in held]
+    train = [n for n in names if group_of[n] not in held]
     if not train:
         raise DataError(f"split: no flights left for training ({len(names)} flights, {len(held)} held out)")
     return Split(
         train=tuple(train),
-        val=tuple(n for n in names if n in set(val)),
-        test=tuple(n for n in names if n in set(test)),
+        val=tuple(n for n in names if group_of[n] in set(val)),
+        test=tuple(n for n in names if group_of[n] in set(test)),
     )
 
 
-def _explicit(chosen: Sequence[str] | None, names: list[str], part: str) -> list[str] | None:
+def group_flights(names: Sequence[str], origin: Mapping[str, str] | None = None,
+                  regex: str | None = None) -> dict[str, str]:
+    """Flight name -> group: its origin flight (a segment's log; default itself) with the first
+    match of ``regex`` removed. ``'_rep[0-9]+'`` puts every repetition of a trajectory in one group.
+
+    Raises ConfigError (one line) if ``regex`` does not compile.
+    """
+    try:
+        pattern = re.compile(regex) if regex else None
+    except re.error as error:
+        raise ConfigError(f"--split-by: {regex!r} is not a regular expression ({error})") from None
+    origin = origin or {}
+    groups = {}
+    for name in names:
+        flight = origin.get(name, name)
+        groups[name] = pattern.sub("", flight, count=1) if pattern else flight
+    return groups
+
+
+def groups_listing(groups: Mapping[str, str]) -> dict[str, list[str]]:
+    """Group -> its flight names (in the order of ``groups``), the inverse of ``group_flights``."""
+    listing: dict[str, list[str]] = {}
+    for name, group in groups.items():
+        listing.setdefault(group, []).append(name)
+    return listing
+
+
+def _explicit(chosen: Sequence[str] | None, names: list[str], group_of: dict[str, str], part: str) -> list[str] | None:
+    """The groups a --test-flights style list names (each entry a group or a flight name)."""
     if chosen is None:
         return None
     chosen = [str(n) for n in chosen]
-    unknown = [n for n in chosen if n not in set(names)]
+    known = set(group_of.values())
+    unknown = [n for n in chosen if n not in group_of and n not in known]
     if unknown:
+        groups = f"; groups: {', '.join(sorted(known))}" if known != set(names) else ""
         raise DataError(
-            f"split: unknown {part} flight(s) {', '.join(unknown)} (available: {', '.join(names)})"
+            f"split: unknown {part} flight(s) {', '.join(unknown)} (available: {', '.join(names)}{groups})"
         )
-    return chosen
+    return list(dict.fromkeys(group_of[n] if n in group_of else n for n in chosen))
 
 
 def _draw(pool: list[str], count: int, rng: np.random.Generator) -> list[str]:

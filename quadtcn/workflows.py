@@ -6,7 +6,8 @@ import dataclasses
 from pathlib import Path
 from typing import NamedTuple
 
-from . import readers, sim, windows
+from . import readers, sim, vehicles, windows
+from .errors import DataError
 from .flight import TARGET_COLUMNS, Flight, check_same_rate
 
 
@@ -19,6 +20,8 @@ class Dataset(NamedTuple):
     dt: float
     skipped: list[tuple[str, str]]
     plant: dict[str, sim.PlantTrace] | None = None  # built in: each flight's hidden plant states, by name
+    notes: tuple[str, ...] = ()  # what the reader left out or cut (copies, idle rows, gaps ...)
+    origin: dict[str, str] | None = None  # flight (segment) name -> the flight it came from
 
 
 class Prepared(NamedTuple):
@@ -31,14 +34,18 @@ class Prepared(NamedTuple):
     test: windows.Windows
     truth_test: windows.Windows | None
     norm: dict
+    groups: dict[str, str] | None = None  # flight name -> group (whole groups are held out)
+    notes: tuple[str, ...] = ()  # flights left out for being shorter than one window
 
 
 def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig | None = None,
-                 skip_bad: bool = False) -> Dataset:
-    """Read ``path`` (any format the readers accept) or, if None, the built-in synthetic flights."""
+                 skip_bad: bool = False, column_map=None) -> Dataset:
+    """Read ``path`` (any format the readers accept; ``column_map``: a map file or ``ColumnMap`` for
+    CSV logs) or, if None, the built-in synthetic flights."""
     if path:
-        result = readers.load_flights(path, skip_bad=skip_bad)
-        return Dataset(result.flights, None, result.source, result.dt, list(result.skipped))
+        result = readers.load_flights(path, skip_bad=skip_bad, column_map=column_map)
+        return Dataset(result.flights, None, result.source, result.dt, list(result.skipped),
+                       notes=tuple(result.notes), origin=dict(result.origin))
     config = sim_config or sim.SimConfig(seed=seed)
     result = sim.builtin_flights(config)
     source = f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed})"
@@ -46,11 +53,115 @@ def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig |
     return Dataset(result.flights, result.truth, source, check_same_rate(result.flights), [], plant)
 
 
-def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None,
-            train_stride: int = 1, eval_stride: int = 1, max_train_windows: int | None = None) -> Prepared:
-    """Split by whole flights, window each part, fit normalisation on train."""
-    split = windows.split_flights([f.name for f in dataset.flights], seed=seed, test_names=test_names)
+def default_vehicle(path: str | None) -> str:
+    """The vehicle when none is named: the Pelican for the built-in (Pelican-like) flights, else
+    ``generic``, identified from the training flights."""
+    return "generic" if path else "pelican"
+
+
+def model_vehicle(model_name: str, given: vehicles.Vehicle, dataset: Dataset, split: windows.Split):
+    """The vehicle ``model_name`` integrates (None for a model without physics), identifying from
+    ``given`` on the training flights when it needs to."""
+    needs_fit = model_name != "physics" or given.command_unit == "unknown"
+    if vehicle_for(model_name, given, given) is None:
+        return None
+    fitted = identify_vehicle(dataset, split, given).vehicle if needs_fit else given
+    return vehicle_for(model_name, given, fitted)
+
+
+def identify_run(args) -> dict:
+    """``quadtcn identify``: both stages on the training flights, the vehicle written to ``args.out``.
+
+    Returns {"vehicle", "fit" (stage 1), "errors" {stage: {quantity: (step-1 MSE, hold's, last-step
+    MSE, hold's)}} on the test windows, "future_steps", "notes"}.
+    """
+    from . import identify, train
+
+    start = vehicles.resolve(args.vehicle)
+    dataset = load_dataset(args.data, seed=args.seed, column_map=args.column_map)
+    spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
+    data = prepare(dataset, spec, seed=args.seed, train_stride=5, eval_stride=10, split_by=args.split_by)
+    fit = identify_vehicle(dataset, data.split, start)
+    stages = {"least squares": fit.vehicle}
+    vehicle = fit.vehicle
+    if args.steps > 0:
+        vehicle, _ = identify.refine(fit.vehicle, train.FitData(data.train, data.val, data.norm), dt=dataset.dt,
+                                     steps=args.steps, seed=args.seed)
+        stages["gradient fit"] = vehicle
+    vehicles.write_vehicle(vehicle, args.out)
+    errors = {stage: vehicle_errors(v, data.test, data.norm) for stage, v in stages.items()}
+    return {"vehicle": vehicle, "fit": fit, "errors": errors, "future_steps": spec.future_steps,
+            "notes": [*dataset.notes, *data.notes]}
+
+
+def vehicle_errors(vehicle, test: windows.Windows, norm: dict) -> dict[str, tuple[float, float, float, float]]:
+    """{"body rate", "velocity": (physics step-1 MSE, hold's, last-step MSE, hold's)} on ``test``."""
+    import jax
+    import numpy as np
+
+    from . import models
+    from .evaluate import predict_windows
+
+    out = {}
+    preds = {}
+    for name in ("physics", "hold"):
+        model = models.build(name, models.default_config(name, dt_s=test.dt, vehicle=vehicle))
+        variables = model.init(jax.random.PRNGKey(0), windows.gather(test, np.arange(1)), norm=norm)
+        preds[name], target, _ = predict_windows(jax.jit(lambda b, m=model, v=variables: m.predict(v, b)), test)
+    for label, cols in (("body rate", slice(0, 3)), ("velocity", slice(3, 6))):
+        mse = {n: ((p[..., cols] - target[..., cols]) ** 2).mean(axis=(0, 2)) for n, p in preds.items()}
+        out[label] = (float(mse["physics"][0]), float(mse["hold"][0]), float(mse["physics"][-1]), float(mse["hold"][-1]))
+    return out
+
+
+def identify_vehicle(dataset: Dataset, split: windows.Split, given) -> "identify.Fit":
+    """Stage 1 of identification (``identify.least_squares``) on the training flights of ``split``,
+    starting from ``given`` (a Vehicle, preset name or TOML path)."""
+    from . import identify, vehicles
+
     by_name = {f.name: f for f in dataset.flights}
+    return identify.least_squares([by_name[n] for n in split.train], vehicles.resolve(given), dataset.dt)
+
+
+def vehicle_for(model_name: str, given, fitted):
+    """The vehicle a model integrates: nominal ``physics`` the given one (a ``generic`` start, which is
+    no vehicle, its least-squares fit); ``physics_sysid`` starts its gradient fit from the fit, and the
+    hybrids and LSTM-Hybrid learn residuals around it; the others integrate none (None)."""
+    if model_name == "physics":
+        return fitted if given.command_unit == "unknown" else given
+    if model_name in ("physics_sysid", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid"):
+        return fitted
+    return None
+
+
+def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None,
+            train_stride: int = 1, eval_stride: int = 1, max_train_windows: int | None = None,
+            groups=None, split_by: str | None = None) -> Prepared:
+    """Split by whole groups of flights, window each part, fit normalisation on train.
+
+    Flights shorter than one window (P + F) are left out with a note. ``groups`` (flight -> group)
+    defaults to ``windows.group_flights`` over the dataset's origins with ``split_by``: segments of
+    one log, and with e.g. ``split_by='_rep[0-9]+'`` every repetition of a trajectory, stay together.
+    Raises DataError naming the usable and left-out flights when they cannot fill train, val and test.
+    """
+    short = [f for f in dataset.flights if len(f) < spec.window_steps]
+    notes = tuple(f"{f.name}: left out, {len(f)} samples is shorter than one window ({spec.window_steps})"
+                  for f in short)
+    flights = [f for f in dataset.flights if len(f) >= spec.window_steps]
+    names = [f.name for f in flights]
+    if groups is None:
+        groups = windows.group_flights(names, dataset.origin, split_by)
+    groups = {n: groups.get(n, n) for n in names}
+    try:
+        split = windows.split_flights(names, seed=seed, test_names=test_names, groups=groups)
+        empty = [part for part in ("train", "val", "test") if not getattr(split, part)]
+        if empty:
+            raise DataError(f"split: no {' or '.join(empty)} flights")
+    except DataError as error:
+        left_out = f"; left out: {'; '.join(notes)}" if notes else ""
+        raise DataError(f"{dataset.source}: {error}: {len(set(groups.values()))} group(s) of {len(names)} usable "
+                        f"flight(s) ({', '.join(names) or 'none'}) cannot fill train, val and test{left_out}") from None
+    by_name = {f.name: f for f in flights}
 
     def part(names_, stride, source=by_name):
         return windows.make_windows([source[n] for n in names_], dataclasses.replace(spec, stride=stride))
@@ -62,7 +173,8 @@ def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_n
     if dataset.truth is not None:
         truth_test = part(split.test, eval_stride, {f.name: f for f in dataset.truth})
     norm = windows.fit_normalization([by_name[n] for n in split.train])
-    return Prepared(spec, split, train, part(split.val, eval_stride), part(split.test, eval_stride), truth_test, norm)
+    return Prepared(spec, split, train, part(split.val, eval_stride), part(split.test, eval_stride), truth_test, norm,
+                    groups, notes)
 
 
 def train_command(args) -> int:
@@ -70,12 +182,17 @@ def train_command(args) -> int:
     from . import distributed, models, saving, train
 
     info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
-    dataset = load_dataset(args.data, seed=args.seed, skip_bad=args.skip_bad)
+    given = vehicles.resolve(args.vehicle or default_vehicle(args.data))  # a bad file fails before any work
+    dataset = load_dataset(args.data, seed=args.seed, skip_bad=args.skip_bad, column_map=args.column_map)
     for name, reason in dataset.skipped:
         print(f"skipped {name}: {reason}")
     spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
-    data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10))
-    config = models.default_config(args.model, size=args.size, dt_s=dataset.dt)
+    data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10),
+                   split_by=args.split_by)
+    for note in (*dataset.notes, *data.notes):
+        print(f"note: {note}")
+    vehicle = model_vehicle(args.model, given, dataset, data.split)
+    config = models.default_config(args.model, size=args.size, dt_s=dataset.dt, vehicle=vehicle)
     train_config = train.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.learning_rate,
                                      schedule="cosine", seed=args.seed)
     out = Path(args.out)
@@ -83,7 +200,8 @@ def train_command(args) -> int:
                        [args.seed * 1000 + i for i in range(args.seeds)], out_dir=out / "checkpoints", resume=args.resume,
                        progress=info.process_id == 0 and not args.no_progress, data_parallel=args.data_parallel, shard=args.shard)
     saving.save(out / "model", result, split=data.split.to_dict(), overwrite=True,
-                extra={"source": dataset.source})
+                extra={"source": dataset.source, "groups": windows.groups_listing(data.groups),
+                       "vehicle": vehicles.to_dict(vehicle or given)})
     if info.process_id != 0:
         return 0
     print(f"trained {args.model} on {len(data.train)} windows in {result.train_seconds:.0f} s; saved to {out / 'model'}")
@@ -95,11 +213,10 @@ def _saved_model_windows(args):
     """(predictor, dataset, flights, windows) for ``quadtcn evaluate`` / ``predict``: the saved
     model, the dataset at its sample rate, its test flights with --test-only, windows every --stride."""
     from . import saving
-    from .errors import DataError
 
     predictor = saving.load(args.model_dir)
     meta = predictor.metadata
-    dataset = load_dataset(args.data)
+    dataset = load_dataset(args.data, column_map=args.column_map)
     if abs(dataset.dt - meta.get("dt", dataset.dt)) > 0.01 * dataset.dt:
         raise DataError(f"{dataset.source}: sample interval {dataset.dt:g} s, but the model was trained at {meta['dt']:g} s")
     spec = windows.WindowSpec(meta["past_steps"], meta["future_steps"], stride=args.stride)

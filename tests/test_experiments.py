@@ -87,7 +87,8 @@ def test_quick_budget_caps_the_baselines_unless_equal_epochs():
         equal = configs.train_config(name, quick, 0, capped=False)
         assert (equal.epochs, equal.max_steps_per_epoch) == (e2e.epochs, e2e.max_steps_per_epoch) == (quick.epochs, None)
     # table1's --equal-epochs reaches the train config; without it (other experiments) the caps hold
-    setup = lambda **flags: SimpleNamespace(budget=quick, dt=0.01, args=SimpleNamespace(seed=0, epochs=None, **flags))  # noqa: E731
+    setup = lambda **flags: SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None,  # noqa: E731
+                                            args=SimpleNamespace(seed=0, epochs=None, **flags))
     assert configs.for_model("motor_hybrid", setup(equal_epochs=True))[1].max_steps_per_epoch is None
     assert configs.for_model("motor_hybrid", setup())[1].max_steps_per_epoch == configs.QUICK_STEP_CAP["motor_hybrid"]
 

@@ -9,7 +9,8 @@ import numpy as np
 import optax
 import pytest
 
-from quadtcn import params as qparams
+from quadtcn import physics as qparams
+from quadtcn.vehicles import PELICAN
 from quadtcn import physics
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.models import (MODEL_NAMES, build, config_from_dict, config_to_dict, default_config, end2end,
@@ -20,7 +21,7 @@ TRUE_ACCEL_ERROR = np.array([0.8, -0.5, 0.3, 0.6, -0.4, 0.3], np.float32)
 
 
 def true_params():
-    p = dict(qparams.nominal_params())
+    p = dict(qparams.vehicle_params(PELICAN))
     p["thrust_quad"] = p["thrust_quad"] * 0.95
     p["k_t"] = p["k_t"] * 3.0
     return p
@@ -39,7 +40,7 @@ def make_batch(batch: int = 4, past: int = 8, future: int = 6, seed: int = 0) ->
     x0[:, 6:9] = rng.normal(0, 0.2, (batch, 3))
     x0[:, 9:12] = rng.normal(0, 0.3, (batch, 3))
     t = np.arange(steps)[None, :, None]
-    u = float(qparams.hover_command(qparams.nominal_params())) + 4 * np.sin(0.4 * t + rng.uniform(0, 6, (batch, 1, 4)))
+    u = float(qparams.hover_command(qparams.vehicle_params(PELICAN))) + 4 * np.sin(0.4 * t + rng.uniform(0, 6, (batch, 1, 4)))
     u = (u + rng.normal(0, 1.0, (batch, steps, 4))).astype(np.float32)
 
     def simulate(state, commands):
@@ -167,7 +168,7 @@ def test_hold_predicts_last_state(batch):
 
 
 def test_physics_matches_rollout(batch):
-    nominal = qparams.nominal_params()
+    nominal = qparams.vehicle_params(PELICAN)
     expected = jax.jit(jax.vmap(lambda s, u: physics.rollout(nominal, s, u, 0.01)))(
         batch["last_state"], batch["future_commands"])
     expected = np.concatenate([expected[..., 6:9], expected[..., 9:12]], axis=-1)

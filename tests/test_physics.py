@@ -7,7 +7,8 @@ from scipy.spatial.transform import Rotation
 
 from quadtcn import physics
 from quadtcn.errors import ConfigError, DivergenceError
-from quadtcn.params import hover_command, nominal_params
+from quadtcn.physics import hover_command
+from quadtcn.vehicles import PELICAN
 
 DT = 0.01
 
@@ -51,7 +52,7 @@ def test_body_rates_invert_euler_rates():
 
 
 def test_mixer_is_invertible_and_torques_follow_geometry():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     mix = np.asarray(physics.mixer(params))
     assert np.linalg.matrix_rank(mix) == 4
     a = float(params["arm_length"]) / np.sqrt(2.0)
@@ -61,7 +62,7 @@ def test_mixer_is_invertible_and_torques_follow_geometry():
 
 
 def test_motor_thrusts_quadratic_clipped_and_hover_balances_gravity():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     u_hover = hover_command(params)
     assert 100.0 < u_hover < 130.0
     thrust = physics.motor_thrusts(params, jnp.full(4, u_hover))
@@ -73,7 +74,7 @@ def test_motor_thrusts_quadratic_clipped_and_hover_balances_gravity():
 
 
 def test_hover_equilibrium_holds():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     commands = jnp.full((100, 4), hover_command(params), dtype=jnp.float32)
     start = jnp.zeros(12).at[3:6].set(jnp.array([1.0, -2.0, 3.0]))
     states = np.asarray(physics.rollout(params, start, commands, DT))
@@ -82,7 +83,7 @@ def test_hover_equilibrium_holds():
 
 
 def test_free_fall_matches_half_g_t_squared():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     params = dict(params, k_t=jnp.float32(0.0))
     for key in ("thrust_quad", "thrust_lin", "thrust_const"):
         params[key] = jnp.zeros(4)
@@ -96,7 +97,7 @@ def test_free_fall_matches_half_g_t_squared():
 
 
 def test_accel_error_adds_to_rate_and_velocity_derivatives():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     state = jnp.asarray(random_states(np.random.default_rng(2), 1)[0], jnp.float32)
     thrusts = jnp.array([3.0, 4.0, 4.5, 3.5])
     error = jnp.array([0.1, -0.2, 0.3, 1.0, -2.0, 0.5])
@@ -107,7 +108,7 @@ def test_accel_error_adds_to_rate_and_velocity_derivatives():
 
 def test_step_with_accel_error_is_jit_vmap_and_grad_friendly():
     # The AccelError-Hybrid's use: a learned [B, 6] term, vmapped steps, gradients into the term.
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     rng = np.random.default_rng(8)
     states = jnp.asarray(random_states(rng, 4), jnp.float32)
     thrusts = jnp.full((4, 4), 3.9)
@@ -124,7 +125,7 @@ def test_step_with_accel_error_is_jit_vmap_and_grad_friendly():
 
 @pytest.mark.parametrize("name,reference", [("heun", diffrax.Heun), ("midpoint", diffrax.Midpoint), ("ralston", diffrax.Ralston)])
 def test_unrolled_solvers_match_diffrax(name, reference):
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     state = jnp.asarray(random_states(np.random.default_rng(3), 1)[0], jnp.float32)
     args = (params, jnp.array([3.0, 4.0, 4.5, 3.5]), None)
     ours = physics.integrate_interval(physics.vector_field, state, args, 0.05, solver=name, substeps=5)
@@ -136,7 +137,7 @@ def test_unrolled_solvers_match_diffrax(name, reference):
 
 def test_rk4_converges_at_fourth_order():
     with jax.enable_x64(True):
-        params = nominal_params(jnp.float64)
+        params = physics.vehicle_params(PELICAN, jnp.float64)
         state = jnp.asarray(random_states(np.random.default_rng(4), 1)[0])
         args = (params, jnp.array([3.0, 4.0, 4.5, 3.5]), None)
         solve = lambda n: np.asarray(physics.integrate_interval(physics.vector_field, state, args, 0.2, substeps=n))
@@ -146,7 +147,7 @@ def test_rk4_converges_at_fourth_order():
 
 
 def test_unknown_solver_and_bad_substeps_raise_config_error():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     with pytest.raises(ConfigError, match="allowed: euler.*rk4"):
         physics.step(params, jnp.zeros(12), jnp.ones(4), DT, solver="rk45")
     with pytest.raises(ConfigError, match="substeps"):
@@ -154,7 +155,7 @@ def test_unknown_solver_and_bad_substeps_raise_config_error():
 
 
 def test_vmap_equals_loop():
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     rng = np.random.default_rng(5)
     starts = jnp.asarray(random_states(rng, 3), jnp.float32)
     commands = jnp.asarray(hover_command(params) + rng.normal(0.0, 5.0, size=(3, 20, 4)), jnp.float32)
@@ -168,7 +169,7 @@ def test_vmap_equals_loop():
 def _float64_case(seed, steps):
     """(nominal float64 params, a random start state [12], commands [steps, 4] near hover); call
     inside ``jax.enable_x64(True)``."""
-    params = nominal_params(jnp.float64)
+    params = physics.vehicle_params(PELICAN, jnp.float64)
     rng = np.random.default_rng(seed)
     start = jnp.asarray(random_states(rng, 1)[0])
     return params, start, jnp.asarray(hover_command(params) + rng.normal(0.0, 5.0, size=(steps, 4)))
@@ -232,7 +233,7 @@ def test_divergence_is_reported_with_window_and_step():
 
 def test_real_rollout_divergence_is_caught():
     # Body rates so large that the gyroscopic term overflows float32: we say where, never NaN silently.
-    params = nominal_params()
+    params = physics.vehicle_params(PELICAN)
     start = jnp.zeros(12).at[6:9].set(jnp.array([1e18, -1e18, 1e18]))
     states = jax.vmap(lambda s: physics.rollout(params, s, jnp.full((30, 4), hover_command(params)), DT))(
         jnp.stack([jnp.zeros(12), start])

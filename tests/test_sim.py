@@ -7,7 +7,8 @@ import pytest
 
 from quadtcn import physics, sim
 from quadtcn.errors import ConfigError
-from quadtcn.params import nominal_params
+from quadtcn.physics import vehicle_params
+from quadtcn.vehicles import PELICAN
 
 SMALL = sim.SimConfig(n_flights=3, seconds=8.0)
 # Every truth effect off: the truth plant is then the nominal model (checks u and its timing).
@@ -85,7 +86,7 @@ def test_recording_noise_has_configured_size(small):
 
 def nominal_rollout_errors(truth_flights, horizon, substeps=1):
     """[windows, horizon, 12] squared error of the nominal model rolled out from truth states."""
-    params = nominal_params()
+    params = vehicle_params(PELICAN)
     starts, commands, targets = [], [], []
     for f in truth_flights:
         states = f.states
@@ -111,7 +112,7 @@ def test_without_truth_effects_the_nominal_model_reproduces_the_flight():
     # Recorded u_k drove state k-1 -> k: replaying the commands reproduces the truth exactly
     # (same RK4 substeps), which would fail for any off-by-one or mismatch in recorded u.
     flight = sim.simulate_flights(IDEAL).truth[0]
-    params = nominal_params()
+    params = vehicle_params(PELICAN)
     states = np.asarray(
         physics.rollout(params, jnp.asarray(flight.states[0], jnp.float32), jnp.asarray(flight.u[1:], jnp.float32), 0.01, substeps=IDEAL.substeps)
     )

@@ -270,6 +270,20 @@ REAL_TCN = end2end.sized_config("tiny", dropout=0.1)
 REAL_OPTIONS = train.TrainConfig(**dict(FAST, epochs=2, max_steps_per_epoch=3, checkpoint_every=2))
 
 
+def assert_params_match(a, b, learning_rate: float):
+    """Equal to float rounding, except where Adam met a gradient that is rounding noise itself.
+
+    A vmapped and a lone matmul round differently; Adam divides by the gradient's magnitude, so a
+    near-zero gradient's rounding can move one parameter by a fraction of a step (up to lr). Members
+    that mixed data or state would differ everywhere by whole steps; so: at most 1 % of the entries
+    off by more than 1e-6, and none by a tenth of a step.
+    """
+    assert jax.tree.structure(a) == jax.tree.structure(b)
+    diff = np.concatenate([np.abs(np.asarray(x) - np.asarray(y)).ravel() for x, y in zip(jax.tree.leaves(a),
+                                                                                          jax.tree.leaves(b))])
+    assert np.mean(diff > 1e-6) < 0.01 and diff.max() < 0.1 * learning_rate
+
+
 def test_real_tcn_vmapped_members_equal_separate_runs(data):
     """End2End-TCN (batch norm, dropout) trained as a vmapped pair equals each seed trained alone,
     batch statistics included: nothing but float rounding differs (the biases batch norm cancels
@@ -279,7 +293,7 @@ def test_real_tcn_vmapped_members_equal_separate_runs(data):
     for k in (0, 1):
         member = ensemble.member(together.variables, k)
         alone = ensemble.member(fit((k,)).variables, 0)
-        assert_trees_close(member["params"], alone["params"], atol=1e-6)
+        assert_params_match(member["params"], alone["params"], REAL_OPTIONS.learning_rate)
         assert_trees_close(member["batch_stats"], alone["batch_stats"], atol=1e-6)
 
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from .. import vehicles
 from ..errors import ConfigError
 from . import common, end2end, hybrid, lstm, reference
 from .base import Model
@@ -39,16 +40,19 @@ def _check_name(name: str) -> None:
         raise ConfigError(f"unknown model '{name}'; allowed: {', '.join(MODEL_NAMES)}")
 
 
-def default_config(name: str, size: str | None = None, *, dt_s: float | None = None):
+def default_config(name: str, size: str | None = None, *, dt_s: float | None = None, vehicle=None):
     """The default config of ``name``; ``size`` in ``SIZES`` picks a named size (TCN models and LSTM).
 
     Hybrids of a size get the parameter budget and block count of the End2End-TCN of that size.
     Sizeless models (hold, physics, physics_sysid) accept any size and ignore it. ``dt_s`` sets
-    the sample interval the physics-based models integrate (a dataset's dt); others ignore it.
+    the sample interval the physics-based models integrate (a dataset's dt); ``vehicle`` (a
+    ``quadtcn.vehicles.Vehicle``, preset name or TOML path) the rigid body they integrate; others ignore both.
     """
     config = _sized_config(name, size)
     if dt_s is not None and hasattr(config, "dt_s"):
         config = dataclasses.replace(config, dt_s=dt_s)
+    if vehicle is not None and hasattr(config, "vehicle"):
+        config = dataclasses.replace(config, vehicle=vehicles.resolve(vehicle))
     return config
 
 

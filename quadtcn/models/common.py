@@ -8,6 +8,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from .. import physics, vehicles
 from ..errors import ConfigError, DataError
 from ..flight import BODY_RATE, VEL
 
@@ -108,8 +109,19 @@ def make_variables(params: dict, batch_stats: dict, consts: dict) -> dict[str, A
     return {"params": params, "batch_stats": batch_stats, "consts": consts}
 
 
-def physics_consts(physics_params: dict) -> dict[str, jax.Array]:
-    return {k: jnp.asarray(v, jnp.float32) for k, v in physics_params.items()}
+def command_thrusts(physics_params: dict, batch: dict, vehicle, dt: float) -> jax.Array:
+    """[B, P+F, 4] rotor thrusts (N) over a window's past and future commands, with the
+    vehicle's motor lag and dead time (``physics.actuator_thrusts``); index P+k drives t0+k -> t0+k+1."""
+    commands = jnp.concatenate([batch["past_commands"], batch["future_commands"]], axis=1)
+    return physics.actuator_thrusts(physics_params, commands, dt, tau_s=vehicle.motor_tau_s,
+                                    delay_s=vehicle.motor_delay_s)
+
+
+def future_thrusts(physics_params: dict, batch: dict, vehicle, dt: float) -> jax.Array:
+    """[B, F, 4] rotor thrusts (N) over the future intervals (``command_thrusts``' last F)."""
+    if vehicle.motor_tau_s <= 0 and vehicle.motor_delay_s <= 0:
+        return physics.motor_thrusts(physics_params, batch["future_commands"])
+    return command_thrusts(physics_params, batch, vehicle, dt)[:, batch["past_commands"].shape[1]:]
 
 
 # ----------------------------------------------------------------------------- configs
@@ -150,8 +162,11 @@ def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool =
     if missing:
         raise ConfigError(f"{where}: lacks {cls.__name__} field(s) {', '.join(missing)} (saved by an older "
                           f"quadtcn, whose defaults differed); add them to model.json to load it")
+    values = {k: _tuplify(v) for k, v in data.items()}
+    if isinstance(data.get("vehicle"), dict):
+        values["vehicle"] = vehicles.from_dict(data["vehicle"], where=f"{where}: vehicle")
     try:
-        return cls(**{k: _tuplify(v) for k, v in data.items()})
+        return cls(**values)
     except TypeError as err:
         raise ConfigError(f"{where}: bad {cls.__name__}: {err}") from None
 

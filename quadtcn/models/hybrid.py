@@ -22,8 +22,7 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from .. import params as nominal
-from .. import physics, tcn
+from .. import physics, tcn, vehicles
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
@@ -57,8 +56,11 @@ class HybridConfig:
     skip_every: int = 2
     # "single_step": teacher forcing from true states (parallel); "multi_step": through the free rollout.
     train_mode: str = "single_step"
-    # Newtons per unit of the motor component's output.
-    thrust_scale_n: float = 0.5
+    # The vehicle whose rigid body the components correct.
+    vehicle: vehicles.Vehicle = vehicles.PELICAN
+    # Rotor thrust per unit of the motor component's output, as a fraction of the hover thrust per
+    # rotor (m g / 4), so one setting suits a 30 g and a 1.6 kg vehicle.
+    thrust_scale_hover: float = 0.125
     # rad/s^2 per unit of the accel-error component's angular outputs.
     angular_accel_scale: float = 1.0
     # m/s^2 per unit of the accel-error component's linear outputs.
@@ -134,11 +136,20 @@ def batched_step(physics_params: dict, states, thrusts, accel_error, config) -> 
     return nxt.reshape(lead + (12,))
 
 
-def actuation(outputs: dict, physics_params: dict, commands, config: HybridConfig):
-    """(rotor thrusts [..., 4] N, accel_error [..., 6] or None) from the components' outputs."""
-    thrusts = physics.motor_thrusts(physics_params, commands)
+def base_thrusts(physics_params: dict, batch: dict, config, teacher: bool) -> jax.Array:
+    """Rotor thrusts (N) of the nominal actuators: [B, P+F-1, 4] along ``common.teacher_sequence``
+    (teacher) or [B, F, 4] over the future intervals."""
+    if not teacher:
+        return common.future_thrusts(physics_params, batch, config.vehicle, config.dt_s)
+    return common.command_thrusts(physics_params, batch, config.vehicle, config.dt_s)[:, 1:]
+
+
+def actuation(outputs: dict, physics_params: dict, thrusts, config):
+    """(rotor thrusts [..., 4] N, accel_error [..., 6] or None): the nominal thrusts [..., 4]
+    corrected by the components' outputs."""
     if "motor" in outputs:
-        thrusts = thrusts + config.thrust_scale_n * outputs["motor"]
+        hover = physics_params["mass"] * physics_params["g"] / 4.0
+        thrusts = thrusts + config.thrust_scale_hover * hover * outputs["motor"]
     accel = None
     if "accel_error" in outputs:
         scale = jnp.array([config.angular_accel_scale] * 3 + [config.linear_accel_scale] * 3)
@@ -158,7 +169,7 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
         parts = {name: net.init(k) for (name, net), k in zip(nets.items(), keys)}
         return common.make_variables({n: v["params"] for n, v in parts.items()},
                                      {n: v["batch_stats"] for n, v in parts.items()},
-                                     {"norm": norm, "physics": common.physics_consts(nominal.nominal_params())})
+                                     {"norm": norm, "physics": physics.vehicle_params(config.vehicle)})
 
     def teacher(variables, batch, *, train=False, rng=None):
         """One-step predictions from the TRUE states: [B, F, 6] SI, new batch stats."""
@@ -173,7 +184,7 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
         for name, net in nets.items():
             out, new_stats[name] = net.apply(sub(variables, name), x, train=train, rng=rngs.get(name))
             outputs[name] = out[:, start:]
-        thrusts, accel = actuation(outputs, phys, commands[:, start:], config)
+        thrusts, accel = actuation(outputs, phys, base_thrusts(phys, batch, config, True)[:, start:], config)
         nxt = batched_step(phys, states[:, start:], thrusts, to_world(accel), config)
         return common.state_targets(nxt), new_stats
 
@@ -193,18 +204,18 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
             else:
                 caches[name], new_stats[name] = net.init_cache(v, past_states.shape[0]), v["batch_stats"]
 
-        def one_step(carry, command):
-            state, caches = carry
+        def one_step(carry, inputs):
+            (state, caches), (command, nominal) = carry, inputs
             x_t = common.step_inputs(view(state[:, None])[:, 0], command, net_norm)
             outputs, new_caches = {}, {}
             for name, net in nets.items():
                 outputs[name], new_caches[name] = net.step(sub(variables, name), caches[name], x_t)
-            thrusts, accel = actuation(outputs, phys, command, config)
+            thrusts, accel = actuation(outputs, phys, nominal, config)
             nxt = batched_step(phys, state, thrusts, to_world(accel), config)
             return (nxt, new_caches), common.state_targets(nxt)
 
-        commands = jnp.swapaxes(batch["future_commands"], 0, 1)
-        _, preds = jax.lax.scan(one_step, (batch["last_state"], caches), commands)
+        inputs = tuple(jnp.swapaxes(a, 0, 1) for a in (batch["future_commands"], base_thrusts(phys, batch, config, False)))
+        _, preds = jax.lax.scan(one_step, (batch["last_state"], caches), inputs)
         return jnp.swapaxes(preds, 0, 1), new_stats
 
     return {"init": init, "teacher": teacher, "rollout": rollout}

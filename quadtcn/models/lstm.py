@@ -15,12 +15,11 @@ from typing import ClassVar
 import jax
 import jax.numpy as jnp
 
-from .. import params as nominal
-from .. import physics, tcn
+from .. import physics, tcn, vehicles
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
-from .hybrid import actuation, batched_step
+from .hybrid import actuation, base_thrusts, batched_step
 
 IN_DIM = 16
 OUTPUTS = {"thrust": 4, "accel_error": 6}
@@ -38,8 +37,10 @@ class LSTMConfig:
     encoder_hidden: int = 256
     # What the LSTM outputs per step: "thrust" (rotor-thrust corrections) or "accel_error".
     output: str = "thrust"
-    # Newtons per unit of thrust output.
-    thrust_scale_n: float = 0.5
+    # The vehicle whose rigid body the LSTM corrects.
+    vehicle: vehicles.Vehicle = vehicles.PELICAN
+    # Rotor thrust per unit of thrust output, as a fraction of the hover thrust per rotor (m g / 4).
+    thrust_scale_hover: float = 0.125
     # rad/s^2 per unit of angular accel output.
     angular_accel_scale: float = 1.0
     # m/s^2 per unit of linear accel output.
@@ -111,7 +112,7 @@ def make_model(config: LSTMConfig | None = None) -> Model:
     def init(key, example_batch, *, norm=None):
         norm = common.as_norm(norm, example_batch)
         return common.make_variables(init_lstm_params(key, config), {},
-                                     {"norm": norm, "physics": common.physics_consts(nominal.nominal_params())})
+                                     {"norm": norm, "physics": physics.vehicle_params(config.vehicle)})
 
     def apply(variables, batch, *, train=False, rng=None):
         del train, rng  # no batch norm, no dropout
@@ -119,16 +120,17 @@ def make_model(config: LSTMConfig | None = None) -> Model:
         p, norm, phys = variables["params"], variables["consts"]["norm"], variables["consts"]["physics"]
         view, to_world, net_norm = frames.network_view(config.frame, jnp.asarray(batch["last_state"], jnp.float32), norm)
 
-        def one_step(carry, command):
-            state, lstm_carry = carry
+        def one_step(carry, inputs):
+            (state, lstm_carry), (command, nominal) = carry, inputs
             x_t = common.step_inputs(view(state[:, None])[:, 0], command, net_norm)
             lstm_carry = lstm_cell(p["cell"], lstm_carry, x_t)
-            thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, command, config)
+            thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, nominal, config)
             nxt = batched_step(phys, state, thrusts, to_world(accel), config)
             return (nxt, lstm_carry), common.state_targets(nxt)
 
         carry = (batch["last_state"], initial_carry(p, batch, net_norm, config, view))
-        _, preds = jax.lax.scan(one_step, carry, jnp.swapaxes(batch["future_commands"], 0, 1))
+        inputs = tuple(jnp.swapaxes(a, 0, 1) for a in (batch["future_commands"], base_thrusts(phys, batch, config, False)))
+        _, preds = jax.lax.scan(one_step, carry, inputs)
         return jnp.swapaxes(preds, 0, 1), variables["batch_stats"]
 
     return Model("lstm_hybrid", config, init, apply)

@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
 
-from .. import params as nominal
-from .. import physics
+from .. import physics, vehicles
 from ..errors import ConfigError
 from . import common
 from .base import Model
@@ -17,8 +17,10 @@ from .base import Model
 LOG_SCALED = ("mass", "arm_length", "inertia", "cq_ct", "k_t", "k_r")
 # Thrust-curve coefficients identified as scaled offsets: value = nominal + theta * scale.
 THRUST_TERMS = ("thrust_quad", "thrust_lin", "thrust_const")
-# Command at which a unit offset of every thrust term changes the thrust by one hover thrust.
-REFERENCE_COMMAND = 100.0
+# Bounds of the trainable identification parameters: a log-scale factor within [1/4, 4] of the
+# start vehicle, a thrust offset within two hover thrusts per rotor; a fit outside them has failed.
+LOG_SCALE_BOUND = math.log(4.0)
+THRUST_OFFSET_BOUND = 2.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,6 +31,9 @@ class HoldConfig:
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
     """Options of the physics-based predictors (nominal and system-identified)."""
+
+    # The vehicle integrated (physics) or the start of the fit (physics_sysid).
+    vehicle: vehicles.Vehicle = vehicles.PELICAN
 
     # Sample interval integrated per step, s (the paper's data: 100 Hz).
     dt_s: float = 0.01
@@ -61,10 +66,11 @@ def make_hold(config: HoldConfig | None = None) -> Model:
 
 
 def batched_rollout(physics_params: dict, batch: dict, config: PhysicsConfig) -> jax.Array:
-    """[B, F, 6] body_rate, vel of physics.rollout from each window's last state."""
-    one = lambda s, u: physics.rollout(physics_params, s, u, config.dt_s,  # noqa: E731
-                                       solver=config.solver, substeps=config.substeps)
-    return common.state_targets(jax.vmap(one)(batch["last_state"], batch["future_commands"]))
+    """[B, F, 6] body_rate, vel of the physics rollout from each window's last state."""
+    thrusts = common.future_thrusts(physics_params, batch, config.vehicle, config.dt_s)
+    one = lambda s, t: physics.rollout_thrusts(physics_params, s, t, config.dt_s,  # noqa: E731
+                                               solver=config.solver, substeps=config.substeps)
+    return common.state_targets(jax.vmap(one)(batch["last_state"], thrusts))
 
 
 def make_physics(config: PhysicsConfig | None = None) -> Model:
@@ -74,7 +80,7 @@ def make_physics(config: PhysicsConfig | None = None) -> Model:
     def init(key, example_batch, *, norm=None):
         del key
         consts = {"norm": common.as_norm(norm, example_batch),
-                  "physics": common.physics_consts(nominal.nominal_params())}
+                  "physics": physics.vehicle_params(config.vehicle)}
         return common.make_variables({}, {}, consts)
 
     def apply(variables, batch, *, train=False, rng=None):
@@ -84,21 +90,25 @@ def make_physics(config: PhysicsConfig | None = None) -> Model:
     return Model("physics", config, init, apply)
 
 
-def thrust_scales(physics_params: dict) -> dict[str, jax.Array]:
-    """Offset scale of each thrust term: a unit offset adds one hover thrust (m g / 4) at u = 100."""
+def thrust_scales(physics_params: dict, vehicle: vehicles.Vehicle) -> dict[str, jax.Array]:
+    """Offset scale of each thrust term: a unit offset adds one hover thrust (m g / 4) at the
+    command where the vehicle's range is widest from zero (so the scales suit any command unit)."""
     hover = physics_params["mass"] * physics_params["g"] / 4.0
-    return {"thrust_quad": hover / REFERENCE_COMMAND**2, "thrust_lin": hover / REFERENCE_COMMAND,
-            "thrust_const": hover}
+    reference = max(abs(vehicle.command_range[0]), abs(vehicle.command_range[1]))
+    return {"thrust_quad": hover / reference**2, "thrust_lin": hover / reference, "thrust_const": hover}
 
 
 def identified_params(params: dict, consts: dict) -> dict[str, jax.Array]:
-    """Physical parameters from the trainable log-scales and thrust offsets (g stays nominal)."""
+    """Physical parameters from the trainable log-scales and thrust offsets (g, the geometry and
+    the command range stay fixed). Both are bounded (``LOG_SCALE_BOUND``, ``THRUST_OFFSET_BOUND``)
+    so every value stays physical: masses, inertias, lengths and drags positive."""
     base, scales = consts["physics"], consts["thrust_scale"]
     out = dict(base)
     for key in LOG_SCALED:
-        out[key] = base[key] * jnp.exp(params["log_scale"][key])
+        out[key] = base[key] * jnp.exp(jnp.clip(params["log_scale"][key], -LOG_SCALE_BOUND, LOG_SCALE_BOUND))
     for key in THRUST_TERMS:
-        out[key] = base[key] + params["thrust_offset"][key] * scales[key]
+        offset = jnp.clip(params["thrust_offset"][key], -THRUST_OFFSET_BOUND, THRUST_OFFSET_BOUND)
+        out[key] = base[key] + offset * scales[key]
     return out
 
 
@@ -108,10 +118,13 @@ def make_physics_sysid(config: PhysicsConfig | None = None) -> Model:
 
     def init(key, example_batch, *, norm=None):
         del key
-        base = common.physics_consts(nominal.nominal_params())
+        base = physics.vehicle_params(config.vehicle)
+        # A zero drag cannot grow by a log-scale: start the fit from a small one instead.
+        base["k_t"] = jnp.maximum(base["k_t"], 0.01)
+        base["k_r"] = jnp.maximum(base["k_r"], 0.01 * jnp.min(base["inertia"]))
         params = {"log_scale": {k: jnp.zeros_like(base[k]) for k in LOG_SCALED},
                   "thrust_offset": {k: jnp.zeros_like(base[k]) for k in THRUST_TERMS}}
-        consts = {"norm": common.as_norm(norm, example_batch), "physics": base, "thrust_scale": thrust_scales(base)}
+        consts = {"norm": common.as_norm(norm, example_batch), "physics": base, "thrust_scale": thrust_scales(base, config.vehicle)}
         return common.make_variables(params, {}, consts)
 
     def apply(variables, batch, *, train=False, rng=None):

@@ -1,0 +1,83 @@
+"""Identification from scratch: flights simulated from a known vehicle that is not the Pelican."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from quadtcn import identify, sim, train, vehicles, windows
+from quadtcn.errors import DataError
+
+# A 250-class quadrotor with ESC pulse-width commands: nothing like the Pelican's 0..200 map.
+QUAD250 = dataclasses.replace(
+    vehicles.PELICAN, name="quad250", mass_kg=0.9, inertia_kg_m2=(0.006, 0.007, 0.011), arm_length_m=0.17,
+    command_unit="pwm_us", command_range=(1000.0, 2000.0), thrust_coeffs=(1.2e-5, -0.02, 8.5),
+    torque_per_thrust_m=0.012)
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    """(flights, the truth vehicle): the simulator perturbs mass, inertia and yaw torque of QUAD250."""
+    config = sim.SimConfig(n_flights=6, seconds=20.0, vehicle=QUAD250, seed=3)
+    p = sim.truth_params(config)
+    truth = dataclasses.replace(QUAD250, mass_kg=float(p["mass"]), inertia_kg_m2=tuple(map(float, p["inertia"])),
+                                torque_per_thrust_m=float(p["cq_ct"]))
+    return sim.simulate_flights(config).flights, truth
+
+
+def flown_commands(flights) -> np.ndarray:
+    u = np.concatenate([f.u for f in flights]).ravel()
+    return np.percentile(u, [5, 25, 50, 75, 95])
+
+
+def test_least_squares_from_generic_recovers_the_identifiable_ratios(simulated):
+    flights, truth = simulated
+    fit = identify.least_squares(flights, vehicles.preset("generic"), 0.01)
+    got, want = fit.vehicle, truth
+    u = flown_commands(flights)
+    thrust_error = got.thrust(u) / got.mass_kg / (want.thrust(u) / want.mass_kg) - 1
+    assert np.abs(thrust_error).max() < 0.05
+    torque_error = np.divide(vehicles.identifiable(got)["torque_per_inertia"],
+                             vehicles.identifiable(want)["torque_per_inertia"]) - 1
+    assert np.abs(torque_error).max() < 0.15
+    # a generic start knows neither the motor order nor the spin: both come from the data
+    assert got.rotor_angles_deg == QUAD250.rotor_angles_deg and got.spin == QUAD250.spin
+    # the simulator's 40 ms motor lag (a mean delay of 40 ms) is found, and its centre-of-mass offset
+    assert 0.02 <= fit.delay_steps * 0.01 + fit.tau_s <= 0.06
+    np.testing.assert_allclose(got.com_offset_m, sim.SimConfig().com_offset_m[:2], atol=5e-4)
+    assert got.command_range[0] >= 1000.0 and got.command_unit == "unknown"
+    assert "mass" in got.identified and got.mass_kg == vehicles.preset("generic").mass_kg
+
+
+def test_generic_finds_a_permuted_motor_order(simulated):
+    flights, _ = simulated
+    order = [2, 0, 3, 1]
+    permuted = [dataclasses.replace(f, u=f.u[:, order]) for f in flights]
+    got = identify.least_squares(permuted, vehicles.preset("generic"), 0.01).vehicle
+    assert got.rotor_angles_deg == tuple(QUAD250.rotor_angles_deg[i] for i in order)
+    assert got.spin == tuple(QUAD250.spin[i] for i in order)
+
+
+def test_a_start_with_the_wrong_motor_order_is_one_line(simulated):
+    flights, _ = simulated
+    mirrored = dataclasses.replace(QUAD250, rotor_angles_deg=(135.0, -135.0, -45.0, 45.0))
+    with pytest.raises(DataError, match="rotor order") as info:
+        identify.least_squares(flights, mirrored, 0.01)
+    assert "\n" not in str(info.value)
+
+
+def test_gradient_refinement_keeps_every_parameter_physical(simulated):
+    flights, _ = simulated
+    fit = identify.least_squares(flights, QUAD250, 0.01)
+    spec = windows.WindowSpec(16, 20, stride=10)
+    data = train.FitData(windows.make_windows(flights[:5], spec), windows.make_windows(flights[5:], spec),
+                         windows.fit_normalization(flights[:5]))
+    refined, result = identify.refine(fit.vehicle, data, dt=0.01, steps=3, batch_size=16)
+    assert refined.mass_kg > 0 and min(refined.inertia_kg_m2) > 0 and refined.linear_drag_per_s > 0
+    assert "gradient fit" in refined.identified and refined.command_range == fit.vehicle.command_range
+    assert int(result.history[-1]["step"]) == 3
+
+
+def test_too_little_data_is_one_line():
+    with pytest.raises(DataError, match="no training flights"):
+        identify.least_squares([], vehicles.PELICAN, 0.01)
