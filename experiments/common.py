@@ -8,6 +8,7 @@ import datetime as _dt
 import json
 import os
 import platform
+import time
 import sys
 from pathlib import Path
 from typing import Callable, NamedTuple
@@ -74,6 +75,7 @@ class Setup(NamedTuple):
     groups: dict | None = None  # flight name -> group; the split holds out whole groups
     vehicle: vehicles.Vehicle = vehicles.PELICAN  # the vehicle named by --vehicle (nominal physics)
     fit: identify.Fit | None = None  # stage-1 identification from it on the training flights
+    started: float | None = None  # time.time() when the experiment started
 
     def vehicle_for(self, model_name: str) -> vehicles.Vehicle | None:
         """The vehicle ``model_name`` integrates (``workflows.vehicle_for``)."""
@@ -124,6 +126,7 @@ def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
 
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print) -> Setup:
     """Load the data, split by flight, build windows and the output folder."""
+    started = time.time()
     budget = BUDGET_SETTINGS[args.budget]
     given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
     sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
@@ -154,7 +157,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
     return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
                  data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant, data.groups,
-                 given, fit)
+                 given, fit, started)
 
 
 def dataset_record(setup: Setup) -> dict:
@@ -186,6 +189,7 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
         "experiment": experiment,
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
         "machine": machine(),
+        "provenance": provenance(setup.started),
         "dataset": dataset_record(setup),
         "past_steps": setup.spec.past_steps,
         "future_steps": setup.spec.future_steps,
@@ -203,6 +207,39 @@ def write_outputs(setup: Setup, record: dict, table: str) -> None:
     (setup.out_dir / "table.md").write_text(table + "\n")
     write_json(setup.out_dir / "results.json", record)
     print(f"wrote {setup.out_dir}")
+
+
+def provenance(started: float | None) -> dict:
+    """How the run was made: command line, UTC start and wall time, CPU/GPU and cores, versions, git commit."""
+    import subprocess
+    import time
+
+    import jax
+
+    import quadtcn
+
+    def git(*cmd):
+        try:
+            return subprocess.run(["git", *cmd], capture_output=True, text=True, timeout=10,
+                                  cwd=Path(__file__).parent).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo") if line.startswith("model name")),
+               platform.processor())
+    return {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+            "started_utc": _dt.datetime.fromtimestamp(started or time.time(), _dt.timezone.utc).isoformat(timespec="seconds"),
+            "wall_seconds": round(time.time() - started, 1) if started else None,
+            "cpu": cpu, "cores": os.cpu_count(), "devices": [str(d.device_kind) for d in jax.devices()],
+            "jax": jax.__version__, "quadtcn": quadtcn.__version__,
+            "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+
+
+def _read_lines(path: str) -> list[str]:
+    try:
+        return Path(path).read_text().splitlines()
+    except OSError:
+        return []
 
 
 def machine() -> str:

@@ -19,7 +19,7 @@ import sys
 from .errors import QuadtcnError
 
 VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
-EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures")
+EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -96,6 +96,9 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
     e.add_argument("--stride", type=int, default=10, help="steps between evaluated windows (default 10)")
     e.add_argument("--json", help="also write the errors per horizon step (results.json's model entry) to this file")
+    e.add_argument("--no-progress", action="store_true", help="accepted for symmetry with train (evaluate shows no bar)")
+    e.add_argument("--vehicle", help="the vehicle the data comes from (preset or TOML): refused unless the model "
+                   "was made for one with the same command unit and range")
     e.set_defaults(func=_evaluate)
 
     r = sub.add_parser("predict", help="write a trained model's predictions for every window of a dataset to an npz")

@@ -682,7 +682,8 @@ def _loop(state, run: _Run, train, val, train_step, eval_step, train_config: Tra
         loss_sum = np.asarray(run.epoch_loss_sum, np.float64)
         epoch_start, epoch_steps, rate = time.perf_counter(), 0, float("nan")
         bar = tqdm(total=steps_per_epoch, initial=run.step_in_epoch, desc=f"epoch {epoch + 1}/{train_config.epochs}",
-                   disable=not progress or jax.process_index() != 0, leave=True, dynamic_ncols=True)
+                   disable=not progress or jax.process_index() != 0 or not _stderr_is_terminal(), leave=True,
+                   dynamic_ncols=True)
         with bar:
             for idx in batches:
                 step = int(state["step"])
@@ -753,6 +754,13 @@ def _stop(manager, state, run: _Run, identity: dict, signal_name: str, train_con
     _save(manager, state, run, identity)
     raise Interrupted(f"training stopped by {signal_name} at step {step} of {total}; checkpoint saved in "
                       f"{manager.directory}; run the same command with --resume (resume=True) to continue")
+
+
+def _stderr_is_terminal() -> bool:
+    """A bar redraws in place on a terminal; written to a log file it would add a line per update."""
+    import sys
+
+    return hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
 
 
 def _rate_text(rate: float) -> str:

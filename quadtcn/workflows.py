@@ -209,6 +209,19 @@ def train_command(args) -> int:
     return 0
 
 
+def check_vehicle_matches(predictor, vehicle, where) -> None:
+    """DataError unless a saved model was made for commands like ``vehicle``'s (unit and range)."""
+    from .errors import DataError
+
+    saved = predictor.vehicle
+    if saved is None:
+        raise DataError(f"{where}: the model records no vehicle, so it cannot be checked against {vehicle.name}")
+    known = saved.command_unit != "unknown" and vehicle.command_unit != "unknown"
+    if (known and saved.command_unit != vehicle.command_unit) or (known and saved.command_range != vehicle.command_range):
+        raise DataError(f"{where}: the model was made for {saved.name} ({saved.command_unit} {saved.command_range}), "
+                        f"not {vehicle.name} ({vehicle.command_unit} {vehicle.command_range})")
+
+
 def _saved_model_windows(args):
     """(predictor, dataset, flights, windows) for ``quadtcn evaluate`` / ``predict``: the saved
     model, the dataset at its sample rate, its test flights with --test-only, windows every --stride."""
@@ -216,6 +229,8 @@ def _saved_model_windows(args):
 
     predictor = saving.load(args.model_dir)
     meta = predictor.metadata
+    if getattr(args, "vehicle", None):
+        check_vehicle_matches(predictor, vehicles.resolve(args.vehicle), args.model_dir)
     dataset = load_dataset(args.data, column_map=args.column_map)
     if abs(dataset.dt - meta.get("dt", dataset.dt)) > 0.01 * dataset.dt:
         raise DataError(f"{dataset.source}: sample interval {dataset.dt:g} s, but the model was trained at {meta['dt']:g} s")

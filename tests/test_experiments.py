@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import quadtcn
-from experiments import common, configs, figures, reference, table1_comparison, table2_scaling, table3_ablation
+from experiments import common, configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
 MODEL_KEYS = {"params", "train_seconds", "mse_velocity", "mse_body_rate", "p50_velocity", "p90_velocity",
@@ -73,6 +73,14 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
     # figures regenerate from the run directory alone
     (out / "fig5_error_vs_horizon.png").unlink()
     assert figures.main(["--run", str(out)]) == 0
+    # the report is generated from results.json: provenance, the vehicle, the hold checks, the rank
+    prov = record["provenance"]
+    assert prov["git_commit"] is not None and prov["cores"] >= 1 and prov["wall_seconds"] > 0
+    assert record["vehicle"]["name"] == "pelican" and record["identified_vehicle"]["identified"]
+    assert report.main([str(out), "--out", str(tmp_path / "results.md")]) == 0
+    text = (tmp_path / "results.md").read_text()
+    assert "| hold | 1 | 1 | 1 | 1 | 1 | yes |" in text and "end2end_tcn rank" in text
+    assert table1_comparison.MODELS[0] in text and prov["command"] in text
     assert (out / "fig5_error_vs_horizon.png").exists()
 
 

@@ -81,3 +81,20 @@ def test_gradient_refinement_keeps_every_parameter_physical(simulated):
 def test_too_little_data_is_one_line():
     with pytest.raises(DataError, match="no training flights"):
         identify.least_squares([], vehicles.PELICAN, 0.01)
+
+
+def test_cli_identify_writes_a_vehicle_that_loads(simulated, tmp_path, capsys):
+    from quadtcn import cli, readers
+
+    flights, truth = simulated
+    readers.write_csv(flights, tmp_path / "logs")
+    out = tmp_path / "quad.toml"
+    assert cli.main(["identify", "--data", str(tmp_path / "logs"), "--out", str(out), "--steps", "2",
+                     "--past", "16", "--future", "20"]) == 0
+    printed = capsys.readouterr().out
+    assert "thrust_per_mass" in printed and "least squares: body rate MSE step 1" in printed
+    assert "gradient fit:" in printed and f"wrote {out}" in printed
+    vehicle = vehicles.read_vehicle(out)
+    assert vehicle.command_unit == "unknown" and "gradient fit" in vehicle.identified
+    # identified on the training flights only: the test flights' MSE is reported against hold
+    assert vehicle.command_range[0] >= truth.command_range[0]

@@ -134,10 +134,14 @@ def test_step_program_is_the_step_fit_runs(data):
     assert not np.allclose(jax.tree.leaves(state["params"])[0], jax.tree.leaves(program.state["params"])[0])
 
 
-def test_progress_bar_only_when_asked(data, capfd):
+def test_progress_bar_only_when_asked_and_on_a_terminal(data, capfd, monkeypatch):
     run(data)
     assert capfd.readouterr() == ("", "")  # progress=False: nothing printed, no logging noise
-    train.fit(TINY, None, data, train.TrainConfig(**dict(FAST, epochs=2)), (0,), progress=True)
+    options = train.TrainConfig(**dict(FAST, epochs=2))
+    train.fit(TINY, None, data, options, (0,), progress=True)
+    assert capfd.readouterr().err == ""  # stderr is a file here: a bar would flood it line by line
+    monkeypatch.setattr(train, "_stderr_is_terminal", lambda: True)
+    train.fit(TINY, None, data, options, (0,), progress=True)
     err = capfd.readouterr().err
     assert "epoch 2/2" in err and "val=" in err and "samples_s=" in err
 

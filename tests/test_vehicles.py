@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadtcn import cli, models, physics, saving, vehicles
-from quadtcn.errors import ConfigError
+from quadtcn import cli, models, physics, saving, vehicles, workflows
+from quadtcn.errors import ConfigError, DataError
 from quadtcn.vehicles import PELICAN
 
 
@@ -99,6 +99,9 @@ def test_a_saved_physics_model_keeps_its_vehicle(tmp_path):
              "norm": variables["consts"]["norm"]}
     loaded = saving.load(saving.save(tmp_path / "m", parts))
     assert loaded.vehicle == vehicles.preset("crazyflie")
+    workflows.check_vehicle_matches(loaded, vehicles.preset("crazyflie"), "m")
+    with pytest.raises(DataError, match="made for crazyflie .* not pelican"):
+        workflows.check_vehicle_matches(loaded, PELICAN, "m")
 
 
 def write(tmp_path, text: str):
