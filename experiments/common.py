@@ -15,7 +15,7 @@ from typing import Callable, NamedTuple
 
 import numpy as np
 
-from quadtcn import identify, sim, vehicles, windows, workflows
+from quadtcn import defaults, identify, sim, vehicles, windows, workflows
 from quadtcn.errors import ConfigError, QuadtcnError
 
 BUDGETS = ("quick", "paper", "test")
@@ -90,8 +90,8 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--out", help=f"output folder (default runs/{experiment}-<timestamp>/)")
     p.add_argument("--budget", default="quick", choices=BUDGETS,
                    help="quick: about 15 min on a 2-core CPU (default); paper: the paper's settings, for a GPU; test: seconds")
-    p.add_argument("--past", default="0.64s", help="past window: steps (64) or seconds with an s suffix (0.64s, the default)")
-    p.add_argument("--future", default="0.90s", help="prediction horizon: steps (90) or seconds (0.90s, the default)")
+    p.add_argument("--past", default=defaults.PAST, help="past window: steps (64) or seconds with an s suffix (0.64s, the default)")
+    p.add_argument("--future", default=defaults.FUTURE, help="prediction horizon: steps (90) or seconds (0.90s, the default)")
     p.add_argument("--seeds", type=int, default=1, help="ensemble members trained together per model (default 1)")
     p.add_argument("--epochs", type=int, help="override the budget's epochs for End2End-TCN and LSTM-Hybrid (every learned model in the paper "
                         "budget or with table1's --equal-epochs)")

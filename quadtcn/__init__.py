@@ -1,5 +1,51 @@
-"""quadtcn: multi-step quadrotor motion prediction in JAX."""
+"""quadtcn: multi-step quadrotor motion prediction in JAX.
+
+The front door, for the shortest path from logs to predictions::
+
+    import quadtcn
+    flights = quadtcn.load_flights("my_logs/").flights
+    spec = quadtcn.WindowSpec(past_steps=64, future_steps=90)
+    ...
+    result = quadtcn.fit("end2end_tcn", quadtcn.default_config("end2end_tcn", size="quick"), data,
+                         quadtcn.TrainConfig(epochs=5), seeds=[0])
+    predictor = result.predictor()            # a quadtcn.Predictor, no trip through the disk
+    quadtcn.save("run/model", result); quadtcn.load("run/model")
+
+Names resolve on first use, so ``import quadtcn`` (and ``quadtcn --help``) stays light: optax,
+orbax and diffrax load only with the functions that need them. Everything else stays reachable
+in its module (``quadtcn.physics``, ``quadtcn.identify``, ``quadtcn.vehicles`` ...).
+"""
+
+import importlib
 
 __version__ = "0.2.0"
 
-from .saving import load as load
+# public name -> the module that defines it
+_EXPORTS = {
+    "load_flights": "readers",
+    "WindowSpec": "windows",
+    "make_windows": "windows",
+    "make_batch": "windows",
+    "default_config": "models",
+    "build": "models",
+    "TrainConfig": "train",
+    "FitData": "train",
+    "fit": "train",
+    "save": "saving",
+    "load": "saving",
+    "Predictor": "saving",
+    "Vehicle": "vehicles",
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'quadtcn' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_EXPORTS))

@@ -16,6 +16,7 @@ import argparse
 import importlib
 import sys
 
+from . import defaults
 from .errors import QuadtcnError
 
 VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
@@ -64,8 +65,8 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--model", required=True, help="model name (quadtcn.models.MODEL_NAMES)")
     t.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
     t.add_argument("--out", required=True, help="directory for checkpoints and the trained model")
-    t.add_argument("--past", default="0.64s", help="past window: steps or seconds with an s suffix")
-    t.add_argument("--future", default="0.90s", help="horizon: steps or seconds with an s suffix")
+    t.add_argument("--past", default=defaults.PAST, help="past window: steps or seconds with an s suffix")
+    t.add_argument("--future", default=defaults.FUTURE, help="horizon: steps or seconds with an s suffix")
     t.add_argument("--size", help="End2End-TCN named size (tiny, quick, 5, 8, 10, 12)")
     t.add_argument("--epochs", type=int, default=10, help="training epochs (default 10)")
     t.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
@@ -119,8 +120,8 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--vehicle", default="generic", help="start vehicle: preset or TOML file (default generic)")
     d.add_argument("--out", required=True, help="vehicle TOML file to write")
     d.add_argument("--steps", type=int, default=300, help="gradient steps of stage 2 (0: least squares only; default 300)")
-    d.add_argument("--past", default="0.64s", help="past window of the stage-2 windows: steps or seconds")
-    d.add_argument("--future", default="0.90s", help="horizon of the stage-2 loss and the report: steps or seconds")
+    d.add_argument("--past", default=defaults.PAST, help="past window of the stage-2 windows: steps or seconds")
+    d.add_argument("--future", default=defaults.FUTURE, help="horizon of the stage-2 loss and the report: steps or seconds")
     d.add_argument("--seed", type=int, default=0, help="seed of the split")
     d.add_argument("--split-by", metavar="REGEX", help="hold out whole groups (see train)")
     d.add_argument("--column-map", help="TOML column map for CSV logs")

@@ -241,6 +241,11 @@ def load(path: str | os.PathLike, *, model: Model | None = None) -> Predictor:
     if not variables_path.is_dir():
         raise DataError(f"load: {variables_path} not found")
     checkpointer = ocp.StandardCheckpointer()
-    variables = checkpointer.restore(variables_path, _abstract_variables(variables_path))
-    checkpointer.close()
+    try:
+        variables = checkpointer.restore(variables_path, _abstract_variables(variables_path))
+    except Exception as error:  # orbax raises many types for truncated or corrupted files
+        raise DataError(f"load: {variables_path} is damaged or incomplete and cannot be read "
+                        f"({type(error).__name__}: {str(error).splitlines()[0][:160] if str(error) else ''})") from None
+    finally:
+        checkpointer.close()
     return Predictor(model, variables, metadata)

@@ -164,6 +164,13 @@ class FitResult(NamedTuple):
     window: dict[str, Any]
     stopped_early: bool
 
+    def predictor(self):
+        """This fit as a ``quadtcn.saving.Predictor`` (ensemble mean and spread), without saving it."""
+        from .saving import Predictor, metadata_of
+
+        model = _resolve_model(self.model_name, self.config)
+        return Predictor(model, self.variables, metadata_of(self._asdict()))
+
 
 def _check_choice(field: str, value: Any, allowed: Sequence[str]) -> None:
     if value not in allowed:
@@ -479,11 +486,24 @@ def _save(manager, state, run: _Run, identity: dict) -> None:
 
 
 def _restore(manager, state, identity: dict) -> tuple[dict, _Run]:
-    step = manager.latest_step()
+    """The newest readable checkpoint: a damaged one (a crash mid-write, a bad disk) is passed over
+    for the one before it, so a run loses at most ``checkpoint_every`` steps, never its training."""
     abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, state)
-    restored = manager.restore(
-        step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
-    )
+    damaged = []
+    for step in sorted(manager.all_steps(), reverse=True):
+        try:
+            restored = manager.restore(
+                step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract), meta=ocp.args.JsonRestore())
+            )
+            break
+        except Exception as error:  # orbax raises many types for unreadable files
+            damaged.append((step, type(error).__name__))
+    else:
+        listed = ", ".join(f"step {s} ({kind})" for s, kind in damaged) or "none"
+        raise DataError(f"resume: no readable checkpoint in {manager.directory} (damaged: {listed}); "
+                        "start again without --resume")
+    for bad, _ in damaged:  # the run will write these steps again
+        manager.delete(bad)
     saved = restored.meta["identity"]
     for key, value in identity.items():
         if to_jsonable(saved.get(key)) != to_jsonable(value):

@@ -114,8 +114,12 @@ def test_table2_scaling(tmp_path):
 
 def test_table3_ablation(tmp_path):
     out = tmp_path / "t3"
-    assert table3_ablation.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s"]) == 0
-    _check_schema(out, "table3_ablation", table3_ablation.ROWS)
+    # one row per code path (no batch norm, dropout, the shortened gradient, the weighted loss, the
+    # default with heading frame, anchor and linear head); the others differ only in settings
+    rows = ("plain", "bn_drop", "bn_sg", "bn_wl2", "bn_l1_anchored_heading_linear")
+    assert table3_ablation.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
+                                 "--rows", ",".join(rows)]) == 0
+    _check_schema(out, "table3_ablation", rows)
 
 
 def test_bad_data_is_one_line_and_exit_2(tmp_path, capsys):

@@ -16,3 +16,18 @@ assert len(jax.devices()) == 2, jax.devices()
 def test_import_leaves_the_backend_unstarted():
     result = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+LIGHT = """
+import sys
+import quadtcn
+from quadtcn import cli
+heavy = [m for m in ("optax", "orbax", "orbax.checkpoint", "diffrax", "flax") if m in sys.modules]
+assert not heavy, heavy
+assert callable(quadtcn.load_flights) and quadtcn.WindowSpec(4, 2).future_steps == 2
+"""
+
+
+def test_import_quadtcn_is_light_and_the_front_door_resolves():
+    result = subprocess.run([sys.executable, "-c", LIGHT], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr[-2000:]

@@ -139,3 +139,33 @@ def assert_same_tree(a, b):
     assert jax.tree.structure(a) == jax.tree.structure(b)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b)):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_a_damaged_model_is_one_line_from_load_and_the_cli(data, tmp_path, capsys):
+    from quadtcn import cli
+
+    config = end2end.sized_config("tiny")
+    model = models.build("end2end_tcn", config)
+    variables = ensemble.stack([model.init(jax.random.PRNGKey(0), windows.gather(data.train, np.arange(4)), norm=data.norm)])
+    path = saving.save(tmp_path / "m", dict(model_name="end2end_tcn", config=config, variables=variables, norm=data.norm,
+                                            window={"past_steps": P, "future_steps": F, "dt": 0.01}))
+    for file in (path / saving.VARIABLES_DIR).rglob("*"):
+        if file.is_file() and file.stat().st_size > 0 and file.suffix != ".json":
+            file.write_bytes(b"\x00damaged" * 8)
+    with pytest.raises(DataError, match="damaged or incomplete") as info:
+        saving.load(path)
+    assert "\n" not in str(info.value)
+    assert cli.main(["evaluate", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: load:") and "\n" not in err
+
+
+def test_fit_result_gives_a_predictor(data):
+    result = train.fit("end2end_tcn", end2end.sized_config("tiny"), data,
+                       train.TrainConfig(epochs=1, batch_size=8, max_steps_per_epoch=1), [0], progress=False)
+    predictor = result.predictor()
+    batch = windows.gather(data.val, np.arange(3))
+    assert isinstance(predictor, quadtcn.Predictor) and predictor.members == 1
+    np.testing.assert_allclose(predictor.predict(batch),
+                               models.build("end2end_tcn", result.config).predict(ensemble.member(result.variables, 0), batch),
+                               rtol=1e-5, atol=1e-6)

@@ -14,7 +14,7 @@ from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpoin
 
 from conftest import build_flight
 from quadtcn import ensemble, train, windows
-from quadtcn.errors import ConfigError, DivergenceError, Interrupted
+from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
 from quadtcn.models import end2end
 from quadtcn.models.base import Model
 
@@ -159,16 +159,21 @@ def test_vmapped_members_equal_separate_runs(data):
     assert not np.allclose(stats[0], stats[1])
 
 
-def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
-    options = dict(epochs=3, checkpoint_every=4)
-    reference = run(data, seeds=(0, 1), **options)
+def interrupted_run(data, out_dir, at_step: int, **options) -> None:
+    """A run of members (0, 1) into ``out_dir`` stopped by KeyboardInterrupt at ``at_step``."""
 
     def interrupt(info):
-        if info["step"] == 10:
+        if info["step"] == at_step:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        run(data, seeds=(0, 1), out_dir=tmp_path, callback=interrupt, **options)
+        run(data, seeds=(0, 1), out_dir=out_dir, callback=interrupt, **options)
+
+
+def test_resume_equals_uninterrupted(data, tmp_path, monkeypatch):
+    options = dict(epochs=3, checkpoint_every=4)
+    reference = run(data, seeds=(0, 1), **options)
+    interrupted_run(data, tmp_path, 10, **options)
     manager = ocp.CheckpointManager(tmp_path / train.CHECKPOINT_DIR)
     assert manager.latest_step() == 8  # the step-10 interrupt lost steps 9 and 10
     assert not [p for p in (tmp_path / train.CHECKPOINT_DIR).iterdir() if "tmp" in p.name]  # only committed steps
@@ -357,3 +362,25 @@ def test_wl2_weights_and_schedules(data):
     assert schedule(0) == 0 and np.isclose(schedule(10), 1e-3) and schedule(100) < 1e-6
     result = run(data, loss="wl2", schedule="cosine", grad_clip=1.0, epochs=1, output_weights=(1, 1, 1, 3, 3, 3))
     assert np.isfinite(result.history[0]["train_loss"])
+
+
+def _damage(directory):
+    """Overwrite every file below ``directory`` with bytes no reader accepts (a bad disk, a crash)."""
+    for path in directory.rglob("*"):
+        if path.is_file():
+            path.write_bytes(b"\x00garbage" * 4)
+
+
+def test_resume_passes_over_a_damaged_checkpoint(data, tmp_path):
+    options = dict(epochs=3, checkpoint_every=4)
+    reference = run(data, seeds=(0, 1), **options)
+    interrupted_run(data, tmp_path, 10, **options)
+    checkpoints = tmp_path / train.CHECKPOINT_DIR
+    _damage(checkpoints / "8")
+    resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)  # from step 4
+    assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
+    for step in ocp.CheckpointManager(checkpoints).all_steps():
+        _damage(checkpoints / str(step))
+    with pytest.raises(DataError, match="no readable checkpoint") as info:
+        run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
+    assert "\n" not in str(info.value)
