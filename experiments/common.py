@@ -124,8 +124,10 @@ def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
         return interrupted(err)
 
 
-def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print) -> Setup:
-    """Load the data, split by flight, build windows and the output folder."""
+def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print, *,
+            fit_vehicle: bool = True) -> Setup:
+    """Load the data, split by flight, build windows and the output folder; with ``fit_vehicle``
+    (experiments with physics-based models) also the least-squares fit of --vehicle on the training flights."""
     started = time.time()
     budget = BUDGET_SETTINGS[args.budget]
     given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
@@ -147,9 +149,11 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
                              split_by=args.split_by)
     for note in data.notes:
         log(f"note: {note}")
-    fit = workflows.identify_vehicle(dataset, data.split, given)
-    log(f"vehicle: {given.name}; least squares on the training flights: R^2 "
-        + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items()) + f", motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
+    fit = workflows.identify_vehicle(dataset, data.split, given) if fit_vehicle else None
+    if fit is not None:
+        log(f"vehicle: {given.name}; least squares on the training flights: R^2 "
+            + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items())
+            + f", motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
     out_dir = Path(args.out or f"runs/{experiment}-{_dt.datetime.now():%Y%m%d-%H%M%S}")
     out_dir.mkdir(parents=True, exist_ok=True)
     log(f"data: {dataset.source}: {len(dataset.flights)} flights at {1 / dataset.dt:.0f} Hz; "
@@ -212,7 +216,6 @@ def write_outputs(setup: Setup, record: dict, table: str) -> None:
 def provenance(started: float | None) -> dict:
     """How the run was made: command line, UTC start and wall time, CPU/GPU and cores, versions, git commit."""
     import subprocess
-    import time
 
     import jax
 

@@ -50,7 +50,7 @@ def trained_config(size: str, budget: common.Budget):
 
 def main(argv=None) -> int:
     args = common.parser("table2_scaling", __doc__).parse_args(argv)
-    setup = common.prepare(args, "table2_scaling")
+    setup = common.prepare(args, "table2_scaling", fit_vehicle=False)  # End2End-TCN only: no physics
     budget = setup.budget
     entries, rows = {}, []
     for size in SIZES:

@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     p.add_argument("--rows", help=f"comma-separated subset of: {', '.join(ROWS)} (default all)")
     args = p.parse_args(argv)
     rows = common.parse_models(args.rows, tuple(ROWS))
-    setup = common.prepare(args, "table3_ablation")
+    setup = common.prepare(args, "table3_ablation", fit_vehicle=False)  # End2End-TCN only: no physics
     base_model, base_train = configs.for_model("end2end_tcn", setup)
     base_train = dataclasses.replace(base_train, epochs=args.epochs or setup.budget.ablation_epochs or base_train.epochs)
     entries = {}

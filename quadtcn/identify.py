@@ -28,6 +28,7 @@ import numpy as np
 from scipy.signal import lfilter, savgol_filter
 
 from . import vehicles
+from .columns import euler_to_matrix
 from .errors import DataError
 from .flight import Flight
 from .vehicles import GRAVITY, Vehicle
@@ -123,7 +124,7 @@ def _signals(static: list[tuple], dt: float, delay: int, tau: float) -> _Signals
 
 def _static_signals(f: Flight, command_range, dt):
     """(specific force, body velocity, angular accel, body rates, (u^2, u, 1) basis) of one flight."""
-    rot = _rotations(f.euler)
+    rot = euler_to_matrix(f.euler)
     dv = savgol_filter(f.vel, SMOOTH_WINDOW, SMOOTH_ORDER, deriv=1, delta=dt, axis=0)
     alpha = savgol_filter(f.body_rate, SMOOTH_WINDOW, SMOOTH_ORDER, deriv=1, delta=dt, axis=0)
     gravity = np.array([0.0, 0.0, GRAVITY])
@@ -131,15 +132,6 @@ def _static_signals(f: Flight, command_range, dt):
     vel_body = np.einsum("nji,nj->ni", rot, f.vel)
     u = np.clip(f.u, *command_range)
     return force, vel_body, alpha, f.body_rate, np.stack([u * u, u, np.ones_like(u)], axis=-1)  # basis [N, 4, 3]
-
-
-def _rotations(euler: np.ndarray) -> np.ndarray:
-    """[N, 3, 3] body-to-world R = Rz Ry Rx (as ``physics.rotation_matrix``, in numpy)."""
-    cr, cp, cy = (np.cos(euler[:, i]) for i in range(3))
-    sr, sp, sy = (np.sin(euler[:, i]) for i in range(3))
-    return np.stack([np.stack([cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr], -1),
-                     np.stack([sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr], -1),
-                     np.stack([-sp, cp * sr, cp * cr], -1)], axis=-2)
 
 
 def _actuated(basis: np.ndarray, delay: int, tau: float, dt: float) -> np.ndarray:

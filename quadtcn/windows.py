@@ -302,9 +302,7 @@ def split_flights(
         if not 0.0 <= fraction < 1.0:
             raise ConfigError(f"split: {label} must be in [0, 1), got {fraction}")
     group_of = {n: str((groups or {}).get(n, n)) for n in names}
-    members: dict[str, list[str]] = {}
-    for n in names:
-        members.setdefault(group_of[n], []).append(n)
+    members = groups_listing(group_of)
     rng = np.random.default_rng(int(seed))
     test = _explicit(test_names, names, group_of, "test")
     val = _explicit(val_names, names, group_of, "val")

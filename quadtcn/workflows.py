@@ -217,7 +217,7 @@ def check_vehicle_matches(predictor, vehicle, where) -> None:
     if saved is None:
         raise DataError(f"{where}: the model records no vehicle, so it cannot be checked against {vehicle.name}")
     known = saved.command_unit != "unknown" and vehicle.command_unit != "unknown"
-    if (known and saved.command_unit != vehicle.command_unit) or (known and saved.command_range != vehicle.command_range):
+    if known and (saved.command_unit, saved.command_range) != (vehicle.command_unit, vehicle.command_range):
         raise DataError(f"{where}: the model was made for {saved.name} ({saved.command_unit} {saved.command_range}), "
                         f"not {vehicle.name} ({vehicle.command_unit} {vehicle.command_range})")
 
