@@ -1,0 +1,72 @@
+"""Named recipes: every default of the CLI, the experiments and ``TrainConfig`` in one place.
+
+A recipe is how much data and compute a run spends and how it trains. ``quick`` fits a whole
+Table I into about 15 minutes on a 2-core CPU, ``paper`` is the paper's settings (for a GPU) and
+``test`` takes seconds (the end-to-end tests). ``TrainConfig()`` takes its values from
+``DEFAULT``; ``quadtcn train --recipe NAME`` and the experiments' ``--budget NAME`` read the same
+table. This module imports nothing heavy: the CLI reads it before jax loads.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .errors import ConfigError
+
+# The paper's window: 0.64 s of past and 0.90 s of future (P = 64, F = 90 at 100 Hz).
+PAST = "0.64s"
+FUTURE = "0.90s"
+
+
+@dataclasses.dataclass(frozen=True)
+class Recipe:
+    """Data, model size and training settings of one budget."""
+
+    name: str
+    # Training: AdamW with a cosine schedule on the L1 loss (the paper's best, Table III).
+    epochs: int
+    batch_size: int
+    learning_rate: float
+    weight_decay: float = 1e-4
+    schedule: str = "cosine"
+    loss: str = "l1"
+    # Stop after this many epochs with no member improving; None trains every epoch.
+    patience: int | None = None
+    max_steps_per_epoch: int | None = None
+    # Data: steps between training window starts, a cap after striding, steps between test windows.
+    train_stride: int = 1
+    max_train_windows: int | None = None
+    test_stride: int = 10
+    # End2End-TCN's named size (quadtcn.models.SIZES).
+    end2end_size: str = "quick"
+    past: str = PAST
+    future: str = FUTURE
+    # Experiments: Table II divides each size's widths by this and trains it this many steps
+    # (None: the recipe's epochs); Table III trains each row this many epochs (None: the recipe's).
+    scaling_width_divisor: int = 1
+    scaling_steps: int | None = None
+    ablation_epochs: int | None = None
+    # Built-in synthetic flights generated when no dataset is given.
+    sim_flights: int = 54
+    sim_seconds: float = 60.0
+
+
+RECIPES = {
+    "quick": Recipe("quick", epochs=5, batch_size=64, learning_rate=3e-3, train_stride=5, test_stride=10,
+                    end2end_size="quick", scaling_width_divisor=8, scaling_steps=400, ablation_epochs=1),
+    "paper": Recipe("paper", epochs=50, batch_size=64, learning_rate=1e-3, train_stride=1, test_stride=1,
+                    end2end_size="5"),
+    "test": Recipe("test", epochs=1, batch_size=16, learning_rate=3e-3, max_steps_per_epoch=4, train_stride=20,
+                   max_train_windows=256, test_stride=40, end2end_size="tiny", scaling_width_divisor=32,
+                   scaling_steps=2, sim_flights=6, sim_seconds=8.0),
+}
+NAMES = tuple(RECIPES)
+DEFAULT = RECIPES["quick"]
+
+
+def recipe(name: str) -> Recipe:
+    """The recipe called ``name`` (one of ``NAMES``)."""
+    try:
+        return RECIPES[name]
+    except KeyError:
+        raise ConfigError(f"unknown recipe {name!r} (choose from {', '.join(NAMES)})") from None
