@@ -1,0 +1,38 @@
+"""The README's Python quickstart runs as written, on a tiny config."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from quadtcn import readers, sim
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def quickstart() -> str:
+    text = README.read_text()
+    section = text.split("## Quickstart", 1)[1]
+    match = re.search(r"```python\n(.*?)```", section, re.S)
+    assert match, "README.md: no python block under '## Quickstart'"
+    return match.group(1)
+
+
+def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
+    code = quickstart()
+    # the only edits: a tiny dataset, the tiny size and a few steps (the calls stay as written)
+    for old, new in (('size="quick"', 'size="tiny"'), ("epochs=5", "epochs=1, max_steps_per_epoch=2")):
+        assert old in code, f"README quickstart no longer contains {old!r}; update this test"
+        code = code.replace(old, new)
+    flights = sim.simulate_flights(sim.SimConfig(n_flights=5, seconds=4.0, seed=0)).flights
+    readers.write_csv(flights, tmp_path / "my_logs")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile(code, str(README), "exec"), scope)
+    pred = np.asarray(scope["pred"])
+    assert pred.shape[1:] == (90, 6) and np.isfinite(pred).all()
+    assert (tmp_path / "run" / "model" / "model.json").exists()
+    # the reloaded model predicts what the in-memory one did
+    again = scope["predictor"].predict(scope["windows"].gather(scope["quadtcn"].make_windows(scope["flights"][-1:],
+                                                                                           scope["spec"]), np.arange(8)))
+    np.testing.assert_allclose(np.asarray(again), pred, rtol=1e-5, atol=1e-6)
