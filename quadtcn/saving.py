@@ -154,10 +154,10 @@ class Predictor:
     def vehicle(self):
         """The vehicle the model integrates (physics-based models) or was trained for (``extra``);
         None for a model saved without one."""
-        from . import vehicles
+        from . import models, vehicles
 
-        if hasattr(self.config, "vehicle"):
-            return self.config.vehicle
+        if models.vehicle_of(self.config) is not None:
+            return models.vehicle_of(self.config)
         saved = (self.metadata.get("extra") or {}).get("vehicle")
         return vehicles.from_dict(saved, where="model.json extra.vehicle") if saved else None
 

@@ -102,20 +102,22 @@ def evaluation_starts(length: int, past_steps: int, future_steps: int, stride: i
     return np.arange(past_steps - 1, length - future_steps, stride, dtype=np.int64)
 
 
-def make_windows(flights: Sequence[Flight], spec: WindowSpec) -> Windows:
+def make_windows(flights: Sequence[Flight], spec: WindowSpec, *, part: str | None = None) -> Windows:
     """Concatenate ``flights`` and enumerate every window of ``spec``.
 
-    Raises DataError if there are no flights, rates differ, or a flight is shorter than P + F.
+    ``part`` (e.g. "val split") names what the flights are for in the messages. Raises DataError if
+    there are no flights, rates differ, or flights are shorter than P + F (naming them and their
+    lengths).
     """
+    where = f"{part}: " if part else ""
     if not flights:
-        raise DataError("no flights to cut into windows")
+        raise DataError(f"{where}no flights to cut into windows of {_window_text(spec)}")
     dt = check_same_rate(list(flights))
-    for flight in flights:
-        if len(flight) < spec.window_steps:
-            raise DataError(
-                f"{flight.name}: {len(flight)} samples, shorter than the window "
-                f"({spec.past_steps} past + {spec.future_steps} future = {spec.window_steps})"
-            )
+    short = [f for f in flights if len(f) < spec.window_steps]
+    if short:
+        listed = name_list([f"{f.name} ({len(f)} samples)" for f in short])
+        raise DataError(f"{where}{len(short)} of {len(flights)} flight(s) shorter than one window of "
+                        f"{_window_text(spec)}: {listed}")
     lengths = np.array([len(f) for f in flights], dtype=np.int64)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     local = [evaluation_starts(n, spec.past_steps, spec.future_steps, spec.stride) for n in lengths]
@@ -133,9 +135,23 @@ def make_windows(flights: Sequence[Flight], spec: WindowSpec) -> Windows:
     )
 
 
-def evaluation_windows(flights: Sequence[Flight], spec: WindowSpec, test_stride: int) -> Windows:
-    """Windows of ``spec`` geometry with anchors every ``test_stride`` steps (for test metrics)."""
-    return make_windows(flights, dataclasses.replace(spec, stride=test_stride))
+def evaluation_windows(flights: Sequence[Flight], spec: WindowSpec, test_stride: int, *,
+                       part: str | None = None) -> Windows:
+    """Windows of ``spec`` geometry with anchors every ``test_stride`` steps (for test metrics);
+    ``part`` as in ``make_windows``."""
+    return make_windows(flights, dataclasses.replace(spec, stride=test_stride), part=part)
+
+
+def name_list(items: Sequence[str], limit: int = 4) -> str:
+    """The first ``limit`` of ``items`` joined by commas, then how many more ("a, b, c and 5 more")."""
+    items = list(items)
+    if len(items) <= limit:
+        return ", ".join(items) or "none"
+    return f"{', '.join(items[:limit])} and {len(items) - limit} more"
+
+
+def _window_text(spec: WindowSpec) -> str:
+    return f"P + F = {spec.window_steps} samples ({spec.past_steps} past + {spec.future_steps} future)"
 
 
 def gather(windows: Windows, idx) -> dict[str, np.ndarray]:
@@ -309,7 +325,8 @@ def split_flights(
     if test is not None and val is not None and set(test) & set(val):
         raise DataError(f"split: group(s) in both test and val: {', '.join(sorted(set(test) & set(val)))}")
     if test is None and test_fraction > 0 and len(members) < 2:
-        raise DataError(f"split: need at least 2 flights (groups) to hold one out for test, got {len(members)}")
+        raise DataError(f"split: test needs at least 2 flights (groups) to hold one out and train on the "
+                        f"rest, got {len(members)}: {name_list(names)}")
     if test is None:
         pool = [g for g in sorted(members) if g not in set(val or ())]
         count = max(1, round(test_fraction * len(members))) if test_fraction > 0 else 0
@@ -321,7 +338,9 @@ def split_flights(
     held = set(test) | set(val)
     train = [n for n in names if group_of[n] not in held]
     if not train:
-        raise DataError(f"split: no flights left for training ({len(names)} flights, {len(held)} held out)")
+        parts = {part: [n for n in names if group_of[n] in set(chosen)] for part, chosen in (("test", test), ("val", val))}
+        raise DataError(f"split: no flights left for training: all {len(names)} are held out, test "
+                        f"{name_list(parts['test'])}, val {name_list(parts['val'])}")
     return Split(
         train=tuple(train),
         val=tuple(n for n in names if group_of[n] in set(val)),

@@ -20,7 +20,7 @@ def _constant_flight(n=80, dt=0.01):
                   tile(state[9:12]), tile(np.full(4, 120.0)), dt)
 
 
-def _model(anchored, ramp=10, form="blend"):
+def _model(anchored, ramp=10, form="learned"):
     config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored, frame="world",
                                  anchor_ramp_steps=ramp, anchor_form=form)
     return models.build("end2end_tcn", config)
@@ -39,29 +39,37 @@ def test_ramp_weights():
         _model(True, ramp=0)
 
 
+def _with_gate(variables, logit):
+    """The anchored variables with every anchor gate b = sigmoid(logit)."""
+    gate = np.full_like(np.asarray(variables["params"]["anchor_logit"]), logit)
+    return {**variables, "params": {**variables["params"], "anchor_logit": gate}}
+
+
 def test_first_step_moves_one_ramp_step_from_the_last_state(constant_batch):
+    """Gate b = 1: the network predicts the state, the ramp blends from the last state to it
+    (step 1 moves 1/ramp of the way, from step ``ramp`` on the prediction is the network's own)."""
     batch, norm = constant_batch
-    key = jax.random.PRNGKey(0)
     anchored, free = _model(True, ramp=5), _model(False)
-    variables = free.init(key, batch, norm=norm)  # the same weights in both
+    variables = _with_gate(anchored.init(jax.random.PRNGKey(0), batch, norm=norm), 30.0)
     pred = np.asarray(anchored.predict(variables, batch))
-    free_pred = np.asarray(free.predict(variables, batch))
+    free_pred = np.asarray(free.predict(variables, batch))  # the same weights, unanchored
     last = batch["targets"][:, :1]
     np.testing.assert_allclose(pred[:, :1] - last, (free_pred[:, :1] - last) / 5, rtol=1e-4, atol=1e-6)
-    np.testing.assert_allclose(pred[:, 5:], free_pred[:, 5:], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(pred[:, 4:], free_pred[:, 4:], rtol=1e-6, atol=1e-6)
     assert np.abs(free_pred - batch["targets"]).max() > 1e-2  # the untrained net is not already right
 
 
-def test_integrated_form_sums_the_network_increments(constant_batch):
+def test_closed_gate_predicts_the_change_from_the_last_state(constant_batch):
+    """Gate b = 0: the network's output (normalised) is the ramped change from the last state."""
     batch, norm = constant_batch
-    integrated, free = _model(True, ramp=4, form="integrated"), _model(False)
-    variables = free.init(jax.random.PRNGKey(3), batch, norm=norm)
-    scale = norm["target_std"]
-    last = batch["targets"][:, :1] / scale  # constant flight: the last state equals every target
-    net = np.asarray(free.predict(variables, batch)) / scale
-    mean = norm["target_mean"] / scale
-    expected = last + np.cumsum(net - mean, axis=1) / 4  # increments in normalised units
-    np.testing.assert_allclose(np.asarray(integrated.predict(variables, batch)) / scale, expected, rtol=1e-4, atol=1e-4)
+    anchored, free = _model(True, ramp=4), _model(False)
+    variables = _with_gate(anchored.init(jax.random.PRNGKey(3), batch, norm=norm), -30.0)
+    mean, std = norm["target_mean"], norm["target_std"]
+    last = (batch["targets"][:, :1] - mean) / std  # constant flight: the last state equals every target
+    net = (np.asarray(free.predict(variables, batch)) - mean) / std
+    ramp = np.minimum(1.0, np.arange(1, 11) / 4)[None, :, None]
+    pred = (np.asarray(anchored.predict(variables, batch)) - mean) / std
+    np.testing.assert_allclose(pred, last + ramp * net, rtol=1e-4, atol=1e-4)
 
 
 def test_learned_gain_starts_at_the_ramp_and_scales_each_step(constant_batch):
@@ -81,7 +89,7 @@ def test_learned_gain_starts_at_the_ramp_and_scales_each_step(constant_batch):
     np.testing.assert_allclose(np.asarray(gain.predict(bent, batch)) - last, expected, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["blend", "learned", "learned_gain", "integrated"])
+@pytest.mark.parametrize("form", ["learned", "learned_gain"])
 def test_constant_flight_predicts_itself_after_training(constant_batch, form):
     batch, norm = constant_batch
     model = _model(True, ramp=5, form=form)

@@ -13,8 +13,9 @@ from quadtcn import physics as qparams
 from quadtcn.vehicles import PELICAN
 from quadtcn import physics
 from quadtcn.errors import ConfigError, DataError
-from quadtcn.models import (MODEL_NAMES, build, config_from_dict, config_to_dict, default_config, end2end,
-                            hybrid, param_count)
+from quadtcn import io, vehicles
+from quadtcn.models import (MODEL_NAMES, PhysicsPrior, build, config_from_dict, config_to_dict, default_config, end2end,
+                            hybrid, param_count, vehicle_of, with_dt, with_physics, with_vehicle)
 
 # Unmodelled acceleration of the "true" vehicle (angular rad/s^2, linear m/s^2).
 TRUE_ACCEL_ERROR = np.array([0.8, -0.5, 0.3, 0.6, -0.4, 0.3], np.float32)
@@ -69,8 +70,8 @@ def tiny(name, **overrides):
     """The "tiny" named size of ``name`` with field overrides; physics-based models integrate with
     Euler steps here (smaller programs; RK4 is checked against physics.rollout)."""
     config = default_config(name, "tiny")
-    if hasattr(config, "solver"):
-        overrides = {"solver": "euler", **overrides}
+    if vehicle_of(config) is not None:
+        config = with_physics(config, solver="euler")
     if hasattr(config, "dilations"):  # two convolutions per block keep the compiled programs small
         overrides = {"dilations": (1, 2), "kernel_size": 3, **overrides}
     return dataclasses.replace(config, **overrides)
@@ -199,10 +200,9 @@ def test_hybrid_teacher_forcing_agrees_with_rollout_first_step(batch):
     assert not np.allclose(free, nominal, atol=1e-5)
 
 
-@pytest.mark.parametrize("name,overrides", [("end2end_tcn", {}), ("end2end_tcn", {"command_integrals": 2}),
-                                            ("motor_hybrid", {})], ids=["end2end_tcn", "end2end_tcn-integrals", "motor_hybrid"])
-def test_prediction_ignores_future_truth_and_later_commands(name, overrides, batch):
-    model = build(name, tiny(name, **overrides))
+@pytest.mark.parametrize("name", ["end2end_tcn", "motor_hybrid"])
+def test_prediction_ignores_future_truth_and_later_commands(name, batch):
+    model = build(name, tiny(name))
     variables = model.init(jax.random.PRNGKey(0), batch)
     predict = jax.jit(model.predict)
     pred = predict(variables, batch)
@@ -246,31 +246,6 @@ def test_command_jacobians_forward_equals_reverse(batch, name):
     np.testing.assert_allclose(forward, reverse, rtol=1e-4, atol=1e-6)
 
 
-@pytest.mark.parametrize("order", [1, 2])
-def test_command_integrals_are_running_sums_of_the_future(order):
-    """The extra End2End-TCN inputs: zero over the past; over the future the running sums of the
-    commands and their squares divided by F, then (order 2) the running sums of those sums / F."""
-    past, future = 5, 7
-    commands = jax.random.normal(jax.random.PRNGKey(3), (2, past + future, 4))
-    out = np.asarray(end2end.command_integrals(commands, future, order))
-    assert out.shape == (2, past + future, end2end.INTEGRAL_CHANNELS[order])
-    np.testing.assert_array_equal(out[:, :past], 0.0)
-    u = np.asarray(commands[:, past:], np.float64)
-    first = np.cumsum(np.concatenate([u, u * u], axis=-1), axis=1) / future
-    np.testing.assert_allclose(out[:, past:, :8], first, rtol=1e-5, atol=1e-6)
-    if order == 2:
-        np.testing.assert_allclose(out[:, past:, 8:], np.cumsum(first[..., :4], axis=1) / future, rtol=1e-5, atol=1e-6)
-    config = tiny("end2end_tcn", command_integrals=order)
-    assert end2end.input_dim(config) == 16 + end2end.INTEGRAL_CHANNELS[order]
-    variables = build("end2end_tcn", config).init(jax.random.PRNGKey(0), make_batch())
-    stages = {k: v for k, v in variables["params"].items() if k.startswith("stage")}
-    assert sum(leaf.size for leaf in jax.tree.leaves(stages)) == param_count("end2end_tcn", config)
-    with pytest.raises(ConfigError, match="command_integrals"):
-        tiny("end2end_tcn", command_integrals=3)
-    with pytest.raises(ConfigError, match="sg and command_integrals"):
-        tiny("end2end_tcn", command_integrals=order, sg=True)
-
-
 def test_linear_head_reads_fixed_causal_features_and_starts_at_zero(batch):
     """End2EndConfig.linear_head: the features are the running sums, the lagged commands and the
     last state; an untrained head changes nothing; a trained one never reads later commands."""
@@ -307,20 +282,64 @@ def test_linear_head_reads_fixed_causal_features_and_starts_at_zero(batch):
     assert not np.allclose(pred2[:, 3:], pred[:, 3:])
 
 
-def test_saved_configs_from_before_a_field_existed():
-    """LSTMConfig.frame came later with the old behaviour as default: an old model.json loads as
-    world frame; End2EndConfig.frame changed the default, so an old file without it is refused."""
-    lstm_data = config_to_dict(default_config("lstm_hybrid", "tiny"))
-    del lstm_data["frame"]
-    assert config_from_dict("lstm_hybrid", lstm_data, complete=True).frame == "world"
-    e2e_data = config_to_dict(default_config("end2end_tcn", "tiny"))
-    del e2e_data["command_integrals"]  # came later: models saved before it had none
-    assert config_from_dict("end2end_tcn", e2e_data, complete=True).command_integrals == 0
-    del e2e_data["linear_head"]  # likewise
-    assert config_from_dict("end2end_tcn", e2e_data, complete=True).linear_head is False
-    del e2e_data["frame"]
-    with pytest.raises(ConfigError, match="lacks End2EndConfig field.s. frame"):
-        config_from_dict("end2end_tcn", e2e_data, complete=True)
+def test_complete_configs_name_the_missing_field():
+    """A saved config (complete=True) must give every field, nested ones included: a missing one is
+    a one-line ConfigError naming it, never a silent default."""
+    cases = [("end2end_tcn", ("linear_head",), "lacks End2EndConfig field.s. linear_head"),
+             ("lstm_hybrid", ("frame",), "lacks LSTMConfig field.s. frame"),
+             ("motor_hybrid", ("physics", "dt_s"), r"motor_hybrid config: physics: lacks PhysicsPrior field.s. dt_s"),
+             ("physics", ("solver",), "lacks PhysicsConfig field.s. solver")]
+    for name, path, message in cases:
+        data = config_to_dict(default_config(name, "tiny"))
+        assert config_from_dict(name, data, complete=True) == default_config(name, "tiny")
+        holder = data
+        for key in path[:-1]:
+            holder = holder[key]
+        del holder[path[-1]]
+        assert config_from_dict(name, data) == default_config(name, "tiny")  # a hand-written dict may omit fields
+        with pytest.raises(ConfigError, match=message) as error:
+            config_from_dict(name, data, complete=True)
+        assert "\n" not in str(error.value)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_vehicle_and_dt_helpers(name):
+    """with_vehicle / with_dt set the rigid body wherever a config keeps it (the hybrids' shared
+    PhysicsPrior, PhysicsConfig's own fields); saved as JSON and read back complete, it is the same
+    config; a config without a rigid body refuses them."""
+    config = default_config(name, "tiny")
+    if vehicle_of(config) is None:
+        assert default_config(name, "tiny", dt_s=0.02, vehicle="crazyflie") == config  # ignored
+        with pytest.raises(ConfigError, match="integrates no rigid body"):
+            with_vehicle(config, "crazyflie")
+        return
+    assert vehicle_of(config) == vehicles.PELICAN
+    moved = with_dt(with_vehicle(config, "crazyflie"), 0.02)
+    assert vehicle_of(moved) == vehicles.preset("crazyflie")
+    assert moved == default_config(name, "tiny", dt_s=0.02, vehicle="crazyflie")
+    prior = moved.physics if isinstance(getattr(moved, "physics", None), PhysicsPrior) else moved
+    assert prior.dt_s == 0.02 and prior.solver == "rk4"
+    data = json.loads(io.dumps(config_to_dict(moved)))
+    assert config_from_dict(name, data, complete=True) == moved
+    with pytest.raises(ConfigError, match="dt_s > 0"):
+        with_dt(config, 0.0)
+    with pytest.raises(ConfigError, match="unknown vehicle"):
+        with_vehicle(config, "zeppelin")
+
+
+def test_hybrids_share_one_physics_prior():
+    for name in ("motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid"):
+        config = default_config(name, "tiny")
+        assert config.physics == PhysicsPrior()
+        assert not {"vehicle", "dt_s", "solver", "thrust_scale_hover"} & set(config_to_dict(config))
+        with pytest.raises(ConfigError, match="physics: expected a PhysicsPrior"):
+            dataclasses.replace(config, physics={"dt_s": 0.01})
+    with pytest.raises(ConfigError, match="PhysicsPrior.solver"):
+        PhysicsPrior(solver="leapfrog")
+    bad = config_to_dict(default_config("motor_hybrid", "tiny"))
+    bad["physics"]["vehicle"]["mass_kg"] = -1.0
+    with pytest.raises(ConfigError, match="motor_hybrid config: physics: vehicle"):
+        config_from_dict("motor_hybrid", bad)
 
 
 def test_registry_errors():
@@ -332,6 +351,11 @@ def test_registry_errors():
         hybrid.HybridConfig(train_mode="both")
     with pytest.raises(ConfigError, match="sg_join"):
         end2end.End2EndConfig(widths=(4, 4), sg=True, sg_join=2)
+    for retired in ("blend", "residual", "integrated"):
+        with pytest.raises(ConfigError, match="anchor_form"):
+            end2end.End2EndConfig(anchor_form=retired)
+    with pytest.raises(ConfigError, match="command_integrals"):
+        config_from_dict("end2end_tcn", {"command_integrals": 2})
     with pytest.raises(ConfigError, match="size"):
         default_config("end2end_tcn", "huge")
     with pytest.raises(DataError, match="inputs"):

@@ -132,12 +132,20 @@ def test_windows_do_not_materialise(make_flight):
     assert thin.states is windows.states  # thinning shares the flight arrays
 
 
-def test_flight_shorter_than_window(make_flight):
-    flights = [make_flight(100, name="ok"), make_flight(20, name="tiny")]
-    with pytest.raises(DataError, match=r"tiny: 20 samples, shorter than the window \(16 past \+ 8 future = 24\)"):
+def test_flights_shorter_than_window_are_named(make_flight):
+    """Every flight too short for one window is named with its length, and the length it needed;
+    past a few, the rest are counted."""
+    flights = [make_flight(100, name="ok"), make_flight(20, name="tiny"), make_flight(23, name="almost")]
+    with pytest.raises(DataError, match=r"^2 of 3 flight\(s\) shorter than one window of P \+ F = 24 samples "
+                                        r"\(16 past \+ 8 future\): tiny \(20 samples\), almost \(23 samples\)$"):
         make_windows(flights, WindowSpec(16, 8))
-    with pytest.raises(DataError, match="no flights"):
-        make_windows([], WindowSpec(16, 8))
+    many = [make_flight(10 + k, name=f"s{k}") for k in range(7)]
+    with pytest.raises(DataError, match=r"val split: 7 of 7 flight.*: s0 \(10 samples\), s1 \(11 samples\), "
+                                        r"s2 \(12 samples\), s3 \(13 samples\) and 3 more$"):
+        evaluation_windows(many, WindowSpec(16, 8), test_stride=2, part="val split")
+    with pytest.raises(DataError, match=r"^test split: no flights to cut into windows of P \+ F = 24 samples"):
+        make_windows([], WindowSpec(16, 8), part="test split")
+    assert len(make_windows([make_flight(24, name="exact")], WindowSpec(16, 8))) == 1  # P + F samples: one window
 
 
 def test_window_spec_validation():
@@ -226,7 +234,7 @@ def test_split_seeds_differ_and_small_datasets():
     assert (len(three.train), len(three.val), len(three.test)) == (1, 1, 1)
     two = split_flights(["a", "b"])
     assert (len(two.train), len(two.val), len(two.test)) == (1, 0, 1)
-    with pytest.raises(DataError, match="at least 2 flights"):
+    with pytest.raises(DataError, match=r"test needs at least 2 flights \(groups\).*got 1: a$"):
         split_flights(["a"])
     assert split_flights(["a"], test_fraction=0.0, val_fraction=0.0).train == ("a",)
 
@@ -244,8 +252,11 @@ def test_split_explicit_names():
         split_flights(NAMES, test_names=["flight_01"], val_names=["flight_01"])
     with pytest.raises(DataError, match="more than once"):
         split_flights(["a", "a", "b"])
-    with pytest.raises(DataError, match="no flights left for training"):
+    with pytest.raises(DataError, match=r"no flights left for training: all 2 are held out, test a, val b$"):
         split_flights(["a", "b"], test_names=["a"], val_names=["b"])
+    with pytest.raises(DataError, match=r"all 6 are held out, test a0, a1, a2, a3 and 1 more, val b$"):
+        split_flights([f"a{k}" for k in range(5)] + ["b"], groups={f"a{k}": "a" for k in range(5)},
+                      test_names=["a"], val_names=["b"])
 
 
 def test_fit_normalization(flights, make_flight):

@@ -7,12 +7,10 @@
 
 from __future__ import annotations
 
-import dataclasses
-
-from .. import vehicles
 from ..errors import ConfigError
 from . import common, end2end, hybrid, lstm, reference
 from .base import Model
+from .common import PhysicsPrior, vehicle_of, with_dt, with_physics, with_vehicle
 
 MODEL_NAMES = ("hold", "physics", "physics_sysid", "end2end_tcn", "motor_hybrid", "accel_error_hybrid",
                "combined_hybrid", "lstm_hybrid")
@@ -49,10 +47,12 @@ def default_config(name: str, size: str | None = None, *, dt_s: float | None = N
     ``quadtcn.vehicles.Vehicle``, preset name or TOML path) the rigid body they integrate; others ignore both.
     """
     config = _sized_config(name, size)
-    if dt_s is not None and hasattr(config, "dt_s"):
-        config = dataclasses.replace(config, dt_s=dt_s)
-    if vehicle is not None and hasattr(config, "vehicle"):
-        config = dataclasses.replace(config, vehicle=vehicles.resolve(vehicle))
+    if vehicle_of(config) is None:
+        return config
+    if dt_s is not None:
+        config = with_dt(config, dt_s)
+    if vehicle is not None:
+        config = with_vehicle(config, vehicle)
     return config
 
 
@@ -116,5 +116,5 @@ def param_count(name: str, config=None) -> int:
     raise ConfigError(f"param_count: only end2end_tcn and the TCN hybrids are counted without a batch; got {name}")
 
 
-__all__ = ["MODEL_NAMES", "SIZES", "Model", "build", "default_config", "config_from_dict", "config_to_dict",
-           "param_count"]
+__all__ = ["MODEL_NAMES", "SIZES", "Model", "PhysicsPrior", "build", "default_config", "config_from_dict",
+           "config_to_dict", "param_count", "vehicle_of", "with_dt", "with_physics", "with_vehicle"]

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import dataclasses
+import typing
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 
-from .. import physics, vehicles
+from .. import io, physics, vehicles
 from ..errors import ConfigError, DataError
 from ..flight import BODY_RATE, VEL
 
@@ -125,17 +126,84 @@ def future_thrusts(physics_params: dict, batch: dict, vehicle, dt: float) -> jax
 
 
 # ----------------------------------------------------------------------------- configs
+def check_integration(where: str, solver: str, substeps: int, dt_s: float) -> None:
+    """Raise ConfigError unless ``solver`` is a ``physics.SOLVERS`` name, substeps >= 1 and dt_s > 0."""
+    check_choice(solver, tuple(physics.SOLVERS), f"{where}.solver")
+    if substeps < 1 or dt_s <= 0:
+        raise ConfigError(f"{where}: substeps must be >= 1 and dt_s > 0, got {substeps}, {dt_s}")
+
+
+@dataclasses.dataclass(frozen=True)
+class PhysicsPrior:
+    """The rigid body a hybrid's learned correction drives, how one sample interval of it is
+    integrated, and how large one unit of the correction is (HybridConfig.physics, LSTMConfig.physics)."""
+
+    # The vehicle whose rigid body the learned component corrects.
+    vehicle: vehicles.Vehicle = vehicles.PELICAN
+    # Sample interval integrated per step, s (the paper's data: 100 Hz).
+    dt_s: float = 0.01
+    # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
+    solver: str = "rk4"
+    # Fixed solver steps per interval.
+    substeps: int = 1
+    # Rotor thrust per unit of a thrust correction, as a fraction of the hover thrust per rotor
+    # (m g / 4), so one setting suits a 30 g and a 1.6 kg vehicle.
+    thrust_scale_hover: float = 0.125
+    # rad/s^2 per unit of an angular acceleration correction.
+    angular_accel_scale: float = 1.0
+    # m/s^2 per unit of a linear acceleration correction.
+    linear_accel_scale: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.vehicle, vehicles.Vehicle):
+            raise ConfigError(f"PhysicsPrior.vehicle: expected a quadtcn.vehicles.Vehicle, got {type(self.vehicle).__name__}")
+        check_integration("PhysicsPrior", self.solver, self.substeps, self.dt_s)
+
+
+def check_prior(config, where: str) -> None:
+    """Raise ConfigError unless ``config.physics`` is a PhysicsPrior."""
+    if not isinstance(config.physics, PhysicsPrior):
+        raise ConfigError(f"{where}.physics: expected a PhysicsPrior, got {type(config.physics).__name__}")
+
+
+def _integrated(config):
+    """The dataclass holding ``config``'s vehicle and dt_s: its ``physics`` prior, itself, or None."""
+    holder = config.physics if isinstance(getattr(config, "physics", None), PhysicsPrior) else config
+    return holder if hasattr(holder, "vehicle") and hasattr(holder, "dt_s") else None
+
+
+def vehicle_of(config) -> vehicles.Vehicle | None:
+    """The vehicle a model config integrates (``physics.vehicle`` or ``vehicle``); None if none."""
+    holder = _integrated(config)
+    return holder.vehicle if holder is not None else None
+
+
+def with_physics(config, **changes):
+    """``config`` with fields of its rigid-body settings (vehicle, dt_s, solver, substeps and, for
+    the hybrids, the correction scales) replaced, wherever the config keeps them."""
+    holder = _integrated(config)
+    if holder is None:
+        raise ConfigError(f"{type(config).__name__} integrates no rigid body; cannot set {', '.join(changes)}")
+    try:
+        changed = dataclasses.replace(holder, **changes)
+    except TypeError as err:
+        raise ConfigError(f"{type(holder).__name__}: {err}") from None
+    return changed if holder is config else dataclasses.replace(config, physics=changed)
+
+
+def with_vehicle(config, vehicle):
+    """``config`` integrating ``vehicle`` (a Vehicle, preset name or TOML path)."""
+    return with_physics(config, vehicle=vehicles.resolve(vehicle))
+
+
+def with_dt(config, dt_s: float):
+    """``config`` integrating sample intervals of ``dt_s`` seconds."""
+    return with_physics(config, dt_s=float(dt_s))
+
+
 def config_to_dict(config) -> dict[str, Any]:
-    """JSON-ready dict of a frozen dataclass config (tuples become lists)."""
-    return _listify(dataclasses.asdict(config))
-
-
-def _listify(value):
-    if isinstance(value, dict):
-        return {k: _listify(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_listify(v) for v in value]
-    return value
+    """JSON-ready dict of a frozen dataclass config, nested ones (the vehicle, PhysicsPrior) as dicts."""
+    return io.to_jsonable(config)
 
 
 def _tuplify(value):
@@ -145,9 +213,11 @@ def _tuplify(value):
 
 
 def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool = False):
-    """Rebuild a config dataclass from ``config_to_dict`` output; unknown keys raise ConfigError,
-    and so do missing ones when ``complete`` (a saved model must not silently gain new defaults),
-    except those in the class's ``SAVED_BEFORE`` {field: the value models saved before it existed had}."""
+    """Rebuild a config dataclass from ``config_to_dict`` output, nested dataclass fields included.
+
+    Unknown keys raise ConfigError; so do missing ones when ``complete`` (a saved model must not
+    silently take up defaults it was not trained with).
+    """
     if isinstance(data, cls):
         return data
     if not isinstance(data, dict):
@@ -156,15 +226,20 @@ def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool =
     unknown = sorted(set(data) - names)
     if unknown:
         raise ConfigError(f"{where}: unknown {cls.__name__} field(s) {', '.join(unknown)}; allowed: {', '.join(sorted(names))}")
-    if complete:  # fields added later whose missing value means what every model saved before them did
-        data = {**getattr(cls, "SAVED_BEFORE", {}), **data}
     missing = sorted(names - set(data)) if complete else []
     if missing:
-        raise ConfigError(f"{where}: lacks {cls.__name__} field(s) {', '.join(missing)} (saved by an older "
-                          f"quadtcn, whose defaults differed); add them to model.json to load it")
-    values = {k: _tuplify(v) for k, v in data.items()}
-    if isinstance(data.get("vehicle"), dict):
-        values["vehicle"] = vehicles.from_dict(data["vehicle"], where=f"{where}: vehicle")
+        raise ConfigError(f"{where}: lacks {cls.__name__} field(s) {', '.join(missing)}; a saved config "
+                          f"must give every field")
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for name, value in data.items():
+        kind = hints.get(name)
+        if kind is vehicles.Vehicle and isinstance(value, dict):
+            values[name] = vehicles.from_dict(value, where=f"{where}: {name}")
+        elif dataclasses.is_dataclass(kind) and isinstance(value, dict):
+            values[name] = config_from_dict(kind, value, where=f"{where}: {name}", complete=complete)
+        else:
+            values[name] = _tuplify(value)
     try:
         return cls(**values)
     except TypeError as err:

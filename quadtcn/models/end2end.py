@@ -9,7 +9,6 @@ commands at an intermediate block.
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
@@ -21,10 +20,7 @@ from .base import Model
 
 IN_DIM = 16
 OUT_DIM = 6
-ANCHOR_FORMS = ("blend", "residual", "learned", "learned_gain", "integrated")
-# command_integrals order -> extra input channels
-INTEGRAL_CHANNELS = {0: 0, 1: 8, 2: 12}
-COMMAND_INTEGRAL_ORDERS = tuple(INTEGRAL_CHANNELS)
+ANCHOR_FORMS = ("learned", "learned_gain")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -48,47 +44,32 @@ class End2EndConfig:
     # Block index where future commands join when sg (0 = the middle block, len(widths) // 2).
     sg_join: int = 0
     # Anchor the first steps on the last measured state (normalised units), r_k = min(1, k / anchor_ramp_steps):
-    #   anchor_form "blend":    pred_k = last + r_k * (net_k - last)  (from step anchor_ramp_steps on,
-    #                           the network's own absolute prediction, as unanchored)
-    #   anchor_form "residual": pred_k = last + r_k * net_k           (the network predicts the change)
-    #   anchor_form "learned":  pred_k = last + r_k * (net_k - b_k * last), b = sigmoid(params) per
-    #                           horizon step and output, starting at 0.5: training picks between the two
-    #   anchor_form "learned_gain": as "learned" with r_k * exp(g_k) in place of r_k, g per horizon step
-    #                           and output, starting at 0 (the ramp): the network's output head is the
-    #                           same at every position, so a fixed ramp asks it for a corner at step
-    #                           anchor_ramp_steps; a learned gain lets the head stay smooth
-    #   anchor_form "integrated": pred_k = last + (1 / anchor_ramp_steps) * sum_{j<=k} net_j (the network
-    #                           predicts per-step increments, integrated from the last state)
-    # Either way step 1 moves only 1/anchor_ramp_steps of the network's output away from the last
-    # state, so it starts at hold-last-state accuracy or better.
-    # On by default: on the built-in flights it cuts the first-step error 30-75x (to hold-last-state
-    # level) and keeps the 0.45 s / 0.90 s errors (README, "Anchored outputs").
+    #   pred_k = last + r_k * (net_k - b_k * last), b = sigmoid(params) per horizon step and output,
+    #   starting at 0.5: b = 1 lets the network predict the state itself, b = 0 the change from the
+    #   last state, and training picks between the two per step and output.
+    # Step 1 then moves only 1/anchor_ramp_steps of the network's output away from the last state:
+    # the first steps stay close to the measured state instead of the network having to learn to
+    # reproduce it from normalised inputs.
     anchored: bool = True
-    # "blend", "residual", "learned", "learned_gain" or "integrated" (see above). Default
-    # "learned_gain": on the built-in flights it removes "learned"'s error spike at step
-    # anchor_ramp_steps and lowers the 0.01 s body-rate error, 0.45 s / 0.90 s within 5 % (README).
+    # "learned": the fixed ramp r_k above. "learned_gain": r_k * exp(g_k) in place of r_k, g per
+    # horizon step and output, starting at 0 (the ramp): the network's output head is the same at
+    # every position, so a fixed ramp asks it for a corner at step anchor_ramp_steps; a learned
+    # gain lets the head stay smooth.
     anchor_form: str = "learned_gain"
     # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
     # "world": the network sees states as recorded (the paper); "heading": in the frame of the last
     # position and heading (quadtcn.models.frames), its velocity output rotated back to the world
-    # frame. Default: on the built-in flights it cuts the 0.45 s velocity MSE 2.6x at equal budget (README).
+    # frame. The dynamics do not depend on position and heading, so in the heading frame the network
+    # need not learn the rotation between heading and world velocity.
     frame: str = "heading"
-    # Fixed running sums over the future positions of the normalised commands, extra input
-    # channels (zero over the past, each sum divided by F to stay O(1)): integrators the network
-    # does not have to learn. 0: none (the paper's 16 inputs); 1: sums of the commands and of their
-    # squares (rotor thrust is quadratic in the command and body rates integrate the torques), 8
-    # channels; 2: also the sums of the commands' sums (velocity integrates the attitude), 12.
-    command_integrals: int = 0
     # A linear path beside the TCN: per horizon step k, a learned linear map (zero at start) of
     # fixed features of the window (``linear_features``: running sums of the future commands and of
     # their squares up to k, the last LINEAR_LAGS commands up to k, the last state, a constant) added
-    # to the network's output before anchoring. The TCN then learns what is not linear in them.
-    # On by default: on the built-in flights, at 5 epochs, it lowers every 0.01 s / 0.45 s / 0.90 s
-    # error by 12-41 % on two seeds (README, "Linear head"), for F x 53 x 6 more parameters.
+    # to the network's output before anchoring. Velocity integrates thrust (quadratic in the
+    # command) and body rates integrate torques, so much of the response is close to linear in
+    # these features; the TCN then learns what is not. F x LINEAR_FEATURES x 6 more parameters.
     linear_head: bool = True
-    # Fields added later: the value every model saved before them had (models.config_from_dict).
-    SAVED_BEFORE: ClassVar[dict] = {"command_integrals": 0, "linear_head": False}
 
     def __post_init__(self):
         common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
@@ -97,10 +78,6 @@ class End2EndConfig:
             raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
-        common.check_choice(self.command_integrals, COMMAND_INTEGRAL_ORDERS, "End2EndConfig.command_integrals")
-        if self.sg and self.command_integrals:
-            raise ConfigError("End2EndConfig: sg and command_integrals cannot be combined (the integrals "
-                              "are future-only channels, which sg keeps from the first stage)")
         if self.sg:
             join = self.join_block
             if not 1 <= join < len(self.widths):
@@ -138,11 +115,10 @@ def sized_config(size: str = "8", **overrides) -> End2EndConfig:
 
 def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
     """The TCN stages: one full network, or (before join, after join) when sg."""
-    in_dim = input_dim(config)
     if not config.sg:
-        return (tcn.TCN(config.tcn_config(config.widths), in_dim, OUT_DIM),)
+        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM),)
     j = config.join_block
-    first = tcn.TCN(config.tcn_config(config.widths[:j]), in_dim)
+    first = tcn.TCN(config.tcn_config(config.widths[:j]), IN_DIM)
     second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM)
     return first, second
 
@@ -153,29 +129,12 @@ def param_count(config: End2EndConfig) -> int:
     return sum(net.param_count() for net in networks(config))
 
 
-def input_dim(config: End2EndConfig) -> int:
-    """Input channels: the augmented sequence's 16 plus the command integrals' (``INTEGRAL_CHANNELS``)."""
-    return IN_DIM + INTEGRAL_CHANNELS[config.command_integrals]
-
-
-def command_integrals(commands: jax.Array, horizon: int, order: int) -> jax.Array:
-    """[B, P+F, INTEGRAL_CHANNELS[order]] running sums over the last ``horizon`` positions of the
-    normalised commands [B, P+F, 4] and of their squares (order >= 1), then of the commands' sums
-    (order 2), each divided by ``horizon``; zero over the past positions."""
-    is_future = (jnp.arange(commands.shape[1]) >= commands.shape[1] - horizon)[None, :, None]
-    terms = jnp.where(is_future, jnp.concatenate([commands, commands * commands], axis=-1), 0.0)
-    sums = jnp.cumsum(terms, axis=1) / horizon
-    if order == 2:
-        sums = jnp.concatenate([sums, jnp.cumsum(sums[..., :4], axis=1) / horizon], axis=-1)
-    return sums
-
-
 LINEAR_LAGS = 8  # commands up to step k the linear head reads
 LINEAR_FEATURES = 8 + 4 * LINEAR_LAGS + 12 + 1
 
 
 def linear_features(x: jax.Array, horizon: int) -> jax.Array:
-    """[B, F, LINEAR_FEATURES] from the normalised augmented sequence ``x`` [B, P+F, >= 16]: per
+    """[B, F, LINEAR_FEATURES] from the normalised augmented sequence ``x`` [B, P+F, 16]: per
     future step k, the sums over future steps <= k of the commands and of their squares (divided
     by F), the commands at steps k, k-1, .. k-LINEAR_LAGS+1 (past ones where k is small; zero,
     the mean, before a past shorter than LINEAR_LAGS), the last state, and 1."""
@@ -211,14 +170,7 @@ def anchor(config: End2EndConfig, net: jax.Array, last: jax.Array, params: dict)
     """[B, F, 6] anchored prediction from the network output ``net`` [B, F, 6] and the last state
     ``last`` [B, 6], both in normalised units (see ``End2EndConfig.anchor_form``)."""
     last = last[:, None, :]
-    if config.anchor_form == "integrated":
-        return last + jnp.cumsum(net, axis=1) / config.anchor_ramp_steps
-    if config.anchor_form == "blend":
-        delta = net - last
-    elif config.anchor_form == "residual":
-        delta = net
-    else:
-        delta = net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
+    delta = net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
     gain = anchor_ramp(net.shape[1], config.anchor_ramp_steps, net.dtype)[:, None]
     if config.anchor_form == "learned_gain":
         gain = gain * jnp.exp(params["anchor_log_gain"])
@@ -236,7 +188,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         parts = [net.init(k) for net, k in zip(nets, keys)]
         params = {f"stage_{i}": v["params"] for i, v in enumerate(parts)}
         gate_shape = (example_batch["future_commands"].shape[1], OUT_DIM)
-        if config.anchored and config.anchor_form in ("learned", "learned_gain"):
+        if config.anchored:
             params["anchor_logit"] = jnp.zeros(gate_shape, jnp.float32)
         if config.anchored and config.anchor_form == "learned_gain":
             params["anchor_log_gain"] = jnp.zeros(gate_shape, jnp.float32)
@@ -253,8 +205,6 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             batch, norm = frames.batch_to_heading(batch), frames.heading_norm(norm)
         x = normalized_inputs(batch, norm)
         horizon = batch["future_commands"].shape[1]
-        if config.command_integrals:
-            x = jnp.concatenate([x, command_integrals(x[..., 12:IN_DIM], horizon, config.command_integrals)], axis=-1)
         rngs = jax.random.split(rng, len(nets)) if rng is not None else [None] * len(nets)
         stage = lambda i, h: nets[i].apply(  # noqa: E731
             {"params": variables["params"][f"stage_{i}"], "batch_stats": variables["batch_stats"][f"stage_{i}"]},
@@ -264,7 +214,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
             is_future = (jnp.arange(x.shape[1]) >= past)[None, :, None]
             first_in = jnp.where(is_future, 0.0, x)
             h, stats0 = stage(0, first_in)
-            future_commands = jnp.where(is_future, x[..., 12:IN_DIM], 0.0)
+            future_commands = jnp.where(is_future, x[..., 12:], 0.0)
             out, stats1 = stage(1, jnp.concatenate([h, future_commands], axis=-1))
             new_stats = {"stage_0": stats0, "stage_1": stats1}
         else:

@@ -2,10 +2,11 @@
 
 Each learned component is a causal TCN reading, at position j, ``[norm state_j, norm u_{j+1}]``
 (16 channels), so its output at j drives the transition j -> j+1:
-    motor        4 rotor-thrust corrections: T = motor_thrusts(u_{j+1}) + thrust_scale_n * net
+    motor        4 rotor-thrust corrections: T = motor_thrusts(u_{j+1}) + thrust_scale_hover * m g / 4 * net
     accel_error  6 additive accelerations (angular rad/s^2, linear m/s^2) in the state derivative
     combined     both, each component with half the parameter budget.
-``physics.step`` integrates one sample interval. Prediction rolls forward freely with
+The rigid body, its integration and the output scales are ``HybridConfig.physics`` (a
+``common.PhysicsPrior``, shared with LSTM-Hybrid). ``physics.step`` integrates one sample interval. Prediction rolls forward freely with
 ``lax.scan``: the TCN cache is warmed on the past window and every step evaluates ONE position
 (``quadtcn.tcn.TCN.step``) on the predicted state. Training either teacher-forces (one causal
 pass over the true sequence, one physics step per position from the TRUE state, all in
@@ -17,12 +18,10 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from typing import ClassVar
-
 import jax
 import jax.numpy as jnp
 
-from .. import physics, tcn, vehicles
+from .. import physics, tcn
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
@@ -56,39 +55,22 @@ class HybridConfig:
     skip_every: int = 2
     # "single_step": teacher forcing from true states (parallel); "multi_step": through the free rollout.
     train_mode: str = "single_step"
-    # The vehicle whose rigid body the components correct.
-    vehicle: vehicles.Vehicle = vehicles.PELICAN
-    # Rotor thrust per unit of the motor component's output, as a fraction of the hover thrust per
-    # rotor (m g / 4), so one setting suits a 30 g and a 1.6 kg vehicle.
-    thrust_scale_hover: float = 0.125
-    # rad/s^2 per unit of the accel-error component's angular outputs.
-    angular_accel_scale: float = 1.0
-    # m/s^2 per unit of the accel-error component's linear outputs.
-    linear_accel_scale: float = 1.0
-    # Sample interval integrated per step, s (the paper's data: 100 Hz).
-    dt_s: float = 0.01
-    # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
-    solver: str = "rk4"
-    # Fixed solver steps per interval.
-    substeps: int = 1
+    # The rigid body the components correct, its integration and the scale of their outputs:
+    # motor's thrust_scale_hover, accel_error's angular_accel_scale and linear_accel_scale.
+    physics: common.PhysicsPrior = common.PhysicsPrior()
     # What the TCN components see: "world" (states as recorded; the paper) or "heading" (states in
     # the frame of the window's last position and heading, as End2EndConfig.frame; accel_error's
     # linear outputs are rotated back). The physics integrates in the world frame.
     frame: str = "world"
-
-    # model.json files written before ``frame`` existed load as world-frame models (what they are).
-    SAVED_BEFORE: ClassVar[dict] = {"frame": "world"}
 
     def __post_init__(self):
         object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         common.check_choice(self.frame, frames.FRAMES, "HybridConfig.frame")
         object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
         common.check_choice(self.train_mode, TRAIN_MODES, "HybridConfig.train_mode")
-        common.check_choice(self.solver, tuple(physics.SOLVERS), "HybridConfig.solver")
+        common.check_prior(self, "HybridConfig")
         if not self.widths and (self.target_params < 1 or self.blocks < 1):
             raise ConfigError("HybridConfig: need widths, or target_params >= 1 and blocks >= 1")
-        if self.substeps < 1 or self.dt_s <= 0:
-            raise ConfigError(f"HybridConfig: substeps must be >= 1 and dt_s > 0, got {self.substeps}, {self.dt_s}")
 
     def tcn_config(self, widths) -> tcn.TCNConfig:
         return tcn.TCNConfig(widths=tuple(widths), kernel_size=self.kernel_size, dilations=self.dilations,
@@ -126,33 +108,33 @@ def param_count(config: HybridConfig, kind: str) -> int:
     return sum(net.param_count() for net in networks(config, kind).values())
 
 
-def batched_step(physics_params: dict, states, thrusts, accel_error, config) -> jax.Array:
+def batched_step(physics_params: dict, states, thrusts, accel_error, prior: common.PhysicsPrior) -> jax.Array:
     """physics.step over any leading dimensions: states [..., 12], thrusts [..., 4], accel [..., 6] or None."""
     lead = states.shape[:-1]
     flat = lambda a: None if a is None else a.reshape((-1, a.shape[-1]))  # noqa: E731
-    one = lambda s, t, a: physics.step(physics_params, s, t, config.dt_s, accel_error=a,  # noqa: E731
-                                       solver=config.solver, substeps=config.substeps)
+    one = lambda s, t, a: physics.step(physics_params, s, t, prior.dt_s, accel_error=a,  # noqa: E731
+                                       solver=prior.solver, substeps=prior.substeps)
     nxt = jax.vmap(one)(flat(states), flat(thrusts), flat(accel_error))
     return nxt.reshape(lead + (12,))
 
 
-def base_thrusts(physics_params: dict, batch: dict, config, teacher: bool) -> jax.Array:
+def base_thrusts(physics_params: dict, batch: dict, prior: common.PhysicsPrior, teacher: bool) -> jax.Array:
     """Rotor thrusts (N) of the nominal actuators: [B, P+F-1, 4] along ``common.teacher_sequence``
     (teacher) or [B, F, 4] over the future intervals."""
     if not teacher:
-        return common.future_thrusts(physics_params, batch, config.vehicle, config.dt_s)
-    return common.command_thrusts(physics_params, batch, config.vehicle, config.dt_s)[:, 1:]
+        return common.future_thrusts(physics_params, batch, prior.vehicle, prior.dt_s)
+    return common.command_thrusts(physics_params, batch, prior.vehicle, prior.dt_s)[:, 1:]
 
 
-def actuation(outputs: dict, physics_params: dict, thrusts, config):
+def actuation(outputs: dict, physics_params: dict, thrusts, prior: common.PhysicsPrior):
     """(rotor thrusts [..., 4] N, accel_error [..., 6] or None): the nominal thrusts [..., 4]
     corrected by the components' outputs."""
     if "motor" in outputs:
         hover = physics_params["mass"] * physics_params["g"] / 4.0
-        thrusts = thrusts + config.thrust_scale_hover * hover * outputs["motor"]
+        thrusts = thrusts + prior.thrust_scale_hover * hover * outputs["motor"]
     accel = None
     if "accel_error" in outputs:
-        scale = jnp.array([config.angular_accel_scale] * 3 + [config.linear_accel_scale] * 3)
+        scale = jnp.array([prior.angular_accel_scale] * 3 + [prior.linear_accel_scale] * 3)
         accel = outputs["accel_error"] * scale
     return thrusts, accel
 
@@ -160,6 +142,7 @@ def actuation(outputs: dict, physics_params: dict, thrusts, config):
 def hybrid_functions(kind: str, config: HybridConfig) -> dict:
     """init, teacher-forced and free-rollout functions of one hybrid (make_model wraps them)."""
     nets = networks(config, kind)
+    prior = config.physics
     sub = lambda variables, name: {"params": variables["params"][name],  # noqa: E731
                                    "batch_stats": variables["batch_stats"][name]}
 
@@ -169,7 +152,7 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
         parts = {name: net.init(k) for (name, net), k in zip(nets.items(), keys)}
         return common.make_variables({n: v["params"] for n, v in parts.items()},
                                      {n: v["batch_stats"] for n, v in parts.items()},
-                                     {"norm": norm, "physics": physics.vehicle_params(config.vehicle)})
+                                     {"norm": norm, "physics": physics.vehicle_params(prior.vehicle)})
 
     def teacher(variables, batch, *, train=False, rng=None):
         """One-step predictions from the TRUE states: [B, F, 6] SI, new batch stats."""
@@ -184,8 +167,8 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
         for name, net in nets.items():
             out, new_stats[name] = net.apply(sub(variables, name), x, train=train, rng=rngs.get(name))
             outputs[name] = out[:, start:]
-        thrusts, accel = actuation(outputs, phys, base_thrusts(phys, batch, config, True)[:, start:], config)
-        nxt = batched_step(phys, states[:, start:], thrusts, to_world(accel), config)
+        thrusts, accel = actuation(outputs, phys, base_thrusts(phys, batch, prior, True)[:, start:], prior)
+        nxt = batched_step(phys, states[:, start:], thrusts, to_world(accel), prior)
         return common.state_targets(nxt), new_stats
 
     def rollout(variables, batch, *, train=False, rng=None):
@@ -210,11 +193,11 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
             outputs, new_caches = {}, {}
             for name, net in nets.items():
                 outputs[name], new_caches[name] = net.step(sub(variables, name), caches[name], x_t)
-            thrusts, accel = actuation(outputs, phys, nominal, config)
-            nxt = batched_step(phys, state, thrusts, to_world(accel), config)
+            thrusts, accel = actuation(outputs, phys, nominal, prior)
+            nxt = batched_step(phys, state, thrusts, to_world(accel), prior)
             return (nxt, new_caches), common.state_targets(nxt)
 
-        inputs = tuple(jnp.swapaxes(a, 0, 1) for a in (batch["future_commands"], base_thrusts(phys, batch, config, False)))
+        inputs = tuple(jnp.swapaxes(a, 0, 1) for a in (batch["future_commands"], base_thrusts(phys, batch, prior, False)))
         _, preds = jax.lax.scan(one_step, (batch["last_state"], caches), inputs)
         return jnp.swapaxes(preds, 0, 1), new_stats
 

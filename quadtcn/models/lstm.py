@@ -10,12 +10,10 @@ The output layer starts at zero, so an untrained model predicts like the nominal
 from __future__ import annotations
 
 import dataclasses
-from typing import ClassVar
-
 import jax
 import jax.numpy as jnp
 
-from .. import physics, tcn, vehicles
+from .. import physics, tcn
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
@@ -37,35 +35,22 @@ class LSTMConfig:
     encoder_hidden: int = 256
     # What the LSTM outputs per step: "thrust" (rotor-thrust corrections) or "accel_error".
     output: str = "thrust"
-    # The vehicle whose rigid body the LSTM corrects.
-    vehicle: vehicles.Vehicle = vehicles.PELICAN
-    # Rotor thrust per unit of thrust output, as a fraction of the hover thrust per rotor (m g / 4).
-    thrust_scale_hover: float = 0.125
-    # rad/s^2 per unit of angular accel output.
-    angular_accel_scale: float = 1.0
-    # m/s^2 per unit of linear accel output.
-    linear_accel_scale: float = 1.0
-    # Sample interval integrated per step, s.
-    dt_s: float = 0.01
-    # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
-    solver: str = "rk4"
-    # Fixed solver steps per interval.
-    substeps: int = 1
+    # The rigid body the LSTM corrects, its integration and the scale of the outputs
+    # (thrust_scale_hover for "thrust", angular_accel_scale and linear_accel_scale for "accel_error").
+    physics: common.PhysicsPrior = common.PhysicsPrior()
     # What the encoder and the LSTM see: "world" (states as recorded; Mohajerin & Waslander) or
     # "heading" (states in the frame of the last position and heading, as End2EndConfig.frame;
-    # accel_error's linear outputs are rotated back). The physics integrates in the world frame.
-    # On the built-in flights "heading" lowers the 0.45 s / 0.90 s errors 7-25 % (README).
+    # accel_error's linear outputs are rotated back): the dynamics do not depend on position and
+    # heading, so every heading in the data teaches the same correction. The physics integrates
+    # in the world frame.
     frame: str = "world"
-
-    # model.json files written before ``frame`` existed load as world-frame models (what they are).
-    SAVED_BEFORE: ClassVar[dict] = {"frame": "world"}
 
     def __post_init__(self):
         common.check_choice(self.output, tuple(OUTPUTS), "LSTMConfig.output")
         common.check_choice(self.frame, frames.FRAMES, "LSTMConfig.frame")
-        common.check_choice(self.solver, tuple(physics.SOLVERS), "LSTMConfig.solver")
-        if min(self.hidden, self.context_steps, self.encoder_hidden, self.substeps) < 1 or self.dt_s <= 0:
-            raise ConfigError("LSTMConfig: hidden, context_steps, encoder_hidden, substeps must be >= 1 and dt_s > 0")
+        common.check_prior(self, "LSTMConfig")
+        if min(self.hidden, self.context_steps, self.encoder_hidden) < 1:
+            raise ConfigError("LSTMConfig: hidden, context_steps and encoder_hidden must be >= 1")
 
 
 def init_lstm_params(key, config: LSTMConfig) -> dict:
@@ -108,11 +93,12 @@ def make_model(config: LSTMConfig | None = None) -> Model:
     """The lstm_hybrid predictor."""
     config = config or LSTMConfig()
     component = "motor" if config.output == "thrust" else "accel_error"
+    prior = config.physics
 
     def init(key, example_batch, *, norm=None):
         norm = common.as_norm(norm, example_batch)
         return common.make_variables(init_lstm_params(key, config), {},
-                                     {"norm": norm, "physics": physics.vehicle_params(config.vehicle)})
+                                     {"norm": norm, "physics": physics.vehicle_params(prior.vehicle)})
 
     def apply(variables, batch, *, train=False, rng=None):
         del train, rng  # no batch norm, no dropout
@@ -124,12 +110,12 @@ def make_model(config: LSTMConfig | None = None) -> Model:
             (state, lstm_carry), (command, nominal) = carry, inputs
             x_t = common.step_inputs(view(state[:, None])[:, 0], command, net_norm)
             lstm_carry = lstm_cell(p["cell"], lstm_carry, x_t)
-            thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, nominal, config)
-            nxt = batched_step(phys, state, thrusts, to_world(accel), config)
+            thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, nominal, prior)
+            nxt = batched_step(phys, state, thrusts, to_world(accel), prior)
             return (nxt, lstm_carry), common.state_targets(nxt)
 
         carry = (batch["last_state"], initial_carry(p, batch, net_norm, config, view))
-        inputs = tuple(jnp.swapaxes(a, 0, 1) for a in (batch["future_commands"], base_thrusts(phys, batch, config, False)))
+        inputs = tuple(jnp.swapaxes(a, 0, 1) for a in (batch["future_commands"], base_thrusts(phys, batch, prior, False)))
         _, preds = jax.lax.scan(one_step, carry, inputs)
         return jnp.swapaxes(preds, 0, 1), variables["batch_stats"]
 

@@ -9,7 +9,6 @@ import jax
 import jax.numpy as jnp
 
 from .. import physics, vehicles
-from ..errors import ConfigError
 from . import common
 from .base import Model
 
@@ -30,11 +29,11 @@ class HoldConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
-    """Options of the physics-based predictors (nominal and system-identified)."""
+    """Options of the physics-based predictors (nominal and system-identified): the rigid-body
+    fields of ``common.PhysicsPrior`` without its correction scales, since nothing is corrected."""
 
     # The vehicle integrated (physics) or the start of the fit (physics_sysid).
     vehicle: vehicles.Vehicle = vehicles.PELICAN
-
     # Sample interval integrated per step, s (the paper's data: 100 Hz).
     dt_s: float = 0.01
     # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
@@ -43,9 +42,7 @@ class PhysicsConfig:
     substeps: int = 1
 
     def __post_init__(self):
-        common.check_choice(self.solver, tuple(physics.SOLVERS), "PhysicsConfig.solver")
-        if self.substeps < 1 or self.dt_s <= 0:
-            raise ConfigError(f"PhysicsConfig: substeps must be >= 1 and dt_s > 0, got {self.substeps}, {self.dt_s}")
+        common.check_integration("PhysicsConfig", self.solver, self.substeps, self.dt_s)
 
 
 def make_hold(config: HoldConfig | None = None) -> Model:
