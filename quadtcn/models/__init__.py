@@ -3,6 +3,10 @@
     model = build("end2end_tcn", default_config("end2end_tcn", size="quick"))
     variables = model.init(key, batch, norm=norm)
     pred, _ = model.apply(variables, batch)       # [B, F, 6] SI body_rate, vel
+
+The physics-based configs keep their rigid body in different places (PhysicsConfig's own fields,
+the hybrids' ``physics`` PhysicsPrior); ``vehicle_of``, ``with_vehicle``, ``with_dt`` and
+``with_physics`` read and set it in any of them.
 """
 
 from __future__ import annotations
