@@ -16,8 +16,6 @@ With ``skip_bad=True`` a bad flight or file is recorded in ``LoadResult.skipped`
 
 from __future__ import annotations
 
-import os
-import tempfile
 import zipfile
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple
@@ -25,6 +23,7 @@ from typing import Callable, Iterator, NamedTuple
 import numpy as np
 
 from . import logs
+from .io import atomic_write
 from .errors import DataError
 from .flight import COLUMNS, COMMAND_COLUMNS, STATE_COLUMNS, Flight, check_same_rate, from_table
 from .logs import Item as _Item, Note, one_line as _one_line
@@ -426,17 +425,3 @@ def _check_names(flights: list[Flight]) -> None:
         if flight.name in seen:
             raise DataError(f"flight name '{flight.name}' appears more than once")
         seen.add(flight.name)
-
-
-def atomic_write(target: Path, write: Callable) -> None:
-    """Write through a temporary file in the same folder, then rename over ``target``; write(handle)
-    gets the binary file. On any failure the temporary file is removed and ``target`` untouched."""
-    fd, temp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            write(handle)
-        os.replace(temp, target)
-    except BaseException:
-        if os.path.exists(temp):
-            os.remove(temp)
-        raise

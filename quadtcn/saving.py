@@ -6,7 +6,10 @@
 
 The directory is written next to its final place (``<name>.tmp-<pid>``) and renamed into place
 when complete, so a crash never leaves a half-written model; orbax writes the variables itself
-through its own temporary directory and rename.
+through its own temporary directory and rename. ``model.json`` (format version 2) records the
+sha256 of every file under ``variables/``; ``load`` checks them, so a damaged or missing file is
+a one-line DataError naming it. Saving needs no training code: this module imports
+``quadtcn.fitting``, not ``quadtcn.train``.
 """
 
 from __future__ import annotations
@@ -21,15 +24,15 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from . import ensemble
+from . import ensemble, io
 from .errors import ConfigError, DataError
+from .fitting import FitResult, TrainConfig
 from .models.base import Batch, Model, Variables
-from .train import FitResult, TrainConfig, to_jsonable
 
 MODEL_FILE = "model.json"
 VARIABLES_DIR = "variables"
 FORMAT = "quadtcn-model"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: model.json holds "checksums" of the variables' files
 _REQUIRED = ("model_name", "config", "variables", "norm")
 
 
@@ -58,12 +61,13 @@ def _split_dict(split: Any) -> dict[str, list[str]] | None:
         ) from None
 
 
-def metadata_of(parts: dict[str, Any], split: Any = None, extra: dict | None = None) -> dict[str, Any]:
-    """The JSON-ready contents of ``model.json``."""
+def metadata_of(parts: dict[str, Any], split: Any = None, extra: dict | None = None,
+                checksums: dict[str, str] | None = None) -> dict[str, Any]:
+    """The JSON-ready contents of ``model.json``; checksums: {"variables/...": sha256} (``save``)."""
     from . import __version__  # at call time: the package may re-export this module
     window = parts.get("window") or {}
     train_config = parts.get("train_config")
-    return to_jsonable({
+    return io.to_jsonable({
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "quadtcn_version": __version__,
@@ -81,6 +85,7 @@ def metadata_of(parts: dict[str, Any], split: Any = None, extra: dict | None = N
         "past_steps": window.get("past_steps"),
         "future_steps": window.get("future_steps"),
         "extra": extra,
+        "checksums": checksums,
     })
 
 
@@ -108,11 +113,12 @@ def save(directory: str | os.PathLike, fit_result_or_parts: FitResult | dict[str
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        (tmp / MODEL_FILE).write_text(json.dumps(metadata_of(parts, split, extra), indent=2, sort_keys=True))
         checkpointer = _primary_checkpointer()
         checkpointer.save(tmp / VARIABLES_DIR, jax.tree.map(np.asarray, parts["variables"]))
         checkpointer.wait_until_finished()
         checkpointer.close()
+        checksums = io.tree_checksums(tmp, exclude=(MODEL_FILE,))
+        io.write_json(tmp / MODEL_FILE, metadata_of(parts, split, extra, checksums))
         if final.exists():
             old = final.with_name(f"{final.name}.old-{os.getpid()}")
             os.replace(final, old)
@@ -210,11 +216,27 @@ def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
         raise DataError(f"load: {file} is not valid JSON (line {error.lineno}: {error.msg})") from None
     if metadata.get("format") != FORMAT:
         raise DataError(f"load: {file} is not a quadtcn model file (format {metadata.get('format')!r})")
-    if metadata.get("format_version", 0) > FORMAT_VERSION:
-        raise DataError(
-            f"load: {file} has format_version {metadata['format_version']}; this quadtcn reads up to {FORMAT_VERSION}"
-        )
+    version = metadata.get("format_version", 0)
+    if version > FORMAT_VERSION:
+        raise DataError(f"load: {file} has format_version {version}; this quadtcn reads up to {FORMAT_VERSION}")
+    if version < FORMAT_VERSION:
+        raise DataError(f"load: {file} has format_version {version}, older than this quadtcn's {FORMAT_VERSION} "
+                        "(no checksums); retrain it with the same command (quadtcn train or the experiment) to save it again")
     return metadata
+
+
+def check_files(path: str | os.PathLike, metadata: dict[str, Any]) -> None:
+    """DataError naming the first file of ``metadata["checksums"]`` under ``path`` that is missing
+    or whose sha256 differs (the model directory is damaged)."""
+    path = Path(path)
+    expected = metadata.get("checksums")
+    if not isinstance(expected, dict) or not expected:
+        raise DataError(f"load: {path / MODEL_FILE} records no checksums of {path / VARIABLES_DIR}; "
+                        "retrain or restore the model")
+    for name in io.damaged_files(path, expected):
+        if not (path / name).is_file():
+            raise DataError(f"load: {path / name}: missing, the model is incomplete; retrain or restore it")
+        raise DataError(f"load: {path / name}: checksum mismatch, the file is damaged; retrain or restore it")
 
 
 def _abstract_variables(path: Path) -> Any:
@@ -240,6 +262,7 @@ def load(path: str | os.PathLike, *, model: Model | None = None) -> Predictor:
     variables_path = path / VARIABLES_DIR
     if not variables_path.is_dir():
         raise DataError(f"load: {variables_path} not found")
+    check_files(path, metadata)
     checkpointer = ocp.StandardCheckpointer()
     try:
         variables = checkpointer.restore(variables_path, _abstract_variables(variables_path))

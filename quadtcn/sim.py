@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import physics, readers, vehicles
+from . import io, physics, vehicles
 from .errors import ConfigError, DivergenceError
 from .flight import Flight
 
@@ -516,4 +516,4 @@ def builtin_flights(config: SimConfig = SimConfig(), *, cache_dir: str | os.Path
 def write_cache(path: Path, **arrays: np.ndarray) -> None:
     """Write an npz atomically (temp file in the same folder, then os.replace)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    readers.atomic_write(path, lambda handle: np.savez(handle, **arrays))
+    io.atomic_write(path, lambda handle: np.savez(handle, **arrays))

@@ -6,7 +6,7 @@ import dataclasses
 from pathlib import Path
 from typing import NamedTuple
 
-from . import readers, sim, vehicles, windows
+from . import io, readers, sim, vehicles, windows
 from .errors import DataError
 from .flight import TARGET_COLUMNS, Flight, check_same_rate
 
@@ -295,7 +295,7 @@ def predict_command(args) -> int:
         arrays["spread"] = std.astype(np.float32)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    readers.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
+    io.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
     print(f"wrote {len(test)} windows x {test.spec.future_steps} steps from {len(flights)} flights of "
           f"{dataset.source} to {out}")
     return 0

@@ -27,8 +27,8 @@ HERE = Path(__file__).resolve().parent
 # Every sharded fit: batch 16 (4 or 2 rows per device), 2 epochs of 6 steps, checkpoints every 4.
 # L2, not L1: an L1 bias gradient is a mean of signs that can be exactly 0, and Adam's first step
 # turns the float noise of a differently ordered sum (~1e-10) into a full learning-rate step.
-OPTIONS = dict(batch_size=16, learning_rate=1e-2, max_steps_per_epoch=6, checkpoint_every=4, patience=None, epochs=2,
-               loss="l2")
+OPTIONS = dict(batch_size=16, learning_rate=1e-2, schedule="constant", max_steps_per_epoch=6, checkpoint_every=4,
+               patience=None, epochs=2, loss="l2")
 BATCH_SEEDS, MEMBER_SEEDS = (0, 1), (0, 1, 2, 3)
 INTERRUPT_AT = 5  # the interrupted 4-device run stops after this step (last checkpoint: step 4)
 TIMEOUT_S = 120  # a hung subprocess fails the test instead of blocking CI

@@ -13,7 +13,8 @@ import pytest
 from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpointHandler
 
 from conftest import build_flight
-from quadtcn import ensemble, train, windows
+from quadtcn import ensemble, io, recipes, train, windows
+from quadtcn.train import loop
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
 from quadtcn.models import end2end
 from quadtcn.models.base import Model
@@ -92,7 +93,9 @@ def data():
     return make_data()
 
 
-FAST = dict(batch_size=16, learning_rate=1e-2, max_steps_per_epoch=6, checkpoint_every=4, patience=None)
+# Every setting these tests depend on, stated (TrainConfig's defaults follow recipes.DEFAULT).
+FAST = dict(batch_size=16, learning_rate=1e-2, weight_decay=1e-4, schedule="constant", loss="l1",
+            max_steps_per_epoch=6, checkpoint_every=4, patience=None)
 
 
 def run(data, seeds=(0,), **overrides):
@@ -134,16 +137,20 @@ def test_step_program_is_the_step_fit_runs(data):
     assert not np.allclose(jax.tree.leaves(state["params"])[0], jax.tree.leaves(program.state["params"])[0])
 
 
-def test_progress_bar_only_when_asked_and_on_a_terminal(data, capfd, monkeypatch):
+def test_progress_bar_on_a_terminal_one_line_per_epoch_off_it(data, capfd, monkeypatch):
     run(data)
     assert capfd.readouterr() == ("", "")  # progress=False: nothing printed, no logging noise
     options = train.TrainConfig(**dict(FAST, epochs=2))
     train.fit(TINY, None, data, options, (0,), progress=True)
-    assert capfd.readouterr().err == ""  # stderr is a file here: a bar would flood it line by line
-    monkeypatch.setattr(train, "_stderr_is_terminal", lambda: True)
+    out, err = capfd.readouterr()  # stderr is a file here: a bar would flood it line by line
+    lines = err.splitlines()
+    assert out == "" and len(lines) == 2 and "\r" not in err, err
+    assert lines[0].startswith("epoch 1/2: step 6, loss ") and lines[1].startswith("epoch 2/2: step 12, loss ")
+    assert all(", val " in line and line.endswith(" samples/s") for line in lines)
+    monkeypatch.setattr(loop, "_stderr_is_terminal", lambda: True)
     train.fit(TINY, None, data, options, (0,), progress=True)
     err = capfd.readouterr().err
-    assert "epoch 2/2" in err and "val=" in err and "samples_s=" in err
+    assert "epoch 2/2" in err and "val=" in err and "samples_s=" in err and "epoch 2/2: step" not in err
 
 
 def test_vmapped_members_equal_separate_runs(data):
@@ -358,10 +365,47 @@ def test_wl2_weights_and_schedules(data):
     std = jnp.full((6,), 2.0)
     np.testing.assert_allclose(train.per_window_loss(pred, target, std, "l1", weights), 0.5)
     np.testing.assert_allclose(train.per_window_loss(pred, target, std, "wl2", weights), 0.25, rtol=1e-6)
-    schedule = train.make_schedule(train.TrainConfig(schedule="warmup_cosine", warmup_fraction=0.1), 100)
+    schedule = train.make_schedule(train.TrainConfig(learning_rate=1e-3, schedule="warmup_cosine",
+                                                     warmup_fraction=0.1), 100)
     assert schedule(0) == 0 and np.isclose(schedule(10), 1e-3) and schedule(100) < 1e-6
     result = run(data, loss="wl2", schedule="cosine", grad_clip=1.0, epochs=1, output_weights=(1, 1, 1, 3, 3, 3))
     assert np.isfinite(result.history[0]["train_loss"])
+
+
+def _truncate_largest(directory) -> str:
+    """Cut the largest file below ``directory`` to half its length (a crash mid-write, a full disk);
+    returns its path."""
+    path = max((p for p in directory.rglob("*") if p.is_file()), key=lambda p: p.stat().st_size)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return str(path)
+
+
+def test_resume_falls_back_from_a_truncated_checkpoint_and_says_so(data, tmp_path):
+    options = dict(epochs=3, checkpoint_every=4)
+    reference = run(data, seeds=(0, 1), **options)
+    interrupted_run(data, tmp_path, 10, **options)
+    checkpoints = tmp_path / train.CHECKPOINT_DIR
+    assert sorted(p.name for p in checkpoints.iterdir()) == ["4", "8"]
+    assert all((checkpoints / step / train.CHECKSUM_FILE).is_file() for step in ("4", "8"))
+    truncated = _truncate_largest(checkpoints / "8" / "state")
+    resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)  # from step 4
+    assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
+    assert len(resumed.notes) == 1 and "\n" not in resumed.notes[0], resumed.notes
+    assert f"checkpoint step 8 in {checkpoints} is damaged ({truncated}: checksum mismatch" in resumed.notes[0]
+    assert resumed.notes[0].endswith("resumed from step 4")
+    assert run(data, seeds=(0, 1), **options).notes == ()  # nothing passed over: no notes
+
+
+def test_resume_with_no_good_checkpoint_is_one_line(data, tmp_path):
+    options = dict(epochs=3, checkpoint_every=4)
+    interrupted_run(data, tmp_path, 10, **options)
+    checkpoints = tmp_path / train.CHECKPOINT_DIR
+    _truncate_largest(checkpoints / "8" / "state")
+    (checkpoints / "4" / train.CHECKSUM_FILE).unlink()  # as if killed between orbax's commit and the checksums
+    with pytest.raises(DataError, match=r"resume: no good checkpoint in .*step 8: .*checksum mismatch.*; "
+                                        r"step 4: .*checksums.json missing") as info:
+        run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
+    assert "\n" not in str(info.value)
 
 
 def _damage(directory):
@@ -371,16 +415,33 @@ def _damage(directory):
             path.write_bytes(b"\x00garbage" * 4)
 
 
-def test_resume_passes_over_a_damaged_checkpoint(data, tmp_path):
+def test_resume_passes_over_a_checkpoint_orbax_cannot_read(data, tmp_path):
+    """Checksums that match files orbax cannot decode (damaged before they were recorded): the
+    checkpoint is passed over too."""
     options = dict(epochs=3, checkpoint_every=4)
     reference = run(data, seeds=(0, 1), **options)
     interrupted_run(data, tmp_path, 10, **options)
-    checkpoints = tmp_path / train.CHECKPOINT_DIR
-    _damage(checkpoints / "8")
+    step_dir = tmp_path / train.CHECKPOINT_DIR / "8"
+    _damage(step_dir / "state")
+    checksums = io.tree_checksums(step_dir, exclude=(train.CHECKSUM_FILE,))
+    io.write_json(step_dir / train.CHECKSUM_FILE, checksums)
     resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)  # from step 4
     assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
-    for step in ocp.CheckpointManager(checkpoints).all_steps():
-        _damage(checkpoints / str(step))
-    with pytest.raises(DataError, match="no readable checkpoint") as info:
-        run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)
-    assert "\n" not in str(info.value)
+    assert len(resumed.notes) == 1 and "step 8" in resumed.notes[0] and "unreadable" in resumed.notes[0]
+
+
+def test_defaults_come_from_the_recipe():
+    default = train.TrainConfig()
+    for field in ("epochs", "batch_size", "learning_rate", "weight_decay", "schedule", "loss", "patience",
+                  "max_steps_per_epoch"):
+        assert getattr(default, field) == getattr(recipes.DEFAULT, field), field
+    quick = train.TrainConfig.from_recipe(recipes.DEFAULT)
+    assert quick == default
+    test = train.TrainConfig.from_recipe("test", seed=3, epochs=2)
+    assert (test.batch_size, test.max_steps_per_epoch) == (recipes.recipe("test").batch_size,
+                                                          recipes.recipe("test").max_steps_per_epoch)
+    assert (test.seed, test.epochs) == (3, 2)
+    with pytest.raises(ConfigError, match="unknown recipe 'fast'"):
+        train.TrainConfig.from_recipe("fast")
+    with pytest.raises(ConfigError, match="unknown field.s. epoch "):
+        train.TrainConfig.from_recipe("quick", epoch=3)
