@@ -1,6 +1,10 @@
 """Saved models: save/load round trip, metadata, atomic directories; ensemble mean and spread."""
 
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -9,7 +13,7 @@ import pytest
 
 import quadtcn
 from conftest import build_flight
-from quadtcn import ensemble, models, saving, train, windows
+from quadtcn import ensemble, io, models, saving, train, windows
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.models import end2end
 from quadtcn.models.base import Model
@@ -141,23 +145,64 @@ def assert_same_tree(a, b):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_a_damaged_model_is_one_line_from_load_and_the_cli(data, tmp_path, capsys):
-    from quadtcn import cli
-
+def _tiny_saved(data, path):
     config = end2end.sized_config("tiny")
     model = models.build("end2end_tcn", config)
     variables = ensemble.stack([model.init(jax.random.PRNGKey(0), windows.gather(data.train, np.arange(4)), norm=data.norm)])
-    path = saving.save(tmp_path / "m", dict(model_name="end2end_tcn", config=config, variables=variables, norm=data.norm,
-                                            window={"past_steps": P, "future_steps": F, "dt": 0.01}))
+    return saving.save(path, dict(model_name="end2end_tcn", config=config, variables=variables, norm=data.norm,
+                                  window={"past_steps": P, "future_steps": F, "dt": 0.01}))
+
+
+def test_a_truncated_parameter_file_is_one_line_from_load_and_the_cli(data, tmp_path, capsys):
+    from quadtcn import cli
+
+    path = _tiny_saved(data, tmp_path / "m")
+    meta = json.loads((path / saving.MODEL_FILE).read_text())
+    files = sorted(p.relative_to(path).as_posix() for p in (path / saving.VARIABLES_DIR).rglob("*") if p.is_file())
+    assert meta["format_version"] == saving.FORMAT_VERSION == 2 and sorted(meta["checksums"]) == files
+    largest = max((path / name for name in files), key=lambda p: p.stat().st_size)
+    largest.write_bytes(largest.read_bytes()[: largest.stat().st_size // 2])
+    with pytest.raises(DataError) as info:
+        saving.load(path)
+    assert str(info.value) == f"load: {largest}: checksum mismatch, the file is damaged; retrain or restore it"
+    assert cli.main(["evaluate", str(path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: load:") and "checksum mismatch" in err and "\n" not in err
+    largest.unlink()
+    with pytest.raises(DataError, match=f"load: {largest}: missing"):
+        saving.load(path)
+
+
+def test_a_damaged_model_with_matching_checksums_is_one_line(data, tmp_path):
+    """Files damaged before their checksums were recorded: orbax's failure, in one line."""
+    path = _tiny_saved(data, tmp_path / "m")
     for file in (path / saving.VARIABLES_DIR).rglob("*"):
         if file.is_file() and file.stat().st_size > 0 and file.suffix != ".json":
             file.write_bytes(b"\x00damaged" * 8)
+    meta = json.loads((path / saving.MODEL_FILE).read_text())
+    meta["checksums"] = io.tree_checksums(path, exclude=(saving.MODEL_FILE,))
+    io.write_json(path / saving.MODEL_FILE, meta)
     with pytest.raises(DataError, match="damaged or incomplete") as info:
         saving.load(path)
     assert "\n" not in str(info.value)
-    assert cli.main(["evaluate", str(path)]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.startswith("error: load:") and "\n" not in err
+
+
+def test_an_older_format_says_how_to_retrain(data, tmp_path):
+    path = _tiny_saved(data, tmp_path / "m")
+    meta = json.loads((path / saving.MODEL_FILE).read_text())
+    meta["format_version"] = 1
+    del meta["checksums"]
+    io.write_json(path / saving.MODEL_FILE, meta)
+    with pytest.raises(DataError, match="format_version 1, older than this quadtcn's 2 .*retrain it") as info:
+        saving.load(path)
+    assert "\n" not in str(info.value)
+
+
+def test_saving_loads_no_training_code():
+    code = "import sys, quadtcn.saving; print(sorted(m for m in ('quadtcn.train', 'optax') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         env=dict(os.environ, PYTHONPATH=str(Path(quadtcn.__file__).parents[1])))
+    assert out.stdout.strip() == "[]", out.stderr[-2000:]
 
 
 def test_fit_result_gives_a_predictor(data):
