@@ -445,3 +445,18 @@ def test_defaults_come_from_the_recipe():
         train.TrainConfig.from_recipe("fast")
     with pytest.raises(ConfigError, match="unknown field.s. epoch "):
         train.TrainConfig.from_recipe("quick", epoch=3)
+
+
+def test_one_cache_serves_named_and_built_models():
+    """A model name and config, or a built Model, map to one set of compiled steps, whatever the
+    settings the steps do not depend on; a setting they do depend on builds new ones."""
+    from quadtcn.train import step
+
+    base = train.TrainConfig(**dict(FAST, epochs=2))
+    named = step.compiled("end2end_tcn", REAL_TCN, base, 12)
+    again = step.compiled("end2end_tcn", REAL_TCN, dataclasses.replace(base, epochs=7, seed=3, patience=2), 40)
+    assert again is named and named.model.config == REAL_TCN  # constant schedule: the length does not matter
+    assert step.compiled("end2end_tcn", REAL_TCN, dataclasses.replace(base, learning_rate=1e-3), 12) is not named
+    assert step.compiled(TINY, None, base, 12).model is TINY
+    with pytest.raises(ConfigError, match="already built; pass config=None"):
+        step.compiled(TINY, TinyConfig(width=8), base, 12)
