@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as _dt
 import json
 import os
@@ -13,53 +12,18 @@ import sys
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-import numpy as np
+from quadtcn import identify, io, recipes, sim, vehicles, windows, workflows
+from quadtcn.cli import run_main  # noqa: F401  every experiment's __main__ runs through it
+from quadtcn.errors import ConfigError
 
-from quadtcn import defaults, identify, sim, vehicles, windows, workflows
-from quadtcn.errors import ConfigError, QuadtcnError
-
-BUDGETS = ("quick", "paper", "test")
-
-
-@dataclasses.dataclass(frozen=True)
-class Budget:
-    """How much data and compute an experiment spends."""
-
-    name: str
-    train_stride: int  # steps between training window starts
-    max_train_windows: int | None  # cap after striding (None: all)
-    test_stride: int  # steps between test window starts
-    epochs: int  # passes over the (strided) training windows
-    batch_size: int
-    end2end_size: str  # named End2End-TCN size for the comparison
-    learning_rate: float = 1e-3  # peak Adam learning rate of the learned models (cosine decay)
-    max_steps_per_epoch: int | None = None
-    scaling_width_divisor: int = 1  # Table II trains each size with its widths divided by this
-    scaling_steps: int | None = None  # Table II: training steps per size (None: the budget's epochs)
-    ablation_epochs: int | None = None  # Table III: epochs per row (None: the budget's epochs)
-    sim_flights: int = 54  # built-in flights generated when --data is not given
-    sim_seconds: float = 60.0
-
-
-BUDGET_SETTINGS = {
-    # A whole Table I in about 15 minutes on a 2-core CPU (End2End-TCN and LSTM-Hybrid 5 epochs each).
-    "quick": Budget("quick", train_stride=5, max_train_windows=None, test_stride=10, epochs=5, batch_size=64,
-                    end2end_size="quick", learning_rate=3e-3, scaling_width_divisor=8, scaling_steps=400, ablation_epochs=1),
-    # The paper's settings, for a GPU: every window, the 5-layer model.
-    "paper": Budget("paper", train_stride=1, max_train_windows=None, test_stride=1, epochs=50, batch_size=64,
-                    end2end_size="5"),
-    # Seconds on a CPU: the end-to-end tests.
-    "test": Budget("test", train_stride=20, max_train_windows=256, test_stride=40, epochs=1, batch_size=16,
-                   end2end_size="tiny", max_steps_per_epoch=4, sim_flights=6, sim_seconds=8.0,
-                   scaling_width_divisor=32, scaling_steps=2),
-}
+BUDGETS = recipes.NAMES  # --budget NAME picks one of quadtcn.recipes.RECIPES
 
 
 class Setup(NamedTuple):
     """Everything an experiment needs after parsing its flags."""
 
     args: argparse.Namespace
-    budget: Budget
+    budget: recipes.Recipe  # the recipe --budget names
     source: str
     dt: float
     spec: windows.WindowSpec
@@ -88,10 +52,13 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", help="dataset: CSV folder, .npz file/folder or the Pelican .mat (default: built-in synthetic flights)")
     p.add_argument("--out", help=f"output folder (default runs/{experiment}-<timestamp>/)")
-    p.add_argument("--budget", default="quick", choices=BUDGETS,
-                   help="quick: about 15 min on a 2-core CPU (default); paper: the paper's settings, for a GPU; test: seconds")
-    p.add_argument("--past", default=defaults.PAST, help="past window: steps (64) or seconds with an s suffix (0.64s, the default)")
-    p.add_argument("--future", default=defaults.FUTURE, help="prediction horizon: steps (90) or seconds (0.90s, the default)")
+    p.add_argument("--budget", default=recipes.DEFAULT.name, choices=BUDGETS,
+                   help=f"the recipe (quadtcn.recipes) of data, model size and training (default {recipes.DEFAULT.name}): "
+                   "quick: about 15 min on a 2-core CPU; paper: the paper's settings, for a GPU; test: seconds")
+    p.add_argument("--past", default=recipes.PAST,
+                   help=f"past window: steps (64) or seconds with an s suffix (default {recipes.PAST})")
+    p.add_argument("--future", default=recipes.FUTURE,
+                   help=f"prediction horizon: steps (90) or seconds (default {recipes.FUTURE})")
     p.add_argument("--seeds", type=int, default=1, help="ensemble members trained together per model (default 1)")
     p.add_argument("--epochs", type=int, help="override the budget's epochs for End2End-TCN and LSTM-Hybrid (every learned model in the paper "
                         "budget or with table1's --equal-epochs)")
@@ -110,26 +77,12 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     return p
 
 
-def run_main(main: Callable[[list[str] | None], int], argv=None) -> int:
-    """Call an experiment's main; a QuadtcnError becomes one line on stderr and exit status 2, an
-    interrupt (Ctrl-C, SIGTERM) one line and status 130."""
-    try:
-        return main(argv)
-    except QuadtcnError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt as err:
-        from quadtcn.cli import interrupted
-
-        return interrupted(err)
-
-
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print, *,
             fit_vehicle: bool = True) -> Setup:
     """Load the data, split by flight, build windows and the output folder; with ``fit_vehicle``
     (experiments with physics-based models) also the least-squares fit of --vehicle on the training flights."""
     started = time.time()
-    budget = BUDGET_SETTINGS[args.budget]
+    budget = recipes.recipe(args.budget)
     given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
     sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
     if not args.data:
@@ -141,8 +94,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         log(f"skipped {name}: {reason}")
     for note in dataset.notes:
         log(f"note: {note}")
-    spec = windows.WindowSpec(past_steps=windows.parse_steps(args.past, dataset.dt),
-                              future_steps=windows.parse_steps(args.future, dataset.dt))
+    spec = workflows.window_spec(args.past, args.future, dataset.dt)
     test_names = args.test_flights.split(",") if args.test_flights else None
     data = workflows.prepare(dataset, spec, seed=args.seed, test_names=test_names, train_stride=budget.train_stride,
                              eval_stride=budget.test_stride, max_train_windows=budget.max_train_windows,
@@ -209,7 +161,8 @@ def write_outputs(setup: Setup, record: dict, table: str) -> None:
     """Print the table; write table.md and results.json into the run folder."""
     print(table)
     (setup.out_dir / "table.md").write_text(table + "\n")
-    write_json(setup.out_dir / "results.json", record)
+    text = json.dumps(io.to_jsonable(record), indent=1)  # unsorted: models stay in the table's order
+    io.atomic_write(setup.out_dir / "results.json", lambda handle: handle.write(text.encode()))
     print(f"wrote {setup.out_dir}")
 
 
@@ -247,21 +200,6 @@ def _read_lines(path: str) -> list[str]:
 
 def machine() -> str:
     return f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_implementation()} {platform.python_version()}"
-
-
-def write_json(path: Path, obj) -> None:
-    """Atomic JSON write."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1, default=_json_default))
-    os.replace(tmp, path)
-
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    raise TypeError(f"not JSON serialisable: {type(o)}")
 
 
 def parse_models(text: str | None, allowed: tuple[str, ...]) -> tuple[str, ...]:

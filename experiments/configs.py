@@ -1,13 +1,14 @@
-"""Model and training settings per experiment budget (one place to tune them)."""
+"""Model and training settings per experiment budget (a ``quadtcn.recipes`` recipe; one place to tune them)."""
 
 from __future__ import annotations
 
-from quadtcn import models
+from quadtcn import models, workflows
+from quadtcn.recipes import Recipe
 from quadtcn.train import TrainConfig
 
-from .common import Budget, Setup
+from .common import Setup
 
-# Per-model learning rates on top of the budget's (README: at the quick budget 3e-3 reached a
+# Per-model learning rates on top of the recipe's (README: at the quick budget 3e-3 reached a
 # lower validation loss than 1e-3 for every learned model).
 LEARNING_RATE = {"physics_sysid": 3e-3}
 # Quick budget: where the CPU minutes go. End2End-TCN and LSTM-Hybrid (the paper's state of the
@@ -19,31 +20,23 @@ LEARNING_RATE = {"physics_sysid": 3e-3}
 QUICK_STEP_CAP = {"motor_hybrid": 480, "accel_error_hybrid": 480, "combined_hybrid": 480, "physics_sysid": 240}
 
 
-def model_config(name: str, budget: Budget, dt: float, vehicle=None):
+def model_config(name: str, budget: Recipe, dt: float, vehicle=None):
     """The config of ``name`` for a budget, integrating ``vehicle`` at the dataset's sample interval."""
     return models.default_config(name, size=budget.end2end_size, dt_s=dt, vehicle=vehicle)
 
 
-def train_config(name: str, budget: Budget, seed: int, epochs: int | None = None, *,
+def train_config(name: str, budget: Recipe, seed: int, epochs: int | None = None, *,
                  capped: bool = True) -> TrainConfig:
-    """Adam with weight decay, cosine schedule, L1 loss (the paper's best) for every learned model.
+    """The recipe's training (AdamW, its schedule and loss) for every learned model, with ``epochs``
+    when given and the per-model learning rates of ``LEARNING_RATE``.
 
     capped=False: no ``QUICK_STEP_CAP``, every model trains for the same epochs as End2End-TCN.
     """
-    epochs, cap = epochs or budget.epochs, budget.max_steps_per_epoch
+    cap = None
     if capped and budget.name == "quick" and name in QUICK_STEP_CAP:
         epochs, cap = 1, QUICK_STEP_CAP[name]
-    return TrainConfig(
-        epochs=epochs,
-        batch_size=budget.batch_size,
-        learning_rate=LEARNING_RATE.get(name, budget.learning_rate),
-        weight_decay=1e-4,
-        schedule="cosine",
-        loss="l1",
-        max_steps_per_epoch=cap,
-        patience=None,
-        seed=seed,
-    )
+    return workflows.train_config_for(budget, seed=seed, epochs=epochs, max_steps_per_epoch=cap,
+                                      learning_rate=LEARNING_RATE.get(name))
 
 
 def for_model(name: str, setup: Setup):

@@ -114,6 +114,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    from .common import run_main
+    from quadtcn.cli import run_main
 
     raise SystemExit(run_main(main))

@@ -8,7 +8,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from quadtcn import ensemble, metrics, models, saving, train, vehicles
+from quadtcn import ensemble, metrics, models, train, vehicles, workflows
 from quadtcn.evaluate import predict_windows, summarize
 
 from .common import Setup
@@ -36,25 +36,24 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     """
     tag = tag or name
     model = models.build(name, config)
-    seeds = [setup.args.seed * 1000 + i for i in range(setup.args.seeds)]
+    members = setup.args.seeds
     data = train.FitData(train=setup.train, val=setup.val, norm=setup.norm)
-    save_dir = setup.out_dir / "models" / tag
     ckpt_dir = setup.out_dir / "checkpoints" / tag
     resume = bool(setup.args.resume) and ckpt_dir.exists()
-    log(f"{tag}: {'resuming' if resume else 'training'} ({len(setup.train)} windows, {len(seeds)} member(s))")
-    result = train.fit(model, None, data, train_config, seeds, out_dir=ckpt_dir, resume=resume,
-                       progress=not setup.args.no_progress)
-    saving.save(save_dir, result, split=setup.split.to_dict(), overwrite=True,
-                extra={"source": setup.source, "vehicle": vehicles.to_dict(setup.vehicle_for(name) or setup.vehicle)})
+    log(f"{tag}: {'resuming' if resume else 'training'} ({len(setup.train)} windows, {members} member(s))")
+    extra = {"source": setup.source, "vehicle": vehicles.to_dict(setup.vehicle_for(name) or setup.vehicle)}
+    result = workflows.fit_and_save(model, None, data, train_config, seed=setup.args.seed, members=members,
+                                    model_dir=setup.out_dir / "models" / tag, checkpoint_dir=ckpt_dir,
+                                    split=setup.split, extra=extra, resume=resume, progress=not setup.args.no_progress)
     predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
     start = time.perf_counter()
     pred, target, std = predict_windows(predict, setup.test)
     eval_seconds = time.perf_counter() - start
-    entry = {"params": count_params(result.variables, len(seeds)), "train_seconds": float(result.train_seconds),
+    entry = {"params": count_params(result.variables, members), "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
-             "eval_seconds": eval_seconds, "members": len(seeds), "best_epoch": list(result.best_epoch)}
+             "eval_seconds": eval_seconds, "members": members, "best_epoch": list(result.best_epoch)}
     calibrated = None
-    if len(seeds) > 1:
+    if members > 1:
         val_pred, val_target, val_std = predict_windows(predict, setup.val)
         scale = metrics.fit_spread_scale(val_pred, val_std, val_target)
         calibrated = std * scale[None]

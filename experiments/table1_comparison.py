@@ -14,7 +14,7 @@ import dataclasses
 
 from quadtcn import metrics
 
-from . import common, configs, figures, floors
+from . import common, configs, floors, table1_figures
 from .reference import evaluate_untrained
 from .runner import run_model
 
@@ -62,7 +62,7 @@ def main(argv=None) -> int:
         record["predictability_floor"] = predictability
         record["gust_blind_floor"] = gust_blind
     common.write_outputs(setup, record, table)
-    figures.make_all(setup, record, outcomes, log=print)
+    table1_figures.make_all(setup, record, outcomes, log=print)
     return 0
 
 

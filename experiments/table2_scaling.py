@@ -19,6 +19,7 @@ import jax
 import numpy as np
 
 from quadtcn import metrics, models
+from quadtcn.recipes import Recipe
 from quadtcn.windows import gather
 
 from . import common, configs
@@ -42,7 +43,7 @@ def forward_rate_hz(name: str, config, setup: common.Setup, *, calls: int = 50) 
     return 1.0 / statistics.median(times)
 
 
-def trained_config(size: str, budget: common.Budget):
+def trained_config(size: str, budget: Recipe):
     full = models.default_config("end2end_tcn", size=size)
     d = budget.scaling_width_divisor
     return dataclasses.replace(full, widths=tuple(max(4, w // d) for w in full.widths))

@@ -15,11 +15,14 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
+from pathlib import Path
+from typing import Callable
 
-from . import defaults
+from . import recipes
 from .errors import QuadtcnError
 
 VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
+COLUMN_MAP_HELP = "TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)"
 EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report")
 
 
@@ -28,8 +31,14 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["experiment"]:
         return _experiment(argv[1:])
     args = _parser().parse_args(argv)
+    return run_main(args.func, args)
+
+
+def run_main(main: Callable, argv=None) -> int:
+    """``main(argv)`` (a subcommand, an experiment's main); a QuadtcnError becomes one line ``error: ...``
+    on stderr and exit status 2, an interrupt (Ctrl-C, SIGTERM) one line and status 130."""
     try:
-        return args.func(args)
+        return main(argv)
     except QuadtcnError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -44,43 +53,60 @@ def interrupted(err: KeyboardInterrupt) -> int:
     return 130
 
 
+def _by_recipe(field: str) -> str:
+    """'quick 5, paper 50, test 1': a recipe field's value in every recipe, for help texts."""
+    return ", ".join(f"{name} {getattr(r, field):g}" for name, r in recipes.RECIPES.items())
+
+
+def _no_progress(parser: argparse.ArgumentParser, what: str) -> None:
+    parser.add_argument("--no-progress", action="store_true", help=f"no progress bars ({what})")
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="quadtcn", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="command", required=True)
+    default = recipes.DEFAULT
 
     s = sub.add_parser("simulate", help="write the built-in synthetic flights as a CSV folder")
     s.add_argument("--out", required=True, help="output folder (one CSV per flight)")
-    s.add_argument("--flights", type=int, default=54, help="number of flights (default 54)")
-    s.add_argument("--seconds", type=float, default=60.0, help="duration of each flight in s (default 60)")
+    s.add_argument("--flights", type=int, default=default.sim_flights, help=f"number of flights (default {default.sim_flights})")
+    s.add_argument("--seconds", type=float, default=default.sim_seconds,
+                   help=f"duration of each flight in s (default {default.sim_seconds:g})")
     s.add_argument("--seed", type=int, default=0, help="generator seed (default 0)")
     s.add_argument("--truth", help="also write the noise-free states to this folder")
+    _no_progress(s, "the simulator shows none")
     s.set_defaults(func=_simulate)
 
     i = sub.add_parser("inspect", help="summarise a dataset and report every problem found")
     i.add_argument("path", help="CSV folder, .npz file or folder, or the Pelican .mat")
-    i.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
+    i.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    _no_progress(i, "inspect shows none")
     i.set_defaults(func=_inspect)
 
     t = sub.add_parser("train", help="train one model and save it to a directory")
     t.add_argument("--model", required=True, help="model name (quadtcn.models.MODEL_NAMES)")
     t.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
     t.add_argument("--out", required=True, help="directory for checkpoints and the trained model")
-    t.add_argument("--past", default=defaults.PAST, help="past window: steps or seconds with an s suffix")
-    t.add_argument("--future", default=defaults.FUTURE, help="horizon: steps or seconds with an s suffix")
+    t.add_argument("--recipe", default=default.name, choices=recipes.NAMES,
+                   help=f"training settings (quadtcn.recipes; default {default.name}); the flags below override them")
+    t.add_argument("--past", default=recipes.PAST, help=f"past window: steps or seconds with an s suffix (default {recipes.PAST})")
+    t.add_argument("--future", default=recipes.FUTURE, help=f"horizon: steps or seconds with an s suffix (default {recipes.FUTURE})")
     t.add_argument("--size", help="End2End-TCN named size (tiny, quick, 5, 8, 10, 12)")
-    t.add_argument("--epochs", type=int, default=10, help="training epochs (default 10)")
-    t.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
-    t.add_argument("--stride", type=int, default=1, help="steps between training windows (default 1)")
+    t.add_argument("--epochs", type=int, help=f"training epochs (default: the recipe's: {_by_recipe('epochs')})")
+    t.add_argument("--batch-size", type=int, help=f"batch size (default: the recipe's: {_by_recipe('batch_size')})")
+    t.add_argument("--stride", type=int,
+                   help=f"steps between training windows (default: the recipe's: {_by_recipe('train_stride')})")
     t.add_argument("--seeds", type=int, default=1, help="ensemble members (default 1)")
     t.add_argument("--seed", type=int, default=0, help="seed of the split and the initialisation")
-    t.add_argument("--learning-rate", type=float, default=1e-3, help="peak AdamW learning rate, cosine decay (default 1e-3)")
+    t.add_argument("--learning-rate", type=float, help="peak AdamW learning rate, cosine decay "
+                   f"(default: the recipe's: {_by_recipe('learning_rate')})")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     t.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
-    t.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
+    t.add_argument("--column-map", help=COLUMN_MAP_HELP)
     t.add_argument("--split-by", metavar="REGEX", help="hold out whole groups: flights equal once the first match "
                    "is removed ('_rep[0-9]+': the repetitions of a trajectory) are one group")
     t.add_argument("--vehicle", help=VEHICLE_HELP)
-    t.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _no_progress(t, "the bar per epoch")
     t.add_argument("--data-parallel", default="auto", choices=("auto", "on", "off"),
                    help="shard training over every visible device (auto: when more than one)")
     t.add_argument("--shard", default="batch", choices=("batch", "members"),
@@ -91,25 +117,18 @@ def _parser() -> argparse.ArgumentParser:
     t.set_defaults(func=_train)
 
     e = sub.add_parser("evaluate", help="evaluate a trained model on a dataset")
-    e.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
-    e.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
-    e.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
-    e.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
-    e.add_argument("--stride", type=int, default=10, help="steps between evaluated windows (default 10)")
+    _saved_model_flags(e)
     e.add_argument("--json", help="also write the errors per horizon step (results.json's model entry) to this file")
-    e.add_argument("--no-progress", action="store_true", help="accepted for symmetry with train (evaluate shows no bar)")
     e.add_argument("--vehicle", help="the vehicle the data comes from (preset or TOML): refused unless the model "
                    "was made for one with the same command unit and range")
+    _no_progress(e, "the bar over the prediction batches")
     e.set_defaults(func=_evaluate)
 
     r = sub.add_parser("predict", help="write a trained model's predictions for every window of a dataset to an npz")
-    r.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
-    r.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
+    _saved_model_flags(r)
     r.add_argument("--out", required=True, help="npz file: flight, t0_row, t0 (s), pred and target [N, F, 6] "
                    "(p q r rad/s, vx vy vz m/s), spread for ensembles")
-    r.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
-    r.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
-    r.add_argument("--stride", type=int, default=10, help="steps between windows (default 10)")
+    _no_progress(r, "the bar over the prediction batches")
     r.set_defaults(func=_predict)
 
     d = sub.add_parser("identify", help="identify a vehicle from the training flights and write it as TOML",
@@ -120,16 +139,28 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--vehicle", default="generic", help="start vehicle: preset or TOML file (default generic)")
     d.add_argument("--out", required=True, help="vehicle TOML file to write")
     d.add_argument("--steps", type=int, default=300, help="gradient steps of stage 2 (0: least squares only; default 300)")
-    d.add_argument("--past", default=defaults.PAST, help="past window of the stage-2 windows: steps or seconds")
-    d.add_argument("--future", default=defaults.FUTURE, help="horizon of the stage-2 loss and the report: steps or seconds")
+    d.add_argument("--past", default=recipes.PAST, help=f"past window of the stage-2 windows: steps or seconds (default {recipes.PAST})")
+    d.add_argument("--future", default=recipes.FUTURE,
+                   help=f"horizon of the stage-2 loss and the report: steps or seconds (default {recipes.FUTURE})")
     d.add_argument("--seed", type=int, default=0, help="seed of the split")
     d.add_argument("--split-by", metavar="REGEX", help="hold out whole groups (see train)")
-    d.add_argument("--column-map", help="TOML column map for CSV logs")
+    d.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    _no_progress(d, "the bar of the stage-2 gradient fit")
     d.set_defaults(func=_identify)
 
     x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")
     x.add_argument("name", choices=EXPERIMENTS)
     return p
+
+
+def _saved_model_flags(parser: argparse.ArgumentParser) -> None:
+    """The flags evaluate and predict share: the model, the dataset, its test flights, the stride."""
+    parser.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
+    parser.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
+    parser.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
+    parser.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    stride = recipes.DEFAULT.test_stride
+    parser.add_argument("--stride", type=int, default=stride, help=f"steps between windows (default {stride})")
 
 
 def _experiment(argv: list[str]) -> int:
@@ -141,10 +172,16 @@ def _experiment(argv: list[str]) -> int:
     if name not in EXPERIMENTS:
         print(f"error: unknown experiment {name!r}; allowed: {', '.join(EXPERIMENTS)}", file=sys.stderr)
         return 2
+    # Looked up by name, like ``python -m experiments.NAME``: the library does not depend on them.
     module = importlib.import_module(f"experiments.{name}")
-    from experiments.common import run_main
-
     return run_main(module.main, rest)
+
+
+def _notes(notes, skipped=()) -> None:
+    for name, reason in skipped:
+        print(f"skipped {name}: {reason}")
+    for note in notes:
+        print(f"note: {note}")
 
 
 def _simulate(args) -> int:
@@ -186,40 +223,74 @@ def _identify(args) -> int:
     from . import vehicles
     from .workflows import identify_run
 
-    report = identify_run(args)
-    for note in report["notes"]:
-        print(f"note: {note}")
-    fit = report["fit"]
+    report = identify_run(args.out, data=args.data, vehicle=args.vehicle, steps=args.steps, past=args.past,
+                          future=args.future, seed=args.seed, split_by=args.split_by, column_map=args.column_map,
+                          progress=not args.no_progress)
+    _notes(report.notes)
+    fit = report.fit
     print(f"least squares on {fit.samples} samples: R^2 " + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items())
           + f"; motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
-    for key, value in vehicles.identifiable(report["vehicle"]).items():
+    v = report.vehicle
+    for key, value in vehicles.identifiable(v).items():
         print(f"{key}: " + ", ".join(f"{x:.6g}" for x in value))
-    v = report["vehicle"]
     print(f"command range {v.command_range[0]:g} .. {v.command_range[1]:g}, hover command {v.hover_command():.6g}, "
           f"rotors at {v.rotor_angles_deg} deg, spin {v.spin}")
-    for stage, errors in report["errors"].items():
-        print(f"{stage}: " + "; ".join(f"{q} MSE step 1 {e[0]:.4g} (hold {e[1]:.4g}), step {report['future_steps']} "
+    for stage, errors in report.errors.items():
+        print(f"{stage}: " + "; ".join(f"{q} MSE step 1 {e[0]:.4g} (hold {e[1]:.4g}), step {report.future_steps} "
                                        f"{e[2]:.4g} (hold {e[3]:.4g})" for q, e in errors.items()))
     print(f"wrote {args.out}")
     return 0
 
 
 def _train(args) -> int:
-    from .workflows import train_command
+    from . import distributed, workflows
 
-    return train_command(args)
+    info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
+    recipe = recipes.recipe(args.recipe)
+    train_config = workflows.train_config_for(recipe, seed=args.seed, epochs=args.epochs, batch_size=args.batch_size,
+                                              learning_rate=args.learning_rate)
+    stride = args.stride or recipe.train_stride
+    plan = workflows.plan_training(
+        args.model, data=args.data, past=args.past, future=args.future, size=args.size, train_stride=stride,
+        eval_stride=max(stride, recipe.test_stride), max_train_windows=recipe.max_train_windows, seed=args.seed,
+        skip_bad=args.skip_bad, column_map=args.column_map, split_by=args.split_by, vehicle=args.vehicle)
+    lead = info.process_id == 0
+    if lead:
+        _notes(plan.notes, plan.skipped)
+    out = Path(args.out)
+    result = workflows.train_model(plan, train_config, out, members=args.seeds, resume=args.resume,
+                                   progress=lead and not args.no_progress, data_parallel=args.data_parallel,
+                                   shard=args.shard)
+    if lead:
+        print(f"trained {args.model} on {len(plan.prepared.train)} windows in {result.train_seconds:.0f} s; "
+              f"saved to {out / 'model'}")
+        print(f"load it with: quadtcn.load({str(out / 'model')!r})")
+    return 0
 
 
 def _evaluate(args) -> int:
-    from .workflows import evaluate_command
+    from .workflows import evaluate_model
 
-    return evaluate_command(args)
+    result = evaluate_model(args.model_dir, data=args.data, test_only=args.test_only, column_map=args.column_map,
+                            stride=args.stride, vehicle=args.vehicle, json_path=args.json,
+                            progress=not args.no_progress)
+    _notes(result.notes)
+    print(result.table)
+    print(f"{result.record['n_windows']} windows from {len(result.record['flights'])} flights of {result.record['source']}")
+    if args.json:
+        print(f"wrote {args.json}")
+    return 0
 
 
 def _predict(args) -> int:
-    from .workflows import predict_command
+    from .workflows import write_predictions
 
-    return predict_command(args)
+    result = write_predictions(args.model_dir, args.out, data=args.data, test_only=args.test_only,
+                               column_map=args.column_map, stride=args.stride, progress=not args.no_progress)
+    _notes(result.notes)
+    print(f"wrote {result.n_windows} windows x {result.future_steps} steps from {result.n_flights} flights of "
+          f"{result.source} to {result.path}")
+    return 0
 
 
 if __name__ == "__main__":

@@ -225,9 +225,10 @@ def _to_vehicle(start: Vehicle, thrust, torque, command_range, delay_s, tau) -> 
 
 # ----------------------------------------------------------------------------- stage 2
 def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int = 64, learning_rate: float = 3e-3,
-           seed: int = 0, out_dir=None):
+           seed: int = 0, out_dir=None, progress: bool = False):
     """Stage 2: ``physics_sysid`` from ``start`` trained on the multi-step L1 loss through the
-    diffrax rollout; returns (vehicle, FitResult). ``data`` is a ``train.FitData``.
+    diffrax rollout; returns (vehicle, FitResult). ``data`` is a ``train.FitData``; ``progress``
+    shows the training bar.
 
     The model keeps a thrust curve per rotor; the vehicle written out carries their mean.
     """
@@ -240,7 +241,7 @@ def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int
                                      learning_rate=learning_rate, schedule="cosine", loss="l1",
                                      max_steps_per_epoch=per_epoch, patience=None, seed=seed)
     result = train.fit(models.build("physics_sysid", config), None, data, train_config, [seed], out_dir=out_dir,
-                       progress=False)
+                       progress=progress)
     return vehicle_from_variables(start, result.variables, member=0), result
 
 

@@ -1,4 +1,6 @@
-"""Dataset to trained model and back: what ``quadtcn train`` / ``quadtcn evaluate`` and the experiments share."""
+"""Dataset to trained model and back: what ``quadtcn train`` / ``evaluate`` / ``predict`` / ``identify``
+and the experiments share. Functions take keyword arguments and return values (notes as strings);
+the CLI prints them."""
 
 from __future__ import annotations
 
@@ -6,7 +8,7 @@ import dataclasses
 from pathlib import Path
 from typing import NamedTuple
 
-from . import readers, sim, vehicles, windows
+from . import readers, recipes, sim, vehicles, windows
 from .errors import DataError
 from .flight import TARGET_COLUMNS, Flight, check_same_rate
 
@@ -69,29 +71,42 @@ def model_vehicle(model_name: str, given: vehicles.Vehicle, dataset: Dataset, sp
     return vehicle_for(model_name, given, fitted)
 
 
-def identify_run(args) -> dict:
-    """``quadtcn identify``: both stages on the training flights, the vehicle written to ``args.out``.
+class Identification(NamedTuple):
+    """What ``identify_run`` found: the vehicle written, the stage-1 fit, each stage's errors on the
+    test windows {stage: {quantity: (step-1 MSE, hold's, last-step MSE, hold's)}}, F, and notes."""
 
-    Returns {"vehicle", "fit" (stage 1), "errors" {stage: {quantity: (step-1 MSE, hold's, last-step
-    MSE, hold's)}} on the test windows, "future_steps", "notes"}.
+    vehicle: vehicles.Vehicle
+    fit: "identify.Fit"
+    errors: dict[str, dict[str, tuple[float, float, float, float]]]
+    future_steps: int
+    notes: tuple[str, ...]
+
+
+def identify_run(out, *, data: str | None = None, vehicle="generic", steps: int = 300, past: str = recipes.PAST,
+                 future: str = recipes.FUTURE, seed: int = 0, split_by: str | None = None, column_map=None,
+                 progress: bool = True) -> Identification:
+    """Both identification stages on the training flights of ``data``, the vehicle written to ``out`` (TOML).
+
+    ``vehicle``: the start (preset, TOML path or Vehicle); ``steps``: gradient steps of stage 2
+    (0: least squares only); ``past`` / ``future``: the stage-2 windows (steps or seconds).
     """
     from . import identify, train
 
-    start = vehicles.resolve(args.vehicle)
-    dataset = load_dataset(args.data, seed=args.seed, column_map=args.column_map)
-    spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
-    data = prepare(dataset, spec, seed=args.seed, train_stride=5, eval_stride=10, split_by=args.split_by)
-    fit = identify_vehicle(dataset, data.split, start)
+    start = vehicles.resolve(vehicle)
+    dataset = load_dataset(data, seed=seed, column_map=column_map)
+    spec = window_spec(past, future, dataset.dt)
+    prepared = prepare(dataset, spec, seed=seed, train_stride=recipes.DEFAULT.train_stride,
+                       eval_stride=recipes.DEFAULT.test_stride, split_by=split_by)
+    fit = identify_vehicle(dataset, prepared.split, start)
     stages = {"least squares": fit.vehicle}
-    vehicle = fit.vehicle
-    if args.steps > 0:
-        vehicle, _ = identify.refine(fit.vehicle, train.FitData(data.train, data.val, data.norm), dt=dataset.dt,
-                                     steps=args.steps, seed=args.seed)
-        stages["gradient fit"] = vehicle
-    vehicles.write_vehicle(vehicle, args.out)
-    errors = {stage: vehicle_errors(v, data.test, data.norm) for stage, v in stages.items()}
-    return {"vehicle": vehicle, "fit": fit, "errors": errors, "future_steps": spec.future_steps,
-            "notes": [*dataset.notes, *data.notes]}
+    found = fit.vehicle
+    if steps > 0:
+        found, _ = identify.refine(fit.vehicle, train.FitData(prepared.train, prepared.val, prepared.norm),
+                                   dt=dataset.dt, steps=steps, seed=seed, progress=progress)
+        stages["gradient fit"] = found
+    vehicles.write_vehicle(found, out)
+    errors = {stage: vehicle_errors(v, prepared.test, prepared.norm) for stage, v in stages.items()}
+    return Identification(found, fit, errors, spec.future_steps, (*dataset.notes, *prepared.notes))
 
 
 def vehicle_errors(vehicle, test: windows.Windows, norm: dict) -> dict[str, tuple[float, float, float, float]]:
@@ -139,15 +154,13 @@ def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_n
             groups=None, split_by: str | None = None) -> Prepared:
     """Split by whole groups of flights, window each part, fit normalisation on train.
 
-    Flights shorter than one window (P + F) are left out with a note. ``groups`` (flight -> group)
+    Flights shorter than one window (P + F) are left out with a note (``window_flights``: a DataError
+    naming each flight's length when none is long enough). ``groups`` (flight -> group)
     defaults to ``windows.group_flights`` over the dataset's origins with ``split_by``: segments of
     one log, and with e.g. ``split_by='_rep[0-9]+'`` every repetition of a trajectory, stay together.
     Raises DataError naming the usable and left-out flights when they cannot fill train, val and test.
     """
-    short = [f for f in dataset.flights if len(f) < spec.window_steps]
-    notes = tuple(f"{f.name}: left out, {len(f)} samples is shorter than one window ({spec.window_steps})"
-                  for f in short)
-    flights = [f for f in dataset.flights if len(f) >= spec.window_steps]
+    flights, notes = window_flights(dataset.flights, spec, dataset.source)
     names = [f.name for f in flights]
     if groups is None:
         groups = windows.group_flights(names, dataset.origin, split_by)
@@ -159,8 +172,9 @@ def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_n
             raise DataError(f"split: no {' or '.join(empty)} flights")
     except DataError as error:
         left_out = f"; left out: {'; '.join(notes)}" if notes else ""
-        raise DataError(f"{dataset.source}: {error}: {len(set(groups.values()))} group(s) of {len(names)} usable "
-                        f"flight(s) ({', '.join(names) or 'none'}) cannot fill train, val and test{left_out}") from None
+        raise DataError(f"{dataset.source}: {error}: {len(set(groups.values()))} group(s) of {len(names)} flight(s) "
+                        f"at least one window ({spec.window_steps} samples) long ({', '.join(names)}) cannot fill "
+                        f"train, val and test{left_out}") from None
     by_name = {f.name: f for f in flights}
 
     def part(names_, stride, source=by_name):
@@ -177,42 +191,96 @@ def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_n
                     groups, notes)
 
 
-def train_command(args) -> int:
-    """``quadtcn train``: fit one model on a dataset and save it to ``args.out``."""
-    from . import distributed, models, saving, train
+def window_spec(past, future, dt: float) -> windows.WindowSpec:
+    """The window of ``past`` and ``future`` (steps, or seconds with an s suffix) at sample interval ``dt`` (s)."""
+    return windows.WindowSpec(windows.parse_steps(past, dt), windows.parse_steps(future, dt))
 
-    info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
-    given = vehicles.resolve(args.vehicle or default_vehicle(args.data))  # a bad file fails before any work
-    dataset = load_dataset(args.data, seed=args.seed, skip_bad=args.skip_bad, column_map=args.column_map)
-    for name, reason in dataset.skipped:
-        print(f"skipped {name}: {reason}")
-    spec = windows.WindowSpec(windows.parse_steps(args.past, dataset.dt), windows.parse_steps(args.future, dataset.dt))
-    data = prepare(dataset, spec, seed=args.seed, train_stride=args.stride, eval_stride=max(args.stride, 10),
-                   split_by=args.split_by)
-    for note in (*dataset.notes, *data.notes):
-        print(f"note: {note}")
-    vehicle = model_vehicle(args.model, given, dataset, data.split)
-    config = models.default_config(args.model, size=args.size, dt_s=dataset.dt, vehicle=vehicle)
-    train_config = train.TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.learning_rate,
-                                     schedule="cosine", seed=args.seed)
-    out = Path(args.out)
-    result = train.fit(args.model, config, train.FitData(data.train, data.val, data.norm), train_config,
-                       [args.seed * 1000 + i for i in range(args.seeds)], out_dir=out / "checkpoints", resume=args.resume,
-                       progress=info.process_id == 0 and not args.no_progress, data_parallel=args.data_parallel, shard=args.shard)
-    saving.save(out / "model", result, split=data.split.to_dict(), overwrite=True,
-                extra={"source": dataset.source, "groups": windows.groups_listing(data.groups),
-                       "vehicle": vehicles.to_dict(vehicle or given)})
-    if info.process_id != 0:
-        return 0
-    print(f"trained {args.model} on {len(data.train)} windows in {result.train_seconds:.0f} s; saved to {out / 'model'}")
-    print(f"load it with: quadtcn.load({str(out / 'model')!r})")
-    return 0
+
+def member_seeds(seed: int, members: int) -> list[int]:
+    """The init seeds of an ensemble of ``members`` trained with ``seed``: seed * 1000 + i, so the
+    members of seeds 0 and 1 never share one."""
+    return [seed * 1000 + i for i in range(members)]
+
+
+def train_config_for(recipe: recipes.Recipe, *, seed: int = 0, **overrides) -> "train.TrainConfig":
+    """A ``TrainConfig`` with ``recipe``'s training settings (epochs, batch size, learning rate, weight
+    decay, schedule, loss, patience, steps per epoch); ``overrides`` that are not None replace them."""
+    from .train import TrainConfig
+
+    values = dict(epochs=recipe.epochs, batch_size=recipe.batch_size, learning_rate=recipe.learning_rate,
+                  weight_decay=recipe.weight_decay, schedule=recipe.schedule, loss=recipe.loss,
+                  patience=recipe.patience, max_steps_per_epoch=recipe.max_steps_per_epoch, seed=seed)
+    values.update({key: value for key, value in overrides.items() if value is not None})
+    return TrainConfig(**values)
+
+
+def fit_and_save(model, config, data: "train.FitData", train_config: "train.TrainConfig", *, seed: int,
+                 members: int, model_dir, checkpoint_dir, split: windows.Split, extra: dict, resume: bool = False,
+                 progress: bool = True, **fit_options) -> "train.FitResult":
+    """Fit an ensemble of ``members`` (``member_seeds(seed, members)``) with checkpoints in
+    ``checkpoint_dir`` and save it to ``model_dir`` with its split and ``extra``; returns the FitResult.
+
+    ``model`` is a model name (built with ``config``) or a built Model (``config`` None);
+    ``fit_options`` go to ``train.fit`` (data_parallel, shard).
+    """
+    from . import saving, train
+
+    result = train.fit(model, config, data, train_config, member_seeds(seed, members), out_dir=checkpoint_dir,
+                       resume=resume, progress=progress, **fit_options)
+    saving.save(model_dir, result, split=split.to_dict(), overwrite=True, extra=extra)
+    return result
+
+
+class TrainingPlan(NamedTuple):
+    """A model to train and its data (``plan_training``); ``skipped`` (name, reason) and ``notes`` say
+    what the reader and the split left out."""
+
+    model_name: str
+    config: object  # the model config
+    dataset: Dataset
+    prepared: Prepared
+    vehicle: vehicles.Vehicle  # the one recorded with the model: what it integrates, else the one given
+    seed: int
+    skipped: list[tuple[str, str]]
+    notes: tuple[str, ...]
+
+
+def plan_training(model_name: str, *, data: str | None = None, past=recipes.PAST, future=recipes.FUTURE,
+                  size: str | None = None, train_stride: int = 1, eval_stride: int = 10,
+                  max_train_windows: int | None = None, seed: int = 0, skip_bad: bool = False, column_map=None,
+                  split_by: str | None = None, vehicle=None) -> TrainingPlan:
+    """Load ``data`` (None: the built-in flights), split it with ``seed`` and window it; the config of
+    ``model_name`` (``size``) integrating ``vehicle`` (preset, TOML path or None for ``default_vehicle``),
+    identified on the training flights when the model needs it."""
+    from . import models
+
+    given = vehicles.resolve(vehicle or default_vehicle(data))  # a bad file fails before any work
+    dataset = load_dataset(data, seed=seed, skip_bad=skip_bad, column_map=column_map)
+    prepared = prepare(dataset, window_spec(past, future, dataset.dt), seed=seed, train_stride=train_stride,
+                       eval_stride=eval_stride, max_train_windows=max_train_windows, split_by=split_by)
+    fitted = model_vehicle(model_name, given, dataset, prepared.split)
+    config = models.default_config(model_name, size=size, dt_s=dataset.dt, vehicle=fitted)
+    return TrainingPlan(model_name, config, dataset, prepared, fitted or given, seed, list(dataset.skipped),
+                        (*dataset.notes, *prepared.notes))
+
+
+def train_model(plan: TrainingPlan, train_config: "train.TrainConfig", out, *, members: int = 1,
+                resume: bool = False, progress: bool = True, **fit_options) -> "train.FitResult":
+    """Fit ``plan``'s model (``members`` seeds from the plan's seed) and save it to ``out``/model,
+    checkpoints in ``out``/checkpoints; ``fit_options`` go to ``train.fit`` (data_parallel, shard)."""
+    from . import train
+
+    data = plan.prepared
+    out = Path(out)
+    extra = {"source": plan.dataset.source, "groups": windows.groups_listing(data.groups),
+             "vehicle": vehicles.to_dict(plan.vehicle)}
+    return fit_and_save(plan.model_name, plan.config, train.FitData(data.train, data.val, data.norm), train_config,
+                        seed=plan.seed, members=members, model_dir=out / "model", checkpoint_dir=out / "checkpoints",
+                        split=data.split, extra=extra, resume=resume, progress=progress, **fit_options)
 
 
 def check_vehicle_matches(predictor, vehicle, where) -> None:
     """DataError unless a saved model was made for commands like ``vehicle``'s (unit and range)."""
-    from .errors import DataError
-
     saved = predictor.vehicle
     if saved is None:
         raise DataError(f"{where}: the model records no vehicle, so it cannot be checked against {vehicle.name}")
@@ -222,57 +290,116 @@ def check_vehicle_matches(predictor, vehicle, where) -> None:
                         f"not {vehicle.name} ({vehicle.command_unit} {vehicle.command_range})")
 
 
-def _saved_model_windows(args):
-    """(predictor, dataset, flights, windows) for ``quadtcn evaluate`` / ``predict``: the saved
-    model, the dataset at its sample rate, its test flights with --test-only, windows every --stride."""
+def window_flights(flights: list[Flight], spec: windows.WindowSpec, source: str) -> tuple[list[Flight], tuple[str, ...]]:
+    """(the flights at least one window of ``spec`` long, a note for each shorter one); DataError
+    naming every flight, its length and the window when none is long enough."""
+    notes = tuple(f"{f.name}: left out, {len(f)} samples is shorter than one window "
+                  f"({spec.past_steps} past + {spec.future_steps} future = {spec.window_steps})"
+                  for f in flights if len(f) < spec.window_steps)
+    kept = [f for f in flights if len(f) >= spec.window_steps]
+    if not kept:
+        lengths = ", ".join(f"{f.name} ({len(f)})" for f in flights) or "none"
+        raise DataError(f"{source}: no flight is one window long ({spec.past_steps} past + {spec.future_steps} "
+                        f"future = {spec.window_steps} samples); flights (samples): {lengths}")
+    return kept, notes
+
+
+class SavedModelWindows(NamedTuple):
+    """A saved model with the windows of a dataset to run it on (``saved_model_windows``)."""
+
+    predictor: object  # saving.Predictor
+    dataset: Dataset
+    flights: list[Flight]
+    windows: windows.Windows
+    notes: tuple[str, ...]  # flights left out for being shorter than one window
+
+
+def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool = False, column_map=None,
+                        stride: int = recipes.DEFAULT.test_stride, vehicle=None) -> SavedModelWindows:
+    """The saved model in ``model_dir``, the dataset at its sample rate (its recorded test flights with
+    ``test_only``) and that dataset's windows of the model's P and F every ``stride`` steps;
+    ``vehicle`` (preset or TOML) is refused unless the model was made for its commands."""
     from . import saving
 
-    predictor = saving.load(args.model_dir)
+    predictor = saving.load(model_dir)
     meta = predictor.metadata
-    if getattr(args, "vehicle", None):
-        check_vehicle_matches(predictor, vehicles.resolve(args.vehicle), args.model_dir)
-    dataset = load_dataset(args.data, column_map=args.column_map)
+    if vehicle:
+        check_vehicle_matches(predictor, vehicles.resolve(vehicle), model_dir)
+    dataset = load_dataset(data, column_map=column_map)
     if abs(dataset.dt - meta.get("dt", dataset.dt)) > 0.01 * dataset.dt:
         raise DataError(f"{dataset.source}: sample interval {dataset.dt:g} s, but the model was trained at {meta['dt']:g} s")
-    spec = windows.WindowSpec(meta["past_steps"], meta["future_steps"], stride=args.stride)
+    spec = windows.WindowSpec(meta["past_steps"], meta["future_steps"], stride=stride)
     flights = dataset.flights
-    if args.test_only:
+    if test_only:
         wanted = set((meta.get("split") or {}).get("test", []))
         flights = [f for f in flights if f.name in wanted]
         if not flights:
             raise DataError(f"{dataset.source}: none of the model's test flights {sorted(wanted)} are in this dataset")
-    return predictor, dataset, flights, windows.make_windows(flights, spec)
+    flights, notes = window_flights(flights, spec, dataset.source)
+    return SavedModelWindows(predictor, dataset, flights, windows.make_windows(flights, spec), notes)
 
 
-def _predict_all(predictor, test):
+def _predict_all(predictor, test: windows.Windows, progress: bool):
     from .evaluate import predict_windows
 
-    return predict_windows(predictor.predict_with_spread if predictor.members > 1 else predictor.predict, test)
+    predict = predictor.predict_with_spread if predictor.members > 1 else predictor.predict
+    return predict_windows(predict, test, progress=_bar("predict") if progress else None)
 
 
-def evaluate_command(args) -> int:
-    """``quadtcn evaluate``: a saved model's MSE table on a dataset (its test flights with --test-only)."""
-    from . import metrics
+def _bar(desc: str):
+    """A tqdm wrapper for an iterable, shown only on a terminal."""
+    import sys
+
+    from tqdm.auto import tqdm
+
+    return lambda items: tqdm(items, desc=desc, disable=not sys.stderr.isatty(), leave=False)
+
+
+class Evaluation(NamedTuple):
+    """A saved model's errors on a dataset: ``record`` is results.json's model entry plus what it was
+    measured on (model, source, flights, windows, P, F); ``table`` its markdown MSE table."""
+
+    record: dict
+    table: str
+    notes: tuple[str, ...]
+
+
+def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = False, column_map=None,
+                   stride: int = recipes.DEFAULT.test_stride, vehicle=None, json_path=None,
+                   progress: bool = True) -> Evaluation:
+    """The MSE per horizon step of the saved model in ``model_dir`` on ``data`` (``saved_model_windows``);
+    with ``json_path`` the record is also written there as JSON."""
+    from . import io, metrics
     from .evaluate import summarize
-    from .train import write_json_atomic
 
-    predictor, dataset, flights, test = _saved_model_windows(args)
-    entry = summarize(*_predict_all(predictor, test))
-    name = predictor.metadata.get("model_name", "model")
-    print(metrics.markdown_table({name: entry}, dt=dataset.dt, extra_columns=()))
-    print(f"{len(test)} windows from {len(flights)} flights of {dataset.source}")
-    if args.json:
-        record = {"model_dir": str(args.model_dir), "model": name, "source": dataset.source, "dt": dataset.dt,
-                  "flights": [f.name for f in flights], "n_windows": len(test), "stride": args.stride,
-                  "past_steps": test.spec.past_steps, "future_steps": test.spec.future_steps, **entry}
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(Path(args.json), record)
-        print(f"wrote {args.json}")
-    return 0
+    saved = saved_model_windows(model_dir, data=data, test_only=test_only, column_map=column_map, stride=stride,
+                                vehicle=vehicle)
+    test = saved.windows
+    entry = summarize(*_predict_all(saved.predictor, test, progress))
+    name = saved.predictor.metadata.get("model_name", "model")
+    record = {"model_dir": str(model_dir), "model": name, "source": saved.dataset.source, "dt": saved.dataset.dt,
+              "flights": [f.name for f in saved.flights], "n_windows": len(test), "stride": stride,
+              "past_steps": test.spec.past_steps, "future_steps": test.spec.future_steps, **entry}
+    if json_path:
+        Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+        io.write_json(json_path, record)
+    return Evaluation(record, metrics.markdown_table({name: entry}, dt=saved.dataset.dt, extra_columns=()), saved.notes)
 
 
-def predict_command(args) -> int:
-    """``quadtcn predict``: a saved model's predictions for every window of a dataset, to an npz.
+class Predictions(NamedTuple):
+    """What ``write_predictions`` wrote: the npz, its windows, F, flights and their source."""
+
+    path: Path
+    n_windows: int
+    future_steps: int
+    n_flights: int
+    source: str
+    notes: tuple[str, ...]
+
+
+def write_predictions(model_dir, out, *, data: str | None = None, test_only: bool = False, column_map=None,
+                      stride: int = recipes.DEFAULT.test_stride, progress: bool = True) -> Predictions:
+    """The saved model's predictions for every window of ``data`` (``saved_model_windows``), to the npz ``out``.
 
     Arrays per window n: flight name, t0_row (row of the last past sample in its flight) and t0
     (its time, s); pred, target [N, F, 6] in ``TARGET_COLUMNS`` order, step k at row t0_row + 1 + k;
@@ -280,22 +407,23 @@ def predict_command(args) -> int:
     """
     import numpy as np
 
-    predictor, dataset, flights, test = _saved_model_windows(args)
-    pred, target, std = _predict_all(predictor, test)
+    from . import io
+
+    saved = saved_model_windows(model_dir, data=data, test_only=test_only, column_map=column_map, stride=stride)
+    test = saved.windows
+    pred, target, std = _predict_all(saved.predictor, test, progress)
     arrays = {
         "flight": np.asarray(test.flight_names(np.arange(len(test)))),
         "t0_row": (test.starts - test.offsets[test.flight_ids]).astype(np.int64),  # a row of its own flight
-        "t0": np.concatenate([f.t for f in flights])[test.starts],  # windows index the flights back to back
+        "t0": np.concatenate([f.t for f in saved.flights])[test.starts],  # windows index the flights back to back
         "pred": pred.astype(np.float32),
         "target": target.astype(np.float32),
         "columns": np.asarray(TARGET_COLUMNS),
-        "dt": np.float64(dataset.dt),
+        "dt": np.float64(saved.dataset.dt),
     }
     if std is not None:
         arrays["spread"] = std.astype(np.float32)
-    out = Path(args.out)
+    out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    readers.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
-    print(f"wrote {len(test)} windows x {test.spec.future_steps} steps from {len(flights)} flights of "
-          f"{dataset.source} to {out}")
-    return 0
+    io.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
+    return Predictions(out, len(test), test.spec.future_steps, len(saved.flights), saved.dataset.source, saved.notes)

@@ -1,5 +1,6 @@
 """The quadtcn command: simulate, inspect, errors with exit status 2, the experiment alias."""
 
+import argparse
 import json
 import os
 import signal
@@ -7,7 +8,7 @@ import signal
 import numpy as np
 import pytest
 
-from quadtcn import cli, readers
+from quadtcn import cli, readers, recipes
 
 
 @pytest.fixture(scope="module")
@@ -63,12 +64,23 @@ def test_experiment_alias_help_and_unknown(capsys):
     assert "table1_comparison" in capsys.readouterr().err
 
 
-def test_train_then_evaluate(sim_dir, tmp_path, capsys):
+def test_train_then_evaluate(sim_dir, tmp_path, capsys, monkeypatch):
+    from quadtcn import evaluate
+
+    bars = []  # the progress argument of every predict_windows call: --no-progress must reach it
+    real_predict_windows = evaluate.predict_windows
+    monkeypatch.setattr(evaluate, "predict_windows",
+                        lambda *a, progress=None, **k: bars.append(progress) or real_predict_windows(*a, **k))
     out = tmp_path / "run"
     args = ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(sim_dir), "--out", str(out),
-            "--past", "16", "--future", "0.2s", "--epochs", "1", "--batch-size", "8", "--stride", "20"]
+            "--past", "16", "--future", "0.2s", "--recipe", "test", "--epochs", "1", "--batch-size", "8",
+            "--stride", "20", "--no-progress"]
     assert cli.main(args) == 0
-    assert (out / "model" / "model.json").exists()
+    saved_config = json.loads((out / "model" / "model.json").read_text())["train_config"]
+    test = recipes.RECIPES["test"]
+    assert (saved_config["epochs"], saved_config["batch_size"]) == (1, 8)  # the flags override the recipe ...
+    assert saved_config["learning_rate"] == test.learning_rate  # ... which gives the rest
+    assert saved_config["max_steps_per_epoch"] == test.max_steps_per_epoch and saved_config["loss"] == test.loss
     capsys.readouterr()
     report = tmp_path / "eval" / "errors.json"
     assert cli.main(["evaluate", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--json", str(report)]) == 0
@@ -81,7 +93,9 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys):
     assert table.splitlines()[0].count("0.20 s") == 2  # 0.45 s and 0.90 s are past F = 20: one column pair
     # predict: the same windows' predictions, each placed in its flight, reproducing evaluate's errors
     preds = tmp_path / "preds.npz"
-    assert cli.main(["predict", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--out", str(preds)]) == 0
+    assert cli.main(["predict", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--out", str(preds),
+                     "--no-progress"]) == 0
+    assert callable(bars[0]) and bars[1:] == [None]  # evaluate with a bar, predict without
     saved = np.load(preds)
     assert saved["pred"].shape == (record["n_windows"], 20, 6) and list(saved["columns"]) == ["p", "q", "r", "vx", "vy", "vz"]
     np.testing.assert_allclose(((saved["pred"] - saved["target"])[..., 3:] ** 2).mean(axis=(0, 2)),
@@ -93,6 +107,49 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys):
     np.testing.assert_allclose(saved["target"][n, :, :3], flight.body_rate[row + 1:row + 21], rtol=1e-6)
     # a finished run resumes to the same end without retraining
     assert cli.main(args + ["--resume"]) == 0
+
+
+def _subcommands() -> dict[str, argparse.ArgumentParser]:
+    parser = cli._parser()
+    return next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices
+
+
+def test_every_subcommand_takes_no_progress():
+    """Every subcommand but the experiment alias (whose experiments take it themselves) has --no-progress."""
+    required = {"simulate": ["--out", "o"], "inspect": ["p"], "train": ["--model", "m", "--out", "o"],
+                "evaluate": ["d"], "predict": ["d", "--out", "o"], "identify": ["--out", "o"]}
+    assert set(_subcommands()) == {*required, "experiment"}
+    for name, argv in required.items():
+        assert cli._parser().parse_args([name, *argv, "--no-progress"]).no_progress, name
+        assert not cli._parser().parse_args([name, *argv]).no_progress, name
+
+
+def test_train_takes_its_defaults_from_the_recipe():
+    args = cli._parser().parse_args(["train", "--model", "m", "--out", "o"])
+    assert args.recipe == recipes.DEFAULT.name and (args.epochs, args.batch_size, args.learning_rate, args.stride) == (None,) * 4
+    assert cli._parser().parse_args(["train", "--model", "m", "--out", "o", "--recipe", "paper"]).recipe == "paper"
+    help_text = _subcommands()["train"].format_help()
+    for name, recipe in recipes.RECIPES.items():
+        assert f"{name} {recipe.epochs}" in " ".join(help_text.split())
+
+
+def test_a_dataset_too_short_for_the_window_names_its_flights(sim_dir, tmp_path, capsys):
+    """Every flight too short: each named with its samples, and the window; too few long ones: which are usable."""
+    base = ["train", "--model", "hold", "--data", str(sim_dir), "--out", str(tmp_path / "run")]
+    assert cli.main(base + ["--past", "300", "--future", "150"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and err.count("\n") == 1
+    assert "300 past + 150 future = 450 samples" in err and all(f"sim_0{i} (400)" in err for i in range(3))
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for name in ("sim_00.csv", "sim_01.csv"):
+        (folder / name).write_text((sim_dir / name).read_text())
+    short = (sim_dir / "sim_02.csv").read_text().splitlines()
+    (folder / "sim_02.csv").write_text("\n".join(short[:101]) + "\n")  # header and 100 rows
+    assert cli.main(["train", "--model", "hold", "--data", str(folder), "--out", str(tmp_path / "run2")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot fill train, val and test" in err and "sim_00, sim_01" in err
+    assert "sim_02: left out, 100 samples is shorter than one window (64 past + 90 future = 154)" in err
 
 
 def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, monkeypatch, terminal_sigint):

@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 
 import quadtcn
-from experiments import common, configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
+from quadtcn import recipes
+from quadtcn.cli import run_main
+from experiments import configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
 MODEL_KEYS = {"params", "train_seconds", "mse_velocity", "mse_body_rate", "p50_velocity", "p90_velocity",
@@ -85,7 +87,7 @@ def test_table1_all_models_figures_and_saved_models(tmp_path):
 
 
 def test_quick_budget_caps_the_baselines_unless_equal_epochs():
-    quick = common.BUDGET_SETTINGS["quick"]
+    quick = recipes.RECIPES["quick"]
     capped = configs.train_config("combined_hybrid", quick, 0)
     assert (capped.epochs, capped.max_steps_per_epoch) == (1, configs.QUICK_STEP_CAP["combined_hybrid"])
     e2e = configs.train_config("end2end_tcn", quick, 0)
@@ -123,8 +125,6 @@ def test_table3_ablation(tmp_path):
 
 
 def test_bad_data_is_one_line_and_exit_2(tmp_path, capsys):
-    from experiments.common import run_main
-
     code = run_main(table1_comparison.main, ["--data", str(tmp_path / "missing"), "--budget", "test"])
     err = capsys.readouterr().err
     assert code == 2
@@ -132,8 +132,6 @@ def test_bad_data_is_one_line_and_exit_2(tmp_path, capsys):
 
 
 def test_unknown_model_is_rejected(tmp_path, capsys):
-    from experiments.common import run_main
-
     code = run_main(table1_comparison.main, ["--models", "end2end_tcn,transformer", "--budget", "test",
                                              "--out", str(tmp_path)])
     assert code == 2 and "transformer" in capsys.readouterr().err
@@ -157,8 +155,6 @@ def test_table1_on_a_50hz_csv_folder(tmp_path):
 
 
 def test_figures_from_a_missing_run_is_a_clear_error(tmp_path, capsys):
-    from experiments.common import run_main
-
     assert run_main(figures.main, ["--run", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err
     assert "results.json" in err and "nothing" in err

@@ -1,10 +1,149 @@
-"""Importing quadtcn must not start a JAX backend: users (and the multi-device tests) set device
-options such as jax_num_cpu_devices after importing it."""
+"""How the code imports: no circles, layers one way, the library silent, ``import quadtcn`` light.
 
+Importing quadtcn must not start a JAX backend: users (and the multi-device tests) set device
+options such as jax_num_cpu_devices after importing it.
+"""
+
+import ast
 import subprocess
 import sys
+from pathlib import Path
 
-CODE = """
+from conftest import build_flight
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("quadtcn", "experiments", "benchmarks")
+HEAVY = ("optax", "orbax", "orbax.checkpoint", "diffrax", "flax")
+
+
+def module_files(root: Path = ROOT, packages=PACKAGES) -> dict[str, Path]:
+    """{dotted module name: file} of every module under ``packages`` (a package is its __init__.py)."""
+    out = {}
+    for package in packages:
+        for path in sorted((root / package).rglob("*.py")):
+            parts = path.relative_to(root).with_suffix("").parts
+            out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = path
+    return out
+
+
+def _longest_module(name: str, files) -> str | None:
+    parts = name.split(".")
+    for n in range(len(parts), 0, -1):
+        if ".".join(parts[:n]) in files:
+            return ".".join(parts[:n])
+    return None
+
+
+def imports_of(module: str, path: Path, files) -> set[str]:
+    """The project modules ``module`` imports anywhere in its file (inside functions too: a lazy
+    import is still a dependency of the design), by ``import``, ``from ... import`` (relative ones
+    resolved) or ``importlib.import_module("literal")``.
+
+    ``from pkg import name`` is an edge to ``pkg.name`` when that is a module, else to ``pkg``: so
+    importing a package is an edge to its ``__init__`` only, and a lazy front door (``__getattr__``
+    resolving names on first use) adds no edge from each submodule back to every other one.
+    """
+    package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out.update(_longest_module(alias.name, files) for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = package[:len(package) - node.level + 1] if node.level else []
+            stem = ".".join(base + ([node.module] if node.module else []))
+            for alias in node.names:
+                full = f"{stem}.{alias.name}"
+                out.add(full if full in files else _longest_module(stem, files))
+        elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
+              and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
+            out.add(_longest_module(node.args[0].value, files))
+    return out - {None, module}
+
+
+def import_graph(files: dict[str, Path]) -> dict[str, set[str]]:
+    """{module: the project modules it imports} (``imports_of``)."""
+    return {module: imports_of(module, path, files) for module, path in files.items()}
+
+
+def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    """One import circle as [a, b, ..., a], or None."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node):
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt]
+            if nxt not in state:
+                found = visit(nxt)
+                if found:
+                    return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for start in sorted(graph):
+        if start not in state:
+            found = visit(start)
+            if found:
+                return found
+    return None
+
+
+def test_no_import_cycles():
+    graph = import_graph(module_files())
+    assert {"quadtcn.cli", "quadtcn.workflows", "experiments.common", "benchmarks.common"} <= set(graph)
+    cycle = find_cycle(graph)
+    assert cycle is None, "import cycle: " + " -> ".join(cycle)
+
+
+def test_the_library_never_imports_experiments_or_benchmarks():
+    graph = import_graph(module_files())
+    upward = {m: sorted(t for t in targets if t.split(".")[0] in ("experiments", "benchmarks"))
+              for m, targets in graph.items() if m.split(".")[0] == "quadtcn"}
+    assert not {m: t for m, t in upward.items() if t}
+
+
+def test_the_graph_sees_lazy_relative_and_package_imports(tmp_path):
+    """A circle through a lazy relative import is found; a lazy front door's package import is not one."""
+    for name, text in {"pkg/__init__.py": "import importlib\ndef __getattr__(n):\n    return importlib.import_module('.a', __name__)\n",
+                       "pkg/a.py": "from .sub import b\n",
+                       "pkg/sub/__init__.py": "",
+                       "pkg/sub/b.py": "import pkg\ndef f():\n    from ..c import g\n",
+                       "pkg/c.py": "from pkg import a as _a\n"}.items():
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_text(text)
+    files = module_files(tmp_path, ("pkg",))
+    graph = import_graph(files)
+    assert graph["pkg.sub.b"] == {"pkg", "pkg.c"} and graph["pkg"] == set()
+    assert find_cycle(graph) == ["pkg.a", "pkg.sub.b", "pkg.c", "pkg.a"]
+    (tmp_path / "pkg/c.py").write_text("from pkg import sub\n")
+    assert find_cycle(import_graph(files)) is None
+
+
+def _library_calls(path: Path):
+    """(line, what) for each print(...) call and each use of argparse in a file."""
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and node.func.id == "print":
+            yield node.lineno, "print("
+        elif isinstance(node, (ast.Import, ast.ImportFrom)):
+            names = [a.name for a in node.names] + [getattr(node, "module", None) or ""]
+            if any(n.split(".")[0] == "argparse" for n in names):
+                yield node.lineno, "import argparse"
+        elif isinstance(node, ast.Name) and node.id == "argparse":
+            yield node.lineno, "argparse"
+
+
+def test_the_library_neither_prints_nor_reads_argparse():
+    library = [p for m, p in module_files().items() if m.split(".")[0] == "quadtcn" and m != "quadtcn.cli"]
+    found = [f"{p.relative_to(ROOT)}:{line}: {what}" for p in library for line, what in _library_calls(p)]
+    assert not found, found
+    assert list(_library_calls(ROOT / "quadtcn" / "cli.py"))  # the check sees what the CLI does
+
+
+BACKEND = """
 import jax
 import quadtcn, quadtcn.models, quadtcn.models.frames, quadtcn.sim, quadtcn.train, quadtcn.cli
 import experiments.table1_comparison, experiments.table3_ablation, experiments.floors
@@ -14,7 +153,7 @@ assert len(jax.devices()) == 2, jax.devices()
 
 
 def test_import_leaves_the_backend_unstarted():
-    result = subprocess.run([sys.executable, "-c", CODE], capture_output=True, text=True, timeout=120)
+    result = subprocess.run([sys.executable, "-c", BACKEND], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr[-2000:]
 
 
@@ -22,12 +161,36 @@ LIGHT = """
 import sys
 import quadtcn
 from quadtcn import cli
-heavy = [m for m in ("optax", "orbax", "orbax.checkpoint", "diffrax", "flax") if m in sys.modules]
+argv = sys.argv[1:]
+if argv:
+    try:
+        code = cli.main(argv)
+    except SystemExit as exit:
+        code = exit.code
+    assert code == 0, code
+heavy = [m for m in HEAVY if m in sys.modules]
 assert not heavy, heavy
 assert callable(quadtcn.load_flights) and quadtcn.WindowSpec(4, 2).future_steps == 2
-"""
+""".replace("HEAVY", repr(HEAVY))
+
+
+def _light(*argv):
+    result = subprocess.run([sys.executable, "-c", LIGHT, *argv], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+    return result.stdout
 
 
 def test_import_quadtcn_is_light_and_the_front_door_resolves():
-    result = subprocess.run([sys.executable, "-c", LIGHT], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr[-2000:]
+    _light()
+
+
+def test_help_is_light():
+    assert "simulate" in _light("--help") and "--recipe" in _light("train", "--help")
+
+
+def test_inspect_is_light(tmp_path):
+    from quadtcn import readers
+
+    readers.write_csv([build_flight(120, 0.01, seed, f"f{seed}") for seed in range(2)], tmp_path / "csv")
+    out = _light("inspect", str(tmp_path / "csv"))
+    assert "2 flights at 100 Hz" in out and "f1: 120 samples" in out
