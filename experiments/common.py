@@ -116,6 +116,12 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
                  given, fit, started)
 
 
+def eval_batch_size(setup: Setup, most: int = 512) -> int:
+    """Windows per prediction batch: ``most``, or fewer when the test and val windows are fewer (each
+    call pads its last batch to this size, so one compiled shape serves both)."""
+    return max(1, min(most, max(len(setup.test), len(setup.val))))
+
+
 def dataset_record(setup: Setup) -> dict:
     """The "dataset" entry of results.json."""
     return {
@@ -202,11 +208,13 @@ def machine() -> str:
     return f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_implementation()} {platform.python_version()}"
 
 
-def parse_models(text: str | None, allowed: tuple[str, ...]) -> tuple[str, ...]:
+def parse_models(text: str | None, allowed: tuple[str, ...], *, flag: str = "--models") -> tuple[str, ...]:
+    """The names in the comma-separated ``text`` in its order (all of ``allowed`` when empty);
+    ConfigError naming ``flag`` and the unknown ones."""
     if not text:
         return allowed
     names = tuple(n.strip() for n in text.split(",") if n.strip())
     unknown = [n for n in names if n not in allowed]
     if unknown:
-        raise ConfigError(f"--models: unknown {', '.join(unknown)}; allowed: {', '.join(allowed)}")
+        raise ConfigError(f"{flag}: unknown {', '.join(unknown)}; allowed: {', '.join(allowed)}")
     return names

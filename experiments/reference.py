@@ -29,7 +29,7 @@ def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
     predict = jax.jit(lambda b: model.predict(variables, b))
     start = time.perf_counter()
-    pred, target, _ = predict_windows(predict, setup.test)
+    pred, target, _ = predict_windows(predict, setup.test, batch_size=common.eval_batch_size(setup))
     entry = {"params": 0, "train_seconds": 0.0, "train_steps": 0, "eval_seconds": time.perf_counter() - start}
     entry.update(summarize(pred, target))
     return entry

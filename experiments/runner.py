@@ -11,7 +11,7 @@ import numpy as np
 from quadtcn import ensemble, metrics, models, train, vehicles, workflows
 from quadtcn.evaluate import predict_windows, summarize
 
-from .common import Setup
+from .common import Setup, eval_batch_size
 
 
 class Outcome(NamedTuple):
@@ -47,14 +47,15 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
                                     split=setup.split, extra=extra, resume=resume, progress=not setup.args.no_progress)
     predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
     start = time.perf_counter()
-    pred, target, std = predict_windows(predict, setup.test)
+    batch = eval_batch_size(setup)
+    pred, target, std = predict_windows(predict, setup.test, batch_size=batch)
     eval_seconds = time.perf_counter() - start
     entry = {"params": count_params(result.variables, members), "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
              "eval_seconds": eval_seconds, "members": members, "best_epoch": list(result.best_epoch)}
     calibrated = None
     if members > 1:
-        val_pred, val_target, val_std = predict_windows(predict, setup.val)
+        val_pred, val_target, val_std = predict_windows(predict, setup.val, batch_size=batch)
         scale = metrics.fit_spread_scale(val_pred, val_std, val_target)
         calibrated = std * scale[None]
         entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})

@@ -1,6 +1,6 @@
 """Table II: End2End-TCN at the paper's four sizes (5, 8, 10, 12 blocks).
 
-    python -m experiments.table2_scaling [--data PATH] [--budget quick|paper]
+    python -m experiments.table2_scaling [--data PATH] [--budget quick|paper] [--sizes 5,8,10,12]
 
 For each size: parameters and batch-1 forward-pass rate (Hz, median after warm-up, on this
 machine's device) at the paper's full width, and MSE at 0.45 s and 0.90 s after training.
@@ -50,11 +50,14 @@ def trained_config(size: str, budget: Recipe):
 
 
 def main(argv=None) -> int:
-    args = common.parser("table2_scaling", __doc__).parse_args(argv)
+    p = common.parser("table2_scaling", __doc__)
+    p.add_argument("--sizes", help=f"comma-separated subset of: {', '.join(SIZES)} (default all)")
+    args = p.parse_args(argv)
+    sizes = common.parse_models(args.sizes, SIZES, flag="--sizes")
     setup = common.prepare(args, "table2_scaling", fit_vehicle=False)  # End2End-TCN only: no physics
     budget = setup.budget
     entries, rows = {}, []
-    for size in SIZES:
+    for size in sizes:
         full = models.default_config("end2end_tcn", size=size)
         calls = 50 if budget.name != "test" else 3
         hz = forward_rate_hz("end2end_tcn", full, setup, calls=calls)

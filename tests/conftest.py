@@ -45,3 +45,15 @@ def terminal_sigint():
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     yield
     signal.signal(signal.SIGINT, previous)
+
+
+@pytest.fixture(scope="module")
+def quick_compiles():
+    """Compile with little optimisation (``jax_disable_most_optimizations``) for a module of tests on
+    tiny configs that train a few steps: there compiling, not running, takes most of the time."""
+    import jax
+
+    previous = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", True)
+    yield
+    jax.config.update("jax_disable_most_optimizations", previous)

@@ -10,6 +10,8 @@ import pytest
 
 from quadtcn import cli, readers, recipes
 
+pytestmark = pytest.mark.usefixtures("quick_compiles")  # tiny models trained a few steps
+
 
 @pytest.fixture(scope="module")
 def sim_dir(tmp_path_factory):

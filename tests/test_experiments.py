@@ -12,6 +12,10 @@ from quadtcn.cli import run_main
 from experiments import configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
+# Table I end to end: one model per code path (motor_hybrid and accel_error_hybrid are
+# combined_hybrid's two halves, trained by the same code).
+TABLE1_MODELS = ("end2end_tcn", "combined_hybrid", "lstm_hybrid", "physics", "physics_sysid", "hold")
+pytestmark = pytest.mark.usefixtures("quick_compiles")
 MODEL_KEYS = {"params", "train_seconds", "mse_velocity", "mse_body_rate", "p50_velocity", "p90_velocity",
               "p50_body_rate", "p90_body_rate"}
 
@@ -43,11 +47,12 @@ def test_reference(tmp_path):
     _check_schema(out, "reference", reference.MODELS)
 
 
-def test_table1_all_models_figures_and_saved_models(tmp_path):
+def test_table1_every_code_path_figures_and_saved_models(tmp_path):
     out = tmp_path / "t1"
+    assert set(TABLE1_MODELS) < set(table1_comparison.MODELS)
     assert table1_comparison.main(["--budget", "test", "--out", str(out), "--no-progress", "--seeds", "2",
-                                   "--future", "0.3s", "--hybrid-frame", "heading"]) == 0
-    record = _check_schema(out, "table1_comparison", table1_comparison.MODELS)
+                                   "--future", "0.3s", "--hybrid-frame", "heading", "--models", ",".join(TABLE1_MODELS)]) == 0
+    record = _check_schema(out, "table1_comparison", TABLE1_MODELS)
     assert record["future_steps"] == 30
     e2e = record["models"]["end2end_tcn"]
     assert e2e["train_steps"] > 0 and record["models"]["hold"]["train_steps"] == 0
@@ -103,25 +108,55 @@ def test_quick_budget_caps_the_baselines_unless_equal_epochs():
     assert configs.for_model("motor_hybrid", setup())[1].max_steps_per_epoch == configs.QUICK_STEP_CAP["motor_hybrid"]
 
 
-def test_table2_scaling(tmp_path):
+def test_table2_scaling(tmp_path, capsys):
     out = tmp_path / "t2"
-    assert table2_scaling.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s"]) == 0
-    record = _check_schema(out, "table2_scaling", [f"end2end_tcn_{s}" for s in table2_scaling.SIZES])
+    sizes = ("5", "8")  # every size runs the same code; two show the rows' order and growth
+    assert table2_scaling.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
+                                "--sizes", ",".join(sizes)]) == 0
+    record = _check_schema(out, "table2_scaling", [f"end2end_tcn_{s}" for s in sizes])
     rows = list(record["models"].values())
-    assert [r["layers"] for r in rows] == [5, 8, 10, 12]
+    assert [r["layers"] for r in rows] == [5, 8]
     assert all(r["forward_hz_batch1_full_size"] > 0 for r in rows)
     params = [r["params_full_size"] for r in rows]
-    assert params == sorted(params)
+    assert params == sorted(params) and params[0] < params[1]
+    assert run_main(table2_scaling.main, ["--budget", "test", "--out", str(out), "--sizes", "5,7"]) == 2
+    assert "--sizes: unknown 7" in capsys.readouterr().err
 
 
 def test_table3_ablation(tmp_path):
     out = tmp_path / "t3"
-    # one row per code path (no batch norm, dropout, the shortened gradient, the weighted loss, the
-    # default with heading frame, anchor and linear head); the others differ only in settings
-    rows = ("plain", "bn_drop", "bn_sg", "bn_wl2", "bn_l1_anchored_heading_linear")
+    # every row trains through the same code: the paper's first (no batch norm, L2) and quadtcn's
+    # default (heading frame, anchor, linear head, L1); every row's configs are checked below
+    rows = ("plain", "bn_l1_anchored_heading_linear")
     assert table3_ablation.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
                                  "--rows", ",".join(rows)]) == 0
     _check_schema(out, "table3_ablation", rows)
+
+
+def test_table3_every_row_makes_a_model_and_a_train_config():
+    """Each row's changes give an End2End-TCN that initialises and predicts [B, F, 6], and a valid TrainConfig;
+    no two rows train the same thing (model_config and train_config as table3_ablation.main builds them)."""
+    import dataclasses
+
+    import jax
+
+    from quadtcn import models, windows
+    from conftest import build_flight
+
+    test = recipes.RECIPES["test"]
+    base_model, base_train = configs.model_config("end2end_tcn", test, 0.01), configs.train_config("end2end_tcn", test, 0)
+    flight = build_flight(60)
+    batch = windows.gather(windows.make_windows([flight], windows.WindowSpec(16, 8, stride=10)), np.arange(3))
+    norm = windows.fit_normalization([flight])
+    made = set()
+    for row, change in table3_ablation.ROWS.items():
+        config = dataclasses.replace(base_model, **{**table3_ablation.PAPER_MODEL, **change["model"]})
+        train_config = dataclasses.replace(base_train, **change["train"])
+        model = models.build("end2end_tcn", config)  # traced, not compiled: the two trained rows ran the rest
+        variables = jax.eval_shape(lambda key, b, m=model: m.init(key, b, norm=norm), jax.random.PRNGKey(0), batch)
+        assert jax.eval_shape(model.predict, variables, batch).shape == (3, 8, 6), row
+        made.add((config, train_config))
+    assert len(made) == len(table3_ablation.ROWS)
 
 
 def test_bad_data_is_one_line_and_exit_2(tmp_path, capsys):
@@ -142,7 +177,8 @@ def test_table1_on_a_50hz_csv_folder(tmp_path):
     from quadtcn import readers, sim
     from quadtcn.flight import Flight
 
-    flights = sim.simulate_flights(sim.SimConfig(n_flights=4, seconds=8.0, seed=3)).flights
+    test = recipes.RECIPES["test"]  # the flights the other tests cached
+    flights = sim.builtin_flights(sim.SimConfig(n_flights=test.sim_flights, seconds=test.sim_seconds)).flights
     half = [Flight(f.name, f.t[::2], f.euler[::2], f.pos[::2], f.body_rate[::2], f.vel[::2], f.u[::2], 2 * f.dt)
             for f in flights]
     readers.write_csv(half, tmp_path / "csv50")
