@@ -41,7 +41,8 @@ def imports_of(module: str, path: Path, files) -> set[str]:
 
     ``from pkg import name`` is an edge to ``pkg.name`` when that is a module, else to ``pkg``: so
     importing a package is an edge to its ``__init__`` only, and a lazy front door (``__getattr__``
-    resolving names on first use) adds no edge from each submodule back to every other one.
+    resolving names on first use) adds no edge from each submodule back to every other one. Importing
+    ``a.b.c`` is also an edge to the packages ``a`` and ``a.b`` that ``module`` is not inside of.
     """
     package = module.split(".") if path.name == "__init__.py" else module.split(".")[:-1]
     out = set()
@@ -57,7 +58,11 @@ def imports_of(module: str, path: Path, files) -> set[str]:
         elif (isinstance(node, ast.Call) and getattr(node.func, "attr", getattr(node.func, "id", None)) == "import_module"
               and node.args and isinstance(node.args[0], ast.Constant) and isinstance(node.args[0].value, str)):
             out.add(_longest_module(node.args[0].value, files))
-    return out - {None, module}
+    out.discard(None)
+    # importing a.b.c first runs the packages a and a.b, except those ``module`` is inside (already running)
+    parents = {".".join(t.split(".")[:n]) for t in out for n in range(1, t.count(".") + 1)}
+    out |= {p for p in parents if p in files and not module.startswith(p + ".")}
+    return out - {module}
 
 
 def import_graph(files: dict[str, Path]) -> dict[str, set[str]]:
@@ -118,6 +123,7 @@ def test_the_graph_sees_lazy_relative_and_package_imports(tmp_path):
     files = module_files(tmp_path, ("pkg",))
     graph = import_graph(files)
     assert graph["pkg.sub.b"] == {"pkg", "pkg.c"} and graph["pkg"] == set()
+    assert graph["pkg.a"] == {"pkg.sub", "pkg.sub.b"}  # pkg.sub runs first; pkg (a's own package) already ran
     assert find_cycle(graph) == ["pkg.a", "pkg.sub.b", "pkg.c", "pkg.a"]
     (tmp_path / "pkg/c.py").write_text("from pkg import sub\n")
     assert find_cycle(import_graph(files)) is None
