@@ -28,12 +28,12 @@ _EXPORTS = {
     "make_batch": "windows",
     "default_config": "models",
     "build": "models",
-    "TrainConfig": "train",
-    "FitData": "train",
+    "TrainConfig": "fitting",
+    "FitData": "fitting",
     "fit": "train",
     "save": "saving",
     "load": "saving",
-    "Predictor": "saving",
+    "Predictor": "predictor",
     "Vehicle": "vehicles",
 }
 __all__ = sorted(_EXPORTS)

@@ -262,6 +262,7 @@ def _train(args) -> int:
                                    progress=lead and not args.no_progress, data_parallel=args.data_parallel,
                                    shard=args.shard)
     if lead:
+        _notes(result.notes)
         print(f"trained {args.model} on {len(plan.prepared.train)} windows in {result.train_seconds:.0f} s; "
               f"saved to {out / 'model'}")
         print(f"load it with: quadtcn.load({str(out / 'model')!r})")

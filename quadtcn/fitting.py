@@ -152,10 +152,10 @@ class FitResult(NamedTuple):
     notes: tuple[str, ...] = ()
 
     def predictor(self):
-        """This fit as a ``quadtcn.saving.Predictor`` (ensemble mean and spread), without saving it.
+        """This fit as a ``quadtcn.Predictor`` (ensemble mean and spread), without saving it.
         The model is rebuilt from the ``quadtcn.models`` registry by name and config."""
         from . import models
-        from .saving import Predictor, metadata_of
+        from .predictor import Predictor, metadata_of
 
         return Predictor(models.build(self.model_name, self.config), self.variables, metadata_of(self._asdict()))
 

@@ -307,7 +307,7 @@ def window_flights(flights: list[Flight], spec: windows.WindowSpec, source: str)
 class SavedModelWindows(NamedTuple):
     """A saved model with the windows of a dataset to run it on (``saved_model_windows``)."""
 
-    predictor: object  # saving.Predictor
+    predictor: object  # predictor.Predictor
     dataset: Dataset
     flights: list[Flight]
     windows: windows.Windows
