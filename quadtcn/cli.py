@@ -20,7 +20,7 @@ from . import defaults
 from .errors import QuadtcnError
 
 VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
-EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report")
+EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report", "closed_loop")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -127,6 +127,7 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--column-map", help="TOML column map for CSV logs")
     d.set_defaults(func=_identify)
 
+    _add_export(sub)
     x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")
     x.add_argument("name", choices=EXPERIMENTS)
     return p
@@ -220,6 +221,38 @@ def _predict(args) -> int:
     from .workflows import predict_command
 
     return predict_command(args)
+
+
+EXPORT_HELP = """Write a saved model's predict function for FIXED shapes: batch B, past P, future F (defaults:
+the model's P and F; End2End-TCN needs its trained F). A caller with other shapes exports again.
+Inputs past_states [B, P, 12], past_commands [B, P, 4], future_commands [B, F, 4]; outputs mean and
+std [B, F, 6] (body rate rad/s, velocity m/s); export.json lists names, shapes and units.
+Files: predict.jax_export (jax.export, StableHLO; jax.export.deserialize) and predict.onnx (jax2onnx,
+checked under onnxruntime) for hold, physics, physics_sysid, end2end_tcn and lstm_hybrid; the TCN
+hybrids (motor, accel_error, combined) get no ONNX file (onnxruntime rejects their rollout loop);
+export.json's onnx_error says why a file is missing."""
+
+
+def _add_export(sub) -> None:
+    o = sub.add_parser("export", help="write a saved model as a jax.export (StableHLO) artifact and ONNX",
+                       description=EXPORT_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    o.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
+    o.add_argument("--out", required=True, help="output folder")
+    o.add_argument("--batch", type=int, default=1, help="fixed batch size B (default 1)")
+    o.add_argument("--past", type=int, help="fixed past steps P (default: the model's)")
+    o.add_argument("--future", type=int, help="fixed future steps F (default: the model's)")
+    o.add_argument("--no-onnx", action="store_true", help="the jax.export artifact only")
+    o.set_defaults(func=_export)
+
+
+def _export(args) -> int:
+    from .export import export
+
+    result = export(args.model_dir, args.out, batch=args.batch, past=args.past, future=args.future,
+                    onnx=not args.no_onnx)
+    print(f"wrote {result.jax_path}" + (f" and {result.onnx_path}" if result.onnx_path else
+                                          f"; no ONNX file: {result.onnx_error}"))
+    return 0
 
 
 if __name__ == "__main__":
