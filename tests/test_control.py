@@ -1,0 +1,144 @@
+"""MPPI (quadtcn.control) on toy predictors with known optima; the closed-loop experiment end to end."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from conftest import build_flight
+from experiments import closed_loop
+from quadtcn import control, ensemble, models, vehicles, windows
+from quadtcn.models.base import Model
+
+DT, F, P = 0.01, 10, 4
+VEHICLE = vehicles.PELICAN
+LO, HI, HOVER = control.command_bounds(VEHICLE)
+GAIN = 0.05  # toy: vertical velocity (m/s) per command unit above hover
+
+
+def toy_model(gain=GAIN) -> Model:
+    """Body rates 0; velocity z = gain * (mean command - hover) at once, x and y 0."""
+
+    def init(key, batch, *, norm=None):
+        return {"params": {"gain": jnp.float32(gain)}, "batch_stats": {}, "consts": {}}
+
+    def apply(variables, batch, *, train=False, rng=None):
+        u = jnp.mean(batch["future_commands"], axis=-1)
+        vz = variables["params"]["gain"] * (u - HOVER)
+        zeros = jnp.zeros_like(vz)
+        return jnp.stack([zeros, zeros, zeros, zeros, zeros, vz], axis=-1), {}
+
+    return Model("toy", None, init, apply)
+
+
+def hover_past():
+    state = jnp.zeros(12).at[5].set(2.0)
+    return jnp.tile(state, (P, 1)), jnp.full((P, 4), HOVER)
+
+
+def climb_reference(speed):
+    t = DT * jnp.arange(1, F + 1)
+    pos = jnp.stack([jnp.zeros(F), jnp.zeros(F), 2.0 + speed * t], axis=-1)
+    vel = jnp.tile(jnp.array([0.0, 0.0, speed]), (F, 1))
+    return control.reference_window(pos, vel, jnp.zeros(F))
+
+
+def run_steps(mppi, variables, reference, steps):
+    state = mppi.init(jax.random.PRNGKey(0))
+    past_s, past_u = hover_past()
+    for _ in range(steps):
+        u, state, info = mppi.step(variables, state, past_s, past_u, reference)
+    return np.asarray(u), state, info
+
+
+def test_mppi_finds_the_command_that_tracks_a_climb():
+    config = control.MPPIConfig(samples=128, horizon=F, hold=2, effort_weight=0.0, smoothness_weight=0.0)
+    model = toy_model()
+    mppi = control.make_mppi(control.broadcast_past(model), config, VEHICLE, DT)
+    variables = model.init(None, None)
+    optimum = HOVER + 0.5 / GAIN
+    u, state, info = run_steps(mppi, variables, climb_reference(0.5), 25)
+    assert state.plan.shape == (config.intervals, 4)
+    assert abs(u.mean() - optimum) < 0.25 * abs(optimum - HOVER)  # started at hover, ended near the optimum
+    assert float(info.effective_samples) >= 1.0 and float(info.best_cost) <= float(info.plan_cost) + 1e-9
+    # no climb asked: stays at hover
+    u0, _, _ = run_steps(mppi, variables, climb_reference(0.0), 25)
+    assert abs(u0.mean() - HOVER) < abs(u.mean() - HOVER)
+
+
+def test_commands_stay_in_the_vehicle_range():
+    config = control.MPPIConfig(samples=64, horizon=F, noise_std=0.3, effort_weight=0.0, smoothness_weight=0.0)
+    model = toy_model()
+    mppi = control.make_mppi(control.broadcast_past(model), config, VEHICLE, DT)
+    u, state, info = run_steps(mppi, model.init(None, None), climb_reference(50.0), 30)  # beyond any command
+    assert (u <= HI).all() and (u >= LO).all() and np.asarray(state.plan).max() <= HI
+    assert u.mean() > HOVER + 0.7 * (HI - HOVER)  # pushed towards the top of the range
+    np.testing.assert_array_equal(np.asarray(info.saturated), u >= HI - 1e-6 * (HI - LO))
+
+
+def test_risk_aware_cost_avoids_where_the_ensemble_disagrees():
+    """Two members agree at hover and disagree above it (gains 0 and 2 GAIN, mean GAIN): the spread
+    term pulls the climb command back towards hover."""
+    model = toy_model()
+    stacked = ensemble.stack([model.init(None, None)] * 2)
+    stacked["params"]["gain"] = jnp.array([0.0, 2 * GAIN])
+    commands = {}
+    for risk in (0.0, 20.0):
+        config = control.MPPIConfig(samples=128, horizon=F, effort_weight=0.0, smoothness_weight=0.0,
+                                    risk_weight=risk)
+        mppi = control.make_mppi(control.predictor_fn(model, 2), config, VEHICLE, DT)
+        commands[risk] = run_steps(mppi, stacked, climb_reference(0.5), 25)[0].mean()
+    assert HOVER < commands[20.0] < commands[0.0] - 0.1 * (commands[0.0] - HOVER)
+
+
+def test_integrate_path_position_and_yaw():
+    pred = jnp.zeros((2, F, 6)).at[..., 3].set(1.0).at[..., 2].set(0.5)  # 1 m/s along x, yaw rate 0.5 rad/s
+    last = jnp.zeros(12).at[3:6].set(jnp.array([1.0, 2.0, 3.0]))
+    euler, pos = control.integrate_path(pred, last, DT)
+    t = DT * np.arange(1, F + 1)
+    np.testing.assert_allclose(pos[1, :, 0], 1.0 + t, rtol=1e-5)
+    np.testing.assert_allclose(pos[0, :, 1:], np.tile([2.0, 3.0], (F, 1)))
+    np.testing.assert_allclose(euler[0, :, 2], 0.5 * t, rtol=1e-5)
+    np.testing.assert_allclose(euler[..., :2], 0.0, atol=1e-7)
+
+
+def test_broadcast_past_equals_one_window_per_candidate():
+    flights = [build_flight(60, DT, 0, "f0")]
+    spec = windows.WindowSpec(P, F)
+    w = windows.make_windows(flights, spec)
+    batch = windows.gather(w, np.arange(3))
+    model = models.build("end2end_tcn", models.default_config("end2end_tcn", size="tiny"))
+    variables = model.init(jax.random.PRNGKey(0), batch, norm=windows.fit_normalization(flights))
+    past_s, past_u = batch["past_states"][0], batch["past_commands"][0]
+    futures = jnp.asarray(batch["future_commands"])
+    mean, spread = control.broadcast_past(model)(variables, past_s, past_u, futures)
+    assert spread is None and mean.shape == (3, F, 6)
+    for k in range(3):
+        one = windows.make_batch(past_s, past_u, futures[k])
+        np.testing.assert_allclose(mean[k], model.predict(variables, one)[0], atol=1e-5)
+
+
+def test_config_is_checked():
+    with pytest.raises(control.ConfigError, match="samples"):
+        control.MPPIConfig(samples=0)
+    assert control.MPPIConfig(horizon=9, hold=2).intervals == 5
+
+
+def test_closed_loop_experiment(tmp_path, monkeypatch):
+    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "cl"
+    assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "8",
+                             "--future", "10"]) == 0
+    record = json.loads((out / "results.json").read_text())
+    assert record["experiment"] == "closed_loop" and "provenance" in record and "dataset" in record
+    assert set(record["controllers"]) == {"cascaded", "mppi_physics", "mppi_end2end_tcn"}
+    for entry in record["controllers"].values():
+        assert {"position_rmse_m", "max_error_m", "saturated_fraction", "crashes", "ms_per_step"} <= set(entry)
+        assert entry["max_error_m"] >= entry["position_rmse_m"] >= 0 and 0 <= entry["saturated_fraction"] <= 1
+        assert entry["ms_per_step"] > 0 and entry["samples"] > 1
+    # the baseline flies its own reference closely (it generated the training flights)
+    assert record["controllers"]["cascaded"]["crashes"] == 0
+    assert record["controllers"]["cascaded"]["position_rmse_m"] < 0.5
+    assert (out / "closed_loop.png").stat().st_size > 0 and (out / "models" / "end2end_tcn").is_dir()
