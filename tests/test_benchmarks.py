@@ -105,3 +105,20 @@ def test_timing_helpers():
     assert (batch["last_state"] == batch["past_states"][:, -1]).all()
     table = common.markdown_table([{"a": 1.5, "b": None}], [("a", "A", ".1f"), ("b", "B", "d")])
     assert table.splitlines()[-1] == "| 1.5 | - |"
+
+
+def test_mpc_rate_json(tmp_path, capsys):
+    from benchmarks import mpc_rate
+
+    path = tmp_path / "mpc.json"
+    mpc_rate.main(["--models", "physics,end2end_tcn@tiny", "--ks", "4,8", "--quick", "--shared-past", "both",
+                   "--json", str(path), *TINY_WINDOW])
+    out = read(path)
+    assert "machine" in out
+    rows = out["points"]
+    assert [(r["model"], r["size"], r["k"], r["shared_past"]) for r in rows] == [
+        ("physics", None, 4, False), ("physics", None, 8, False), ("end2end_tcn", "tiny", 4, False),
+        ("end2end_tcn", "tiny", 8, False)]
+    assert all(positive(r["steps_per_s"]) and r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)
+    assert len(out["notes"]) == 2  # shared past: not implemented yet, said so per model
+    assert "| end2end_tcn | tiny | 8 |" in capsys.readouterr().out

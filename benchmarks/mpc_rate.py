@@ -1,0 +1,120 @@
+"""MPPI control steps per second and per-step latency with physics and End2End-TCN predictors.
+
+    python -m benchmarks.mpc_rate [--quick] [--json PATH] [--ks 64,256,1024] [--models physics,end2end_tcn@quick,end2end_tcn@5]
+                                  [--shared-past off|on|both]
+
+One control step is one jit-compiled ``quadtcn.control`` MPPI update: K candidate command
+sequences over the model's horizon (P = 64, F = 90 at 100 Hz, commands held 2 steps), predicted
+and scored, the plan moved. Per (model, K): steps per second (1 / median), p50 and p99 latency over
+repeated steps after a compiling warm-up. ``--shared-past on`` computes the past once per step and
+shares it with the K candidates; no predictor implements it yet (it waits for ``TCN.extend``), so
+those points are skipped with a note. ``--quick``: fewer calls (about 2 s per point).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import common  # noqa: E402
+from quadtcn import control, vehicles  # noqa: E402
+from quadtcn.models import build, default_config  # noqa: E402
+
+MODELS = ("physics", "end2end_tcn@quick", "end2end_tcn@5")
+KS = (64, 256, 1024)
+DT = 0.01
+
+
+def shared_past_predictor(model):
+    """The predictor computing the past once per control step, or None where the model has none yet.
+
+    Hook: End2End-TCN's past positions through ``TCN.warm`` then the K futures through
+    ``TCN.extend`` (and the stepped TCN of the hybrids) plug in here with the signature of
+    ``control.broadcast_past``.
+    """
+    del model
+    return None
+
+
+def model_and_variables(spec: str, past: int, future: int):
+    """(name, size, Model, variables) for 'name' or 'name@size'."""
+    name, _, size = spec.partition("@")
+    model = build(name, default_config(name, size=size or None, dt_s=DT))
+    example = {k: jnp.asarray(v) for k, v in common.synthetic_batch(2, past, future).items()}
+    return name, size or None, model, model.init(jax.random.PRNGKey(0), example)
+
+
+def measure(model, variables, predict, k: int, past: int, future: int, *, quick: bool) -> dict:
+    """Timing of one MPPI configuration: steps_per_s, p50_ms, p99_ms."""
+    config = control.MPPIConfig(samples=k, horizon=future, hold=2)
+    mppi = control.make_mppi(predict, config, vehicles.PELICAN, DT)
+    window = common.synthetic_batch(1, past, future)
+    past_s, past_u = jnp.asarray(window["past_states"][0]), jnp.asarray(window["past_commands"][0])
+    last = window["past_states"][0, -1]
+    t = DT * np.arange(1, future + 1)[:, None]
+    reference = control.reference_window(last[3:6] + t * np.array([0.5, 0.0, 0.0]), np.tile([0.5, 0.0, 0.0], (future, 1)),
+                                         np.full(future, last[2]))
+    state = [mppi.init(jax.random.PRNGKey(1))]
+
+    def one():
+        u, state[0], _ = mppi.step(variables, state[0], past_s, past_u, reference)
+        return u
+
+    times = common.time_budget(one, min_calls=5 if quick else 20, max_calls=50 if quick else 300,
+                               budget_s=2.0 if quick else 10.0, warmup=2)
+    return {"steps_per_s": 1.0 / common.median(times), "p50_ms": 1e3 * common.median(times),
+            "p99_ms": 1e3 * common.p99(times), "calls": int(len(times))}
+
+
+def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past: int = common.PAST_STEPS,
+        future: int = common.FUTURE_STEPS) -> dict:
+    out = common.window_header(past, future, quick)
+    out["hold"], out["dt"], out["points"], out["notes"] = 2, DT, [], []
+    for spec in model_specs:
+        name, size, model, variables = model_and_variables(spec, past, future)
+        for mode in shared:
+            predict = control.broadcast_past(model) if mode == "off" else shared_past_predictor(model)
+            if predict is None:
+                out["notes"].append(f"{spec}: no shared-past predictor yet (waits for TCN.extend); skipped")
+                continue
+            for k in ks:
+                row = {"model": name, "size": size, "k": k, "shared_past": mode == "on"}
+                row.update(measure(model, variables, predict, k, past, future, quick=quick))
+                out["points"].append(row)
+    return out
+
+
+COLUMNS = [("model", "model", "s"), ("size", "size", "s"), ("k", "K", "d"), ("shared_past", "shared past", ""),
+           ("steps_per_s", "steps/s", ".1f"), ("p50_ms", "p50 ms", ".2f"), ("p99_ms", "p99 ms", ".2f")]
+
+
+def report(out: dict) -> str:
+    lines = [common.title(out), f"P={out['past_steps']} F={out['future_steps']}, commands held {out['hold']} steps", "",
+             common.markdown_table(out["points"], COLUMNS)]
+    return "\n".join(lines + [f"note: {n}" for n in out["notes"]])
+
+
+def main(argv=None) -> dict:
+    parser = common.parser(__doc__, "fewer calls per point (about 2 s each)")
+    parser.add_argument("--ks", default=",".join(map(str, KS)), help="comma-separated candidate counts K")
+    parser.add_argument("--models", default=",".join(MODELS), help="comma-separated name or name@size")
+    parser.add_argument("--shared-past", choices=("off", "on", "both"), default="off",
+                        help="share the past's computation among the K candidates (on: none implemented yet)")
+    args = parser.parse_args(argv)
+    shared = ("off", "on") if args.shared_past == "both" else (args.shared_past,)
+    out = run(common.comma_list(args.models), common.comma_list(args.ks, int), shared=shared, quick=args.quick,
+              past=args.past, future=args.future)
+    print(report(out))
+    common.write_json(args.json, out)
+    return out
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
