@@ -43,7 +43,7 @@ class MPPIConfig:
     hold: int = 2  # model steps each planned command is held (control interval = hold * dt)
     # lambda of the softmax weights exp(-(cost - best) / lambda), as a fraction of the gap between the
     # best and the median candidate's cost: a scale-free setting for any cost weights and model
-    temperature: float = 0.05
+    temperature: float = 0.02
     noise_std: float = 0.05  # std of the sampled command perturbations, fraction of the command range
     iterations: int = 1  # MPPI updates per control step (each re-samples around the new plan)
     position_weight: float = 10.0  # per m^2

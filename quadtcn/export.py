@@ -161,7 +161,7 @@ _WRAPPERS = {"custom_jvp_call": "call_jaxpr", "custom_vjp_call": "call_jaxpr", "
 
 def inline_custom_calls(fn: Callable) -> Callable:
     """``fn`` re-traced with its custom-derivative, custom-batching and nested-jit wrappers replaced
-    by the computations they wrap (top level; loops and conditionals are kept as they are)."""
+    by the computations they wrap, inside loop and conditional bodies too."""
 
     def inlined(*args):
         closed, out_shape = jax.make_jaxpr(fn, return_shape=True)(*args)
@@ -186,10 +186,21 @@ def _evaluate(jaxpr, consts, args) -> list:
             sub = eqn.params[key]
             outs = _evaluate(sub.jaxpr, sub.consts, inputs)
         else:
-            outs = eqn.primitive.bind(*inputs, **eqn.primitive.get_bind_params(eqn.params))
+            params = {name: _inline_body(value) for name, value in eqn.params.items()}
+            outs = eqn.primitive.bind(*inputs, **eqn.primitive.get_bind_params(params))
             outs = outs if eqn.primitive.multiple_results else [outs]
         env.update(zip(eqn.outvars, outs))
     return [read(v) for v in jaxpr.outvars]
+
+
+def _inline_body(value):
+    """A loop or conditional body (ClosedJaxpr, or a tuple of them) with its wrappers inlined; other params as given."""
+    if isinstance(value, tuple) and value and all(isinstance(v, jax.extend.core.ClosedJaxpr) for v in value):
+        return tuple(_inline_body(v) for v in value)
+    if not isinstance(value, jax.extend.core.ClosedJaxpr):
+        return value
+    avals = [jax.ShapeDtypeStruct(a.shape, a.dtype) for a in value.in_avals]
+    return jax.make_jaxpr(lambda *args: _evaluate(value.jaxpr, value.consts, args))(*avals)
 
 
 def load_jax(out_dir: str | os.PathLike) -> Callable:
