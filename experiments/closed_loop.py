@@ -36,6 +36,7 @@ MPPI_MODELS = ("physics", "physics_sysid", "end2end_tcn", "lstm_hybrid", "motor_
 CONTROLLERS = ("cascaded",) + MPPI_MODELS
 DEFAULT = ("cascaded", "physics", "end2end_tcn")
 UNTRAINED = ("physics",)
+FITTED = ("physics_sysid", "lstm_hybrid", "motor_hybrid", "accel_error_hybrid", "combined_hybrid")
 CRASH_DISTANCE_M = 3.0  # a position error beyond this (or the ground, or NaN) ends the flight as a crash
 
 
@@ -138,6 +139,7 @@ def fly(config: sim.SimConfig, flight: Flight, samples: int, policy) -> Trace:
             if crash or k >= samples:
                 break
     return Trace(truth=np.stack(truth), ref=flight["pos"][: len(truth)], commands=np.stack(commands),
+                 measured=np.stack(measured),
                  times=np.asarray(times), crashed=crash)
 
 
@@ -187,6 +189,27 @@ def summarize(traces: list[Trace], range_: tuple[float, float]) -> dict:
             "saturated_fraction": float(np.mean(saturated)), "crashes": int(sum(t["crashed"] for t in traces)),
             "ms_per_step": float(1e3 * np.median(times)), "ms_per_step_p99": float(1e3 * np.percentile(times, 99)),
             "flights": len(traces), "samples": int(len(err))}
+
+
+def prediction_error(model, variables, traces: list[Trace], past: int, future: int, hover: np.ndarray,
+                     stride: int = 10) -> dict | None:
+    """The predictor's velocity MSE per step ahead ([F], (m/s)^2) along the flights it flew: windows every
+    ``stride`` samples, the recorded past and the commands actually sent, against the true velocity."""
+    past_s, past_u, future_u, target = [], [], [], []
+    for t in traces:
+        n = len(t["truth"])
+        for t0 in range(0, n - future, stride):
+            pad = max(0, past - 1 - t0)
+            past_s.append(np.concatenate([np.repeat(t["measured"][:1], pad, 0), t["measured"][max(0, t0 - past + 1):t0 + 1]]))
+            past_u.append(np.concatenate([np.tile(hover, (pad, 1)), t["commands"][max(0, t0 - past + 1):t0 + 1]]))
+            future_u.append(t["commands"][t0 + 1:t0 + 1 + future])
+            target.append(t["truth"][t0 + 1:t0 + 1 + future, 9:12])
+    if not target:
+        return None
+    batch = windows.make_batch(np.stack(past_s), np.stack(past_u), np.stack(future_u))
+    pred = jax.jit(jax.vmap(lambda v: model.predict(v, batch)))(variables).mean(axis=0)
+    mse = np.mean((np.asarray(pred)[..., 3:6] - np.stack(target)) ** 2, axis=(0, 2))
+    return {"prediction_mse_velocity": mse.tolist(), "prediction_windows": len(target)}
 
 
 # ----------------------------------------------------------------------------- predictors
@@ -258,9 +281,10 @@ def main(argv=None) -> int:
     loop = LOOP_BUDGETS[args.budget]
     loop = dataclasses.replace(loop, **{k: v for k, v in (("samples", args.samples), ("seconds", args.seconds),
                                                             ("flights", args.flights)) if v is not None})
-    setup = common.prepare(args, "closed_loop", fit_vehicle=any(n != "physics" and n in MPPI_MODELS for n in names))
-    config = setup.sim_config
     models_from = Path(args.models_from) if args.models_from else None
+    # only models trained here from the fitted vehicle need the least-squares fit
+    setup = common.prepare(args, "closed_loop", fit_vehicle=models_from is None and bool(set(names) & set(FITTED)))
+    config = setup.sim_config
     test = [int(n.split("_")[1]) for n in setup.split.test][: loop.flights]
     samples = min(int(round(loop.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
     spec, vehicle = setup.spec, sim.sim_vehicle(config)
@@ -281,8 +305,12 @@ def main(argv=None) -> int:
                      for i, f in enumerate(flights)]
             label = f"mppi_{name}"
         traces[label], entries[label] = flown, summarize(flown, vehicle.command_range)
+        if name != "cascaded":
+            entries[label].update(prediction_error(model, variables, flown, spec.past_steps, spec.future_steps, hover) or {})
+        mse = entries[label].get("prediction_mse_velocity")
         print(f"{label}: position RMSE {entries[label]['position_rmse_m']:.3f} m, {entries[label]['crashes']} crashes, "
-              f"{entries[label]['ms_per_step']:.1f} ms per control step")
+              f"{entries[label]['ms_per_step']:.1f} ms per control step"
+              + (f"; its velocity MSE {mse[-1]:.4g} (m/s)^2 at {spec.future_steps * setup.dt:.2f} s along its flights" if mse else ""))
     record = common.results_record(setup, "closed_loop", {})
     del record["models"]
     record["controllers"] = entries

@@ -138,6 +138,9 @@ def test_closed_loop_experiment(tmp_path, monkeypatch):
         assert {"position_rmse_m", "max_error_m", "saturated_fraction", "crashes", "ms_per_step"} <= set(entry)
         assert entry["max_error_m"] >= entry["position_rmse_m"] >= 0 and 0 <= entry["saturated_fraction"] <= 1
         assert entry["ms_per_step"] > 0 and entry["samples"] > 1
+    for name in ("mppi_physics", "mppi_end2end_tcn"):  # prediction error along the flown flights, per step ahead
+        mse = record["controllers"][name]["prediction_mse_velocity"]
+        assert len(mse) == record["future_steps"] and all(np.isfinite(mse)) and min(mse) >= 0
     # the baseline flies its own reference closely (it generated the training flights)
     assert record["controllers"]["cascaded"]["crashes"] == 0
     assert record["controllers"]["cascaded"]["position_rmse_m"] < 0.5
