@@ -47,7 +47,7 @@ class LoopBudget:
     samples: int  # MPPI candidates K
 
 
-LOOP_BUDGETS = {"quick": LoopBudget(2, 12.0, 256), "paper": LoopBudget(None, 60.0, 1024),
+LOOP_BUDGETS = {"quick": LoopBudget(2, 10.0, 128), "paper": LoopBudget(None, 60.0, 1024),
                 "test": LoopBudget(1, 0.4, 8)}
 
 
@@ -271,8 +271,8 @@ def main(argv=None) -> int:
     p.add_argument("--controllers", help=f"comma-separated subset of: {', '.join(CONTROLLERS)} "
                    f"(default {','.join(DEFAULT)}); MPPI ones are named mppi_<model> in results.json")
     p.add_argument("--models-from", metavar="RUN_DIR", help="a table1_comparison output folder: use its RUN_DIR/models/<name>")
-    p.add_argument("--samples", type=int, help="MPPI candidates K (default by budget: quick 256, paper 1024, test 8)")
-    p.add_argument("--seconds", type=float, help="simulated seconds per flight (default by budget: quick 12, paper 60)")
+    p.add_argument("--samples", type=int, help="MPPI candidates K (default by budget: quick 128, paper 1024, test 8)")
+    p.add_argument("--seconds", type=float, help="simulated seconds per flight (default by budget: quick 10, paper 60)")
     p.add_argument("--flights", type=int, help="held-out flights flown (default by budget: quick 2, paper all)")
     args = p.parse_args(argv)
     if args.data:

@@ -45,6 +45,9 @@ class MPPIConfig:
     # best and the median candidate's cost: a scale-free setting for any cost weights and model
     temperature: float = 0.02
     noise_std: float = 0.05  # std of the sampled command perturbations, fraction of the command range
+    # correlation of the perturbations of successive intervals (AR(1) coefficient, 0: white); smooth
+    # perturbations explore the long horizon with far fewer candidates than independent ones
+    noise_correlation: float = 0.9
     iterations: int = 1  # MPPI updates per control step (each re-samples around the new plan)
     position_weight: float = 10.0  # per m^2
     velocity_weight: float = 1.0  # per (m/s)^2
@@ -61,6 +64,8 @@ class MPPIConfig:
                 raise ConfigError(f"MPPIConfig.{name} must be a positive integer, got {value!r}")
         if not self.temperature > 0 or not self.noise_std > 0:
             raise ConfigError(f"MPPIConfig: temperature and noise_std must be > 0, got {self.temperature}, {self.noise_std}")
+        if not 0.0 <= self.noise_correlation < 1.0:
+            raise ConfigError(f"MPPIConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
         if len(self.attitude_weight) != 3:
             raise ConfigError(f"MPPIConfig.attitude_weight needs 3 numbers, got {self.attitude_weight!r}")
 
@@ -198,6 +203,16 @@ def expand(plans: jax.Array, hold: int, horizon: int) -> jax.Array:
     return jnp.repeat(plans, hold, axis=1)[:, :horizon]
 
 
+def noise_filter(intervals: int, rho: float) -> jax.Array:
+    """[H, H] lower-triangular map from white noise to a stationary AR(1) sequence (coefficient rho,
+    unit variance at every interval)."""
+    i, j = jnp.arange(intervals)[:, None], jnp.arange(intervals)[None, :]
+    weights = jnp.where(i >= j, rho ** jnp.maximum(i - j, 0).astype(jnp.float32), 0.0)
+    # the first interval starts the sequence at unit variance; later ones add sqrt(1 - rho^2) innovations
+    scale = jnp.where(j == 0, 1.0, jnp.sqrt(1.0 - rho**2))
+    return (weights * scale).astype(jnp.float32)
+
+
 def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle, dt: float) -> MPPI:
     """MPPI over ``predict`` (see the module docstring) for a vehicle's command range; dt is the
     model's sample interval (s). ``step`` is jit-compiled; pass the model's variables to it (not
@@ -207,6 +222,7 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
     bounds = command_bounds(vehicle)
     lo, hi, hover = bounds
     sigma = config.noise_std * (hi - lo)
+    mix = noise_filter(config.intervals, config.noise_correlation)
 
     def init(key: jax.Array) -> MPPIState:
         return MPPIState(jnp.full((config.intervals, 4), hover, jnp.float32), key)
@@ -221,7 +237,7 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
 
     def update(carry, key, variables, past_states, past_commands, reference):
         plan = carry
-        noise = sigma * jax.random.normal(key, (config.samples,) + plan.shape)
+        noise = sigma * jnp.einsum("ij,kjc->kic", mix, jax.random.normal(key, (config.samples,) + plan.shape))
         noise = noise.at[0].set(0.0)  # candidate 0 is the plan itself
         plans = jnp.clip(plan + noise, lo, hi)
         cost, mean = costs(variables, plans, past_states, past_commands, reference)

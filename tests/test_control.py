@@ -124,6 +124,17 @@ def test_config_is_checked():
     with pytest.raises(control.ConfigError, match="samples"):
         control.MPPIConfig(samples=0)
     assert control.MPPIConfig(horizon=9, hold=2).intervals == 5
+    with pytest.raises(control.ConfigError, match="noise_correlation"):
+        control.MPPIConfig(noise_correlation=1.0)
+
+
+def test_correlated_noise_has_unit_variance_and_the_asked_correlation():
+    m = np.asarray(control.noise_filter(6, 0.8), np.float64)
+    cov = m @ m.T  # covariance of the filtered sequence for white input
+    np.testing.assert_allclose(np.diag(cov), 1.0, rtol=1e-5)
+    np.testing.assert_allclose([cov[i, i + 1] for i in range(5)], 0.8, rtol=1e-5)
+    np.testing.assert_allclose(cov[0, 3], 0.8**3, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(control.noise_filter(4, 0.0)), np.eye(4))
 
 
 def test_closed_loop_experiment(tmp_path, monkeypatch):
