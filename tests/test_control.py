@@ -156,3 +156,21 @@ def test_closed_loop_experiment(tmp_path, monkeypatch):
     assert record["controllers"]["cascaded"]["crashes"] == 0
     assert record["controllers"]["cascaded"]["position_rmse_m"] < 0.5
     assert (out / "closed_loop.png").stat().st_size > 0 and (out / "models" / "end2end_tcn").is_dir()
+
+
+def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_path):
+    from quadtcn import saving, train
+
+    flights = [build_flight(60, DT, 0, "f0")]
+    batch = windows.gather(windows.make_windows(flights, windows.WindowSpec(P, F)), np.arange(2))
+    config = models.default_config("physics", dt_s=DT)
+    model = models.build("physics", config)
+    norm = windows.fit_normalization(flights)
+    stacked = ensemble.stack([model.init(jax.random.PRNGKey(0), batch, norm=norm)])
+    parts = dict(model_name="physics", config=config, variables=stacked, norm=norm, seeds=(0,),
+                 train_config=train.TrainConfig(epochs=1), window={"past_steps": P, "future_steps": F, "dt": DT})
+    predictor = saving.load(saving.save(tmp_path / "physics", parts))
+    mppi, variables = control.for_predictor(predictor, samples=8)
+    assert (mppi.config.horizon, mppi.config.samples) == (F, 8)
+    u, state, info = run_steps(mppi, variables, climb_reference(0.0), 2)
+    assert u.shape == (4,) and np.isfinite(u).all() and info.predicted.shape == (F, 6)
