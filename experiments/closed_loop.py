@@ -232,13 +232,14 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None):
 
 
 # ----------------------------------------------------------------------------- figure
-def figure(traces: dict[str, list[Trace]], dt: float, path: Path) -> Path:
+def figure(traces: dict[str, list[Trace]], entries: dict, dt: float, path: Path) -> Path:
+    """Top view of the first flight, position error over time, each predictor's velocity MSE along its flights."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2), constrained_layout=True)
     first = next(iter(traces.values()))[0]
     axes[0].plot(first["ref"][:, 0], first["ref"][:, 1], "k--", lw=1.5, label="reference")
     for name, flown in traces.items():
@@ -247,7 +248,13 @@ def figure(traces: dict[str, list[Trace]], dt: float, path: Path) -> Path:
         axes[1].plot(dt * np.arange(len(t["truth"])), np.linalg.norm(t["truth"][:, 3:6] - t["ref"], axis=1),
                      lw=1.1, label=name)
     axes[0].set(xlabel="x (m)", ylabel="y (m)", title="first held-out flight, top view")
-    axes[1].set(xlabel="time (s)", ylabel="position error (m)", yscale="log", title="tracking error")
+    axes[1].set(xlabel="time (s)", ylabel="position error (m)", yscale="log", title="tracking error", ylim=(1e-3, None))
+    for name, entry in entries.items():
+        mse = entry.get("prediction_mse_velocity")
+        if mse:
+            axes[2].plot(dt * np.arange(1, len(mse) + 1), mse, lw=1.1, label=name)
+    axes[2].set(xlabel="time ahead (s)", ylabel="velocity MSE (m/s)$^2$", yscale="log",
+                title="prediction error along the flown flights")
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
@@ -318,7 +325,7 @@ def main(argv=None) -> int:
                              "control_hz": 1.0 / (hold * setup.dt), "mppi": dataclasses.asdict(mppi_config),
                              "crash_distance_m": CRASH_DISTANCE_M}
     common.write_outputs(setup, record, table(entries))
-    figure(traces, setup.dt, setup.out_dir / "closed_loop.png")
+    figure(traces, entries, setup.dt, setup.out_dir / "closed_loop.png")
     return 0
 
 
