@@ -89,6 +89,10 @@ def export(model_dir: str | os.PathLike, out_dir: str | os.PathLike, *, batch: i
     if batch < 1 or past < 1 or future < 1:
         raise ConfigError(f"export: batch, past and future must be >= 1 (got {batch}, {past}, {future}; "
                           f"{model_dir} saves no P or F, pass them)")
+    trained_future = meta.get("future_steps")
+    if predictor.model.name == "end2end_tcn" and trained_future and future != int(trained_future):
+        raise ConfigError(f"export: {model_dir} is an End2End-TCN trained for F={trained_future}; its head "
+                          f"predicts exactly that horizon, got --future {future}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     fn = predict_function(predictor)

@@ -82,6 +82,8 @@ def test_cli_export(tmp_path, data, capsys):
     assert "predict.jax_export" in capsys.readouterr().out
     meta = json.loads((tmp_path / "cli" / export.META_FILE).read_text())
     assert meta["batch"] == 2 and (meta["past_steps"], meta["future_steps"]) == (P, F)
+    assert cli.main(["export", str(path), "--out", str(tmp_path / "bad"), "--future", str(F + 1)]) == 2
+    assert "F=4" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         cli.main(["export", "--help"])
     assert "FIXED shapes" in capsys.readouterr().out
