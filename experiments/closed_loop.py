@@ -10,8 +10,9 @@ cascaded controller (nominal parameters, 100 Hz) is the baseline. Per controller
 holds ``controllers: {name: {position_rmse_m, max_error_m, saturated_fraction, crashes,
 ms_per_step}}``; figures show the first flight's trajectories and the position errors.
 
-Models come from a ``table1_comparison`` run (``--models-from RUN_DIR``: RUN_DIR/models/<name>)
-or are trained here on the budget (End2End-TCN; physics needs no training).
+Models come from a ``table1_comparison`` run (``--models-from RUN_DIR``: RUN_DIR/models/<name>;
+the quick budget then flies in about 5 minutes on 2 cores) or are trained here on the budget
+(End2End-TCN's quick training, table1's, is most of the time; physics needs no training).
 """
 
 from __future__ import annotations
