@@ -119,7 +119,8 @@ def _subcommands() -> dict[str, argparse.ArgumentParser]:
 def test_every_subcommand_takes_no_progress():
     """Every subcommand but the experiment alias (whose experiments take it themselves) has --no-progress."""
     required = {"simulate": ["--out", "o"], "inspect": ["p"], "train": ["--model", "m", "--out", "o"],
-                "evaluate": ["d"], "predict": ["d", "--out", "o"], "identify": ["--out", "o"]}
+                "evaluate": ["d"], "predict": ["d", "--out", "o"], "identify": ["--out", "o"],
+                "export": ["d", "--out", "o"]}
     assert set(_subcommands()) == {*required, "experiment"}
     for name, argv in required.items():
         assert cli._parser().parse_args([name, *argv, "--no-progress"]).no_progress, name
