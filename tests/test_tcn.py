@@ -5,7 +5,9 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
+from flax import linen as nn
 
 from quadtcn import tcn
 from quadtcn.errors import ConfigError
@@ -106,33 +108,103 @@ def test_train_mode_updates_batch_stats_and_dropout_needs_rng():
     train = jax.jit(lambda v, x, k: net.apply(v, x, train=True, rng=k))
     y1, moved = train(variables, x, jax.random.PRNGKey(1))
     y2, _ = train(variables, x, jax.random.PRNGKey(2))
-    assert not np.allclose(moved["trunk"]["block_0"]["mean"], 0.0)
+    assert not np.allclose(moved["trunk"]["block_0"]["bn"]["mean"], 0.0)
     assert not np.allclose(y1, y2)
     with pytest.raises(ConfigError, match="rng"):
         net.apply(variables, x, train=True)
 
 
-def test_biases_right_before_batch_norm_get_no_gradient_in_training():
-    """Batch norm cancels the biases added just before it (each block's last convolution, its
-    projection and skip): their training gradient is exactly zero, every other parameter's is not."""
+def test_layers_right_before_batch_norm_have_no_bias_and_every_parameter_trains():
+    """Batch norm cancels a bias added just before it (each block's last convolution, its
+    projection and skip): with batch norm those layers have none, and every remaining parameter
+    gets a training gradient; without batch norm they have biases."""
     config = tcn.TCNConfig(widths=(4, 6, 6, 5), kernel_size=2, dilations=(1, 2), skip_every=2)
     net = tcn.TCN(config, IN_DIM, 2)
     variables = jax.jit(net.init)(jax.random.PRNGKey(0))
     x = inputs(12) * 3 + 1
 
-    def loss(params, train):
-        v = {**variables, "params": params}
-        return jnp.sum(jnp.sin(net.apply(v, x, train=train)[0]))
+    def pre_norm_layers(params):
+        return {f"{b}/{name}": layer for b, block in params["trunk"].items() for name, layer in block.items()
+                if name in ("conv_1", "proj", "skip")}
 
-    grads = jax.jit(jax.grad(loss), static_argnums=1)(variables["params"], True)
-    flat = {jax.tree_util.keystr(k): np.asarray(g) for k, g in jax.tree_util.tree_flatten_with_path(grads)[0]}
-    pre_norm = [k for k in flat if k.endswith("['bias']") and ("conv_1" in k or "proj" in k or "skip" in k)]
-    assert len(pre_norm) == 4 + 3 + 2  # last conv of 4 blocks, 3 width changes (3-4, 4-6, 6-5), skips into blocks 1 and 3
-    for k, g in flat.items():
-        assert (np.all(g == 0.0) if k in pre_norm else np.abs(g).max() > 0), k
-    # without batch norm (or in eval mode) those biases do matter, and get their gradient
-    eval_grads = jax.jit(jax.grad(loss), static_argnums=1)(variables["params"], False)
-    assert np.abs(eval_grads["trunk"]["block_0"]["conv_1"]["bias"]).max() > 0
+    layers = pre_norm_layers(variables["params"])
+    assert len(layers) == 4 + 3 + 2  # last conv of 4 blocks, 3 width changes (3-4, 4-6, 6-5), skips into blocks 1 and 3
+    assert all("bias" not in layer and "kernel" in layer for layer in layers.values())
+    assert all("bias" in block["conv_0"] for block in variables["params"]["trunk"].values())
+
+    def loss(params):
+        return jnp.sum(jnp.sin(net.apply({**variables, "params": params}, x, train=True)[0]))
+
+    grads = jax.jit(jax.grad(loss))(variables["params"])
+    for path, g in jax.tree_util.tree_flatten_with_path(grads)[0]:
+        assert np.abs(np.asarray(g)).max() > 0, jax.tree_util.keystr(path)
+    plain = tcn.TCN(dataclasses.replace(config, batch_norm=False), IN_DIM, 2)
+    plain_layers = pre_norm_layers(jax.eval_shape(plain.init, jax.random.PRNGKey(0))["params"])
+    assert len(plain_layers) == len(layers) and all("bias" in layer for layer in plain_layers.values())
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_extend_equals_full_evaluation_of_the_continued_sequence(config):
+    """extend after a shared (batch-1) past equals the last n positions of the full evaluation
+    of past + x_new, chains with further extends and steps, and from an empty cache equals apply."""
+    net = tcn.TCN(config, IN_DIM, 2)
+    variables = randomized_variables(net)
+    apply, extend, step = jax.jit(net.apply), jax.jit(net.extend), jax.jit(net.step)
+    futures = inputs(14, batch=3, seed=5)
+    for split in (3, 17):  # pasts shorter and longer than the largest ring buffer
+        past = inputs(split, batch=1, seed=2)
+        full = apply(variables, jnp.concatenate([jnp.broadcast_to(past, (3,) + past.shape[1:]), futures], axis=1))[0]
+        _, _, cache = jax.jit(net.warm)(variables, past)
+        y, cache = extend(variables, cache, futures[:, :6])
+        np.testing.assert_allclose(y, full[:, split:split + 6], atol=2e-5)
+        assert int(cache["t"]) == split + 6
+        y, cache = extend(variables, cache, futures[:, 6:11])
+        np.testing.assert_allclose(y, full[:, split + 6:split + 11], atol=2e-5)
+        for t in range(11, 14):
+            y, cache = step(variables, cache, futures[:, t])
+            np.testing.assert_allclose(y, full[:, split + t], atol=2e-5)
+    y, _ = extend(variables, net.init_cache(variables, 1), futures)
+    np.testing.assert_allclose(y, apply(variables, futures)[0], atol=2e-5)
+
+
+def test_block_and_trunk_compose_into_a_user_flax_model_that_trains():
+    """TemporalBlock and TCNTrunk inside a user's nn.Module: Adam steps lower the loss and move
+    the batch-norm statistics of both."""
+
+    class UserModel(nn.Module):
+        @nn.compact
+        def __call__(self, x, train: bool = False):
+            h = nn.Dense(5)(x)
+            h = tcn.TemporalBlock(6, kernel_size=2, dilations=(1, 2), name="block")(h, train=train)
+            h = tcn.TCNTrunk(tcn.TCNConfig(widths=(6, 4), kernel_size=3, dilations=(1,)), name="trunk")(h, train=train)
+            return nn.Dense(1)(h[:, -1])
+
+    model = UserModel()
+    x = inputs(10, batch=16)
+    target = jnp.sum(x[:, -3:, :1], axis=(1, 2))[:, None]
+    variables = model.init(jax.random.PRNGKey(0), x)
+    optimizer = optax.adam(1e-2)
+
+    def loss(params, stats):
+        y, updates = model.apply({"params": params, "batch_stats": stats}, x, train=True, mutable=["batch_stats"])
+        return jnp.mean((y - target) ** 2), updates["batch_stats"]
+
+    @jax.jit
+    def train_step(params, stats, opt_state):
+        (value, stats), grads = jax.value_and_grad(loss, has_aux=True)(params, stats)
+        updates, opt_state = optimizer.update(grads, opt_state)
+        return optax.apply_updates(params, updates), stats, opt_state, value
+
+    params, stats = variables["params"], variables["batch_stats"]
+    opt_state = optimizer.init(params)
+    first = None
+    for _ in range(20):
+        params, stats, opt_state, value = train_step(params, stats, opt_state)
+        first = value if first is None else first
+    assert float(loss(params, stats)[0]) < 0.7 * float(first)
+    for name in ("block", "trunk"):
+        moved = jax.tree.map(lambda a, b: bool(np.any(a != b)), stats[name], variables["batch_stats"][name])
+        assert all(jax.tree_util.tree_leaves(moved)), name
 
 
 def test_width_for_budget_hits_target():

@@ -1,8 +1,8 @@
 """LSTM-Hybrid after Mohajerin & Waslander (2019, arXiv 1806.00526).
 
 A small encoder maps the last ``context_steps`` normalised past states and commands to the LSTM's
-initial (h, c); the LSTM then steps over the future, reading [norm predicted state_j, norm u_{j+1}],
-and emits per-step rotor-thrust corrections (or additive accelerations) that drive the same
+initial (c, h); Flax's LSTM cell (``nn.OptimizedLSTMCell``) then steps over the future, reading
+[norm predicted state_j, norm u_{j+1}], and emits per-step rotor-thrust corrections (or additive accelerations) that drive the same
 rigid-body ``physics.step`` as the TCN hybrids. Always trained through the multi-step rollout.
 The output layer starts at zero, so an untrained model predicts like the nominal physics model.
 """
@@ -14,8 +14,10 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+from flax import linen as nn
 
-from .. import physics, tcn, vehicles
+from .. import physics, vehicles
+from ..conv import TORCH_INIT
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
@@ -68,46 +70,69 @@ class LSTMConfig:
             raise ConfigError("LSTMConfig: hidden, context_steps, encoder_hidden, substeps must be >= 1 and dt_s > 0")
 
 
+class LSTMNetwork(nn.Module):
+    """Encoder (past -> initial carry), Flax's LSTM cell and the zero-initialised output layer.
+
+    Submodules ``encoder_0``, ``encoder_1`` (``nn.Dense``, PyTorch-like init), ``cell``
+    (``nn.OptimizedLSTMCell``: one matmul per step for the four gates), ``out`` (``nn.Dense``,
+    zeros: an untrained model predicts like the nominal physics). ``__call__`` (init) runs all.
+    """
+
+    hidden: int
+    encoder_hidden: int
+    outputs: int
+
+    def setup(self):
+        self.encoder_0 = nn.Dense(self.encoder_hidden, kernel_init=TORCH_INIT)
+        self.encoder_1 = nn.Dense(2 * self.hidden, kernel_init=TORCH_INIT)
+        self.cell = nn.OptimizedLSTMCell(self.hidden)
+        self.out = nn.Dense(self.outputs, kernel_init=nn.initializers.zeros)
+
+    def initial(self, flat: jax.Array):
+        """Carry (c0, h0) [B, H] each (Flax's order) from the flattened context [B, context_steps * 16]."""
+        h0, c0 = jnp.split(self.encoder_1(jnp.tanh(self.encoder_0(flat))), 2, axis=-1)
+        return c0, jnp.tanh(h0)
+
+    def step(self, carry, x: jax.Array):
+        """One LSTM step: carry (c, h), x [B, 16] -> (new carry, output [B, outputs])."""
+        carry, h = self.cell(carry, x)
+        return carry, self.out(h)
+
+    def __call__(self, flat: jax.Array, x: jax.Array):
+        return self.step(self.initial(flat), x)
+
+
+def network(config: LSTMConfig) -> LSTMNetwork:
+    return LSTMNetwork(config.hidden, config.encoder_hidden, OUTPUTS[config.output])
+
+
 def init_lstm_params(key, config: LSTMConfig) -> dict:
-    """Encoder, LSTM cell and output layer parameters."""
-    h = config.hidden
-    cell = tcn.dense_spec(IN_DIM + h, 4 * h)
-    # forget-gate bias 1 (Jozefowicz et al. 2015): remember by default
-    cell["bias"] = jnp.zeros(4 * h).at[h:2 * h].set(1.0)
-    return tcn.materialize(key, {
-        "encoder_0": tcn.dense_spec(config.context_steps * IN_DIM, config.encoder_hidden),
-        "encoder_1": tcn.dense_spec(config.encoder_hidden, 2 * h),
-        "cell": cell,
-        "out": tcn.dense_spec(h, OUTPUTS[config.output], zero=True),
-    })
-
-
-def lstm_cell(p: dict, carry, x):
-    """One LSTM step: carry (h, c) [B, H] each, x [B, in] -> new carry."""
-    h, c = carry
-    gates = tcn.dense(p, jnp.concatenate([x, h], axis=-1))
-    i, f, g, o = jnp.split(gates, 4, axis=-1)
-    c = jax.nn.sigmoid(f) * c + jax.nn.sigmoid(i) * jnp.tanh(g)
-    return jax.nn.sigmoid(o) * jnp.tanh(c), c
+    """Encoder, LSTM cell and output layer parameters (``LSTMNetwork``'s)."""
+    example = (jnp.zeros((1, config.context_steps * IN_DIM)), jnp.zeros((1, IN_DIM)))
+    params = network(config).init(key, *example)["params"]
+    # forget-gate bias 1 (Jozefowicz et al. 2015): remember by default (the cell's bias lives in
+    # its recurrent gate layers, "hf" for the forget gate)
+    cell = dict(params["cell"])
+    cell["hf"] = {**cell["hf"], "bias": jnp.ones_like(cell["hf"]["bias"])}
+    return {**params, "cell": cell}
 
 
 def initial_carry(p: dict, batch: dict, norm: dict, config: LSTMConfig, view=lambda states: states):
-    """(h0, c0) [B, H] from the last context_steps normalised past states and commands; ``view``
+    """(c0, h0) [B, H] from the last context_steps normalised past states and commands; ``view``
     maps [B, T, 12] states to the frame the network sees."""
     x = common.step_inputs(view(batch["past_states"]), batch["past_commands"], norm)  # [B, P, 16]
     missing = config.context_steps - x.shape[1]
     if missing > 0:
         x = jnp.pad(x, ((0, 0), (missing, 0), (0, 0)))
     flat = x[:, -config.context_steps:].reshape(x.shape[0], -1)
-    z = jnp.tanh(tcn.dense(p["encoder_0"], flat))
-    h0, c0 = jnp.split(tcn.dense(p["encoder_1"], z), 2, axis=-1)
-    return jnp.tanh(h0), c0
+    return network(config).apply({"params": p}, flat, method=LSTMNetwork.initial)
 
 
 def make_model(config: LSTMConfig | None = None) -> Model:
     """The lstm_hybrid predictor."""
     config = config or LSTMConfig()
     component = "motor" if config.output == "thrust" else "accel_error"
+    net = network(config)
 
     def init(key, example_batch, *, norm=None):
         norm = common.as_norm(norm, example_batch)
@@ -123,8 +148,8 @@ def make_model(config: LSTMConfig | None = None) -> Model:
         def one_step(carry, inputs):
             (state, lstm_carry), (command, nominal) = carry, inputs
             x_t = common.step_inputs(view(state[:, None])[:, 0], command, net_norm)
-            lstm_carry = lstm_cell(p["cell"], lstm_carry, x_t)
-            thrusts, accel = actuation({component: tcn.dense(p["out"], lstm_carry[0])}, phys, nominal, config)
+            lstm_carry, out = net.apply({"params": p}, lstm_carry, x_t, method=LSTMNetwork.step)
+            thrusts, accel = actuation({component: out}, phys, nominal, config)
             nxt = batched_step(phys, state, thrusts, to_world(accel), config)
             return (nxt, lstm_carry), common.state_targets(nxt)
 
