@@ -165,6 +165,12 @@ def test_extend_equals_full_evaluation_of_the_continued_sequence(config):
             np.testing.assert_allclose(y, full[:, split + t], atol=2e-5)
     y, _ = extend(variables, net.init_cache(variables, 1), futures)
     np.testing.assert_allclose(y, apply(variables, futures)[0], atol=2e-5)
+    # forward and reverse mode through the new positions (what MPC over candidate futures needs)
+    cost = lambda z: jnp.sum(jnp.tanh(net.extend(variables, cache, z)[0]))  # noqa: E731
+    z = futures[:, :4]
+    forward = jax.jit(jax.jacfwd(cost))(z)
+    assert np.abs(np.asarray(forward)).max() > 0
+    np.testing.assert_allclose(forward, jax.jit(jax.grad(cost))(z), rtol=1e-4, atol=1e-6)
 
 
 def test_block_and_trunk_compose_into_a_user_flax_model_that_trains():
