@@ -14,10 +14,12 @@ positions in parallel with the ring's past as left context. Rings are time-major
 from __future__ import annotations
 
 import functools
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import linen as nn
+from flax.linen.dtypes import promote_dtype
 from jax import custom_batching
 
 # U(-1/sqrt(fan_in), 1/sqrt(fan_in)), PyTorch's conv/linear default; fan_in = k * c_in for a kernel.
@@ -192,11 +194,14 @@ class CausalConv(nn.Module):
     dilation: int = 1
     use_bias: bool = True
     kernel_init: nn.initializers.Initializer = TORCH_INIT
+    param_dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x: jax.Array, *, forward_mode: bool = False, decode: str | None = None, t=None):
-        kernel = self.param("kernel", self.kernel_init, (self.kernel_size, x.shape[-1], self.features))
-        bias = self.param("bias", nn.initializers.zeros, (self.features,)) if self.use_bias else None
+        shape = (self.kernel_size, x.shape[-1], self.features)
+        kernel = self.param("kernel", self.kernel_init, shape, self.param_dtype)
+        bias = self.param("bias", nn.initializers.zeros, (self.features,), self.param_dtype) if self.use_bias else None
+        x, kernel, bias = promote_dtype(x, kernel, bias)  # as nn.Dense: compute in the wider of input and params
         if decode in (None, "record"):
             if decode == "record":
                 self.put_variable("cache", "ring", tail_ring(x, ring_length(self.kernel_size, self.dilation),
