@@ -3,8 +3,9 @@
 A small encoder maps the last ``context_steps`` normalised past states and commands to the LSTM's
 initial (c, h); Flax's LSTM cell (``nn.OptimizedLSTMCell``) then steps over the future, reading
 [norm predicted state_j, norm u_{j+1}], and emits per-step rotor-thrust corrections (or additive
-accelerations) that drive the same rigid-body ``physics.step`` as the TCN hybrids. Always trained through the multi-step rollout.
-The output layer starts at zero, so an untrained model predicts like the nominal physics model.
+accelerations) that drive the same rigid-body ``physics.step`` as the TCN hybrids. Always trained
+through the multi-step rollout. The output layer starts at zero, so an untrained model predicts
+like the nominal physics model.
 """
 
 from __future__ import annotations
