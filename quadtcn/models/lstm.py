@@ -75,8 +75,9 @@ class LSTMNetwork(nn.Module):
     """Encoder (past -> initial carry), Flax's LSTM cell and the zero-initialised output layer.
 
     Submodules ``encoder_0``, ``encoder_1`` (``nn.Dense``, PyTorch-like init), ``cell``
-    (``nn.OptimizedLSTMCell``: one matmul per step for the four gates), ``out`` (``nn.Dense``,
-    zeros: an untrained model predicts like the nominal physics). ``__call__`` (init) runs all.
+    (``nn.OptimizedLSTMCell``: per step one matmul for the four gates' input weights and one for
+    their recurrent weights), ``out`` (``nn.Dense``, zeros: an untrained model predicts like the
+    nominal physics). ``__call__`` (init) runs all.
     """
 
     hidden: int
@@ -86,7 +87,14 @@ class LSTMNetwork(nn.Module):
     def setup(self):
         self.encoder_0 = nn.Dense(self.encoder_hidden, kernel_init=TORCH_INIT)
         self.encoder_1 = nn.Dense(2 * self.hidden, kernel_init=TORCH_INIT)
-        self.cell = nn.OptimizedLSTMCell(self.hidden)
+        # U(+-1/sqrt(16 + H)) on every gate weight: PyTorch-like over the joint [x, h] input of the
+        # gates, the initialisation LSTM-Hybrid's settings were chosen with (Flax's cell splits the
+        # weights into input [16, H] and recurrent [H, H] kernels, hence the two scales)
+        joint = IN_DIM + self.hidden
+        self.cell = nn.OptimizedLSTMCell(
+            self.hidden,
+            kernel_init=nn.initializers.variance_scaling(IN_DIM / (3.0 * joint), "fan_in", "uniform"),
+            recurrent_kernel_init=nn.initializers.variance_scaling(self.hidden / (3.0 * joint), "fan_in", "uniform"))
         self.out = nn.Dense(self.outputs, kernel_init=nn.initializers.zeros)
 
     def initial(self, flat: jax.Array):
