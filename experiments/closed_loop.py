@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, models, physics, saving, sim, windows
+from quadtcn import cascade, control, models, physics, saving, sim, windows
 from quadtcn.errors import ConfigError
 
 from . import common, configs
@@ -62,11 +62,11 @@ def flight_inputs(config: sim.SimConfig, index: int, samples: int, horizon: int)
     n = int(round(config.seconds / config.dt))
     key = jax.random.split(jax.random.PRNGKey(config.seed), config.n_flights)[index]
     k_ref, k_dist = jax.random.split(key)
-    ref = dict(sim.draw_reference(k_ref, config, n), exc_amp=jnp.zeros((2, 2)))
+    ref = dict(cascade.draw_reference(k_ref, config, n), exc_amp=jnp.zeros((2, 2)))
     dist = sim.draw_disturbances(k_dist, config, n)
     center = jnp.asarray(config.volume_center_m)
     times = config.dt * jnp.arange(samples + horizon + 1)
-    pos, vel, _, yaw, _, _ = jax.vmap(lambda t: sim.reference_at(ref, t, center))(times)
+    pos, vel, _, yaw, _, _ = jax.vmap(lambda t: cascade.reference_at(ref, t, center))(times)
     return Flight(ref=ref, dist=dist, pos=np.asarray(pos), vel=np.asarray(vel), yaw=np.asarray(yaw), center=center)
 
 
@@ -81,7 +81,7 @@ def plant_program(config: sim.SimConfig):
 
     def start(flight):
         dist = flight["dist"]
-        u0 = sim.thrust_to_command(nominal, jnp.full(4, nominal["mass"] * nominal["g"] / 4), resolution)
+        u0 = cascade.thrust_to_command(nominal, jnp.full(4, nominal["mass"] * nominal["g"] / 4), resolution)
         state0 = jnp.concatenate([jnp.zeros(2), jnp.asarray(flight["yaw"][0])[None], flight["pos"][0], jnp.zeros(3),
                                   flight["vel"][0]]).astype(jnp.float32)
         rotor0 = dist.battery0 * (1 + jnp.asarray(config.motor_mismatch)) * physics.motor_thrusts(truth, u0)
@@ -98,8 +98,8 @@ def plant_program(config: sim.SimConfig):
 
     @jax.jit
     def cascaded(measured, ref, t_prev, integrals):
-        ref_t = sim.reference_at(ref, t_prev, jnp.asarray(config.volume_center_m))
-        return sim.control(nominal, config, measured, ref_t, integrals, dt)
+        ref_t = cascade.reference_at(ref, t_prev, jnp.asarray(config.volume_center_m))
+        return cascade.control(nominal, config, measured, ref_t, integrals, dt)
 
     return start, advance, cascaded
 
