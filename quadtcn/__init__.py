@@ -36,6 +36,8 @@ _EXPORTS = {
     "Predictor": "predictor",
     "Vehicle": "vehicles",
 }
+# modules reachable as attributes (``quadtcn.control.make_mppi``), imported on first use
+_MODULES = ("control", "export", "ensemble", "identify", "physics", "recipes", "sim", "vehicles", "windows")
 __all__ = sorted(_EXPORTS)
 
 
@@ -44,8 +46,10 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
         globals()[name] = value
         return value
+    if name in _MODULES:
+        return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module 'quadtcn' has no attribute {name!r}")
 
 
 def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted(set(globals()) | set(_EXPORTS) | set(_MODULES))
