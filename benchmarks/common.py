@@ -12,6 +12,8 @@ import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -174,9 +176,29 @@ def synthetic_batch(batch: int, past: int = PAST_STEPS, future: int = FUTURE_STE
 
 
 def header() -> dict[str, Any]:
-    """Fields every benchmark JSON starts with."""
-    return {"machine": machine(), "device": device(), "date": datetime.datetime.now().isoformat(timespec="seconds"),
-            "load_average": load_average()}
+    """Fields every benchmark JSON starts with: the commit and the machine (``stamp`` adds the command)."""
+    return {"commit": git_commit(), "machine": machine(), "device": device(),
+            "date": datetime.datetime.now().isoformat(timespec="seconds"), "load_average": load_average()}
+
+
+def stamp(out: dict[str, Any], program: str, argv: list[str] | None) -> dict[str, Any]:
+    """``out`` with the program's name and the command line that ran it (``benchmarks.tables`` reads both)."""
+    args = sys.argv[1:] if argv is None else list(argv)
+    out.update(program=program, command=" ".join([f"python -m benchmarks.{program}", *args]))
+    return out
+
+
+def git_commit() -> str | None:
+    """The checkout's commit (with "+dirty" for uncommitted changes), or None outside git."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                                text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, timeout=10).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return (commit + ("+dirty" if dirty else "")) or None
 
 
 def window_header(past: int, future: int, quick: bool) -> dict[str, Any]:

@@ -74,6 +74,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, budget_s=args.budget)
     print(report(out))
+    common.stamp(out, "jacobian_rate", argv)
     common.write_json(args.json, out)
     return out
 

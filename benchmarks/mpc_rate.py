@@ -112,6 +112,7 @@ def main(argv=None) -> dict:
     out = run(common.comma_list(args.models), common.comma_list(args.ks, int), shared=shared, quick=args.quick,
               past=args.past, future=args.future)
     print(report(out))
+    common.stamp(out, "mpc_rate", argv)
     common.write_json(args.json, out)
     return out
 

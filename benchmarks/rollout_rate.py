@@ -85,6 +85,7 @@ def main(argv=None) -> dict:
     out = run(common.comma_list(args.batches, int), quick=args.quick, hybrids=common.comma_list(args.models),
               sizes=common.comma_list(args.sizes), future=args.future, past=args.past, budget_s=args.budget)
     print(report(out))
+    common.stamp(out, "rollout_rate", argv)
     common.write_json(args.json, out)
     return out
 

@@ -119,11 +119,18 @@ def main(argv=None) -> None:
     result = dict(common.header(), device=points[0]["device"], model=f"end2end_tcn size {options['size']}",
                   batch_size=options["batch_size"], members=args.members, shard=args.shard,
                   forced_cpu_devices=cpu, points=points)
-    print(f"{result['machine']}\n{result['device']}; {result['model']}, global batch {options['batch_size']}, "
-          f"K={args.members}, shard={args.shard}{' (forced host devices)' if cpu else ''}")
-    print(common.markdown_table(points, [("devices", "devices", "d"), ("samples_per_s", "samples/s", ".0f"),
-                                         ("speedup", "vs 1 device", ".2f")]))
+    print(f"{result['machine']}\n{report(result)}")
+    common.stamp(result, "scaling", argv)
     common.write_json(args.json, result)
+
+
+def report(out: dict) -> str:
+    """The run's setting and its table of samples/s per device count."""
+    forced = " (forced host devices)" if out.get("forced_cpu_devices") else ""
+    return (f"{out['device']}; {out['model']}, global batch {out['batch_size']}, K={out['members']}, "
+            f"shard={out['shard']}{forced}\n\n"
+            + common.markdown_table(out["points"], [("devices", "devices", "d"), ("samples_per_s", "samples/s", ".0f"),
+                                                    ("speedup", "vs 1 device", ".2f")]))
 
 
 if __name__ == "__main__":

@@ -126,6 +126,7 @@ def main(argv=None) -> dict:
               ensemble=common.comma_list(args.ensemble, int), past=args.past, future=args.future,
               matmul_n=args.matmul_n)
     print(report(out))
+    common.stamp(out, "train_rate", argv)
     common.write_json(args.json, out)
     return out
 

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, train_rate
+from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, tables, train_rate
 
 TINY_WINDOW = ["--past", "8", "--future", "4"]
 
@@ -47,6 +47,14 @@ def test_forward_rate_json(tmp_path, capsys):
     assert 0.5 < row["fraction_of_matmul"] / ratio_of_medians < 2.0
     assert row["batch256_gflops"] == pytest.approx(row["batch256_windows_per_s"] * row["flops_per_window"] / 1e9)
     assert "| tiny |" in capsys.readouterr().out  # the markdown table
+    # the README's tables are generated from this JSON: its command and commit head the section
+    assert out["program"] == "forward_rate" and out["command"].startswith("python -m benchmarks.forward_rate --sizes tiny")
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{tables.START}\nold\n{tables.END}\nafter\n")
+    assert tables.main([str(path), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert text.startswith("intro\n") and text.endswith("after\n") and "old" not in text
+    assert "### forward_rate" in text and out["command"] in text and "| tiny |" in text
 
 
 def test_rollout_rate_json(tmp_path, capsys):
