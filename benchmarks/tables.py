@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import statistics
 from pathlib import Path
 
 START, END = "<!-- tables -->", "<!-- /tables -->"
@@ -44,11 +45,47 @@ def replace_tables(readme: str, tables: str) -> str:
     return f"{head}{START}\n\n{tables}\n{END}{rest.split(END, 1)[1]}"
 
 
+# rate fields compared by --compare, per row list and the fields that key a row
+ROWS = {"sizes": ("name",), "ensemble": ("k",), "points": ("model", "size", "k", "shared_past")}
+RATES = ("batch1_hz_median", "batch256_windows_per_s", "fraction_of_matmul", "samples_per_s", "steps_per_s",
+         "windows_per_s")
+
+
+def compare(pairs: list[tuple[Path, Path]]) -> str:
+    """A markdown table of new / old for every rate of every row both files of a pair hold; with
+    several pairs (runs repeated old, new, old, new ...) the median of the per-pair ratios."""
+    ratios: dict[tuple, list[float]] = {}
+    for old_path, new_path in pairs:
+        old, new = json.loads(old_path.read_text()), json.loads(new_path.read_text())
+        for key, fields in ROWS.items():
+            before = {tuple(r.get(f) for f in fields): r for r in old.get(key) or []}
+            for row in new.get(key) or []:
+                ident = tuple(row.get(f) for f in fields)
+                if ident not in before:
+                    continue
+                for rate in RATES:
+                    a, b = before[ident].get(rate), row.get(rate)
+                    if a and b:
+                        ratios.setdefault((new.get("program"), key, ident, rate), []).append(b / a)
+    lines = ["| program | row | rate | new / old (median) | pairs |", "| --- | --- | --- | --- | --- |"]
+    for (program, key, ident, rate), values in ratios.items():
+        row = ", ".join(f"{f} {v}" for f, v in zip(ROWS[key], ident))
+        lines.append(f"| {program} | {row} | {rate} | {statistics.median(values):.2f} | {len(values)} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("json", nargs="+", type=Path, help="benchmark JSON files (their --json output)")
     p.add_argument("--readme", type=Path, help="rewrite the tables in this README (default: print them)")
+    p.add_argument("--compare", action="store_true",
+                   help="the JSON files are pairs OLD NEW [OLD NEW ...] of one program: print new / old per rate")
     args = p.parse_args(argv)
+    if args.compare:
+        if len(args.json) % 2:
+            raise SystemExit("error: --compare needs pairs of files: OLD NEW [OLD NEW ...]")
+        print(compare(list(zip(args.json[::2], args.json[1::2]))))
+        return 0
     tables = render(args.json)
     if args.readme is None:
         print(tables)

@@ -55,6 +55,10 @@ def test_forward_rate_json(tmp_path, capsys):
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("after\n") and "old" not in text
     assert "### forward_rate" in text and out["command"] in text and "| tiny |" in text
+    # --compare: a file against itself is 1.00 on every rate
+    assert tables.main([str(path), str(path), "--compare"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| forward_rate")]
+    assert rows and all("| 1.00 |" in line for line in rows)
 
 
 def test_rollout_rate_json(tmp_path, capsys):
