@@ -7,8 +7,8 @@ One control step is one jit-compiled ``quadtcn.control`` MPPI update: K candidat
 sequences over the model's horizon (P = 64, F = 90 at 100 Hz, commands held 2 steps), predicted
 and scored, the plan moved. Per (model, K): steps per second (1 / median), p50 and p99 latency over
 repeated steps after a compiling warm-up. ``--shared-past on`` computes the past once per step and
-shares it with the K candidates; no predictor implements it yet (it waits for ``TCN.extend``), so
-those points are skipped with a note. ``--quick``: fewer calls (about 2 s per point).
+shares it with the K candidates (End2End-TCN; other models have no shared-past predictor, so
+those points are skipped with a note). ``--quick``: fewer calls (about 2 s per point).
 """
 
 from __future__ import annotations
@@ -33,14 +33,10 @@ DT = 0.01
 
 
 def shared_past_predictor(model):
-    """The predictor computing the past once per control step, or None where the model has none yet.
-
-    Hook: End2End-TCN's past positions through ``TCN.warm`` then the K futures through
-    ``TCN.extend`` (and the stepped TCN of the hybrids) plug in here with the signature of
-    ``control.broadcast_past``.
-    """
-    del model
-    return None
+    """The predictor computing the past once per control step (``control.shared_past``: End2End-TCN's
+    past positions through ``TCN.warm``, the K futures through ``TCN.extend``), or None where the
+    model has none (its shared-past points would only repeat the plain ones)."""
+    return control.shared_past(model) if control.has_shared_past(model) else None
 
 
 def model_and_variables(spec: str, past: int, future: int):
@@ -82,7 +78,8 @@ def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past
         for mode in shared:
             predict = control.broadcast_past(model) if mode == "off" else shared_past_predictor(model)
             if predict is None:
-                out["notes"].append(f"{spec}: no shared-past predictor yet (waits for TCN.extend); skipped")
+                out["notes"].append(f"{spec}: no shared-past predictor (its rollout reads the past only through "
+                                    f"its initial state); skipped")
                 continue
             for k in ks:
                 row = {"model": name, "size": size, "k": k, "shared_past": mode == "on"}
@@ -106,7 +103,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--ks", default=",".join(map(str, KS)), help="comma-separated candidate counts K")
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated name or name@size")
     parser.add_argument("--shared-past", choices=("off", "on", "both"), default="off",
-                        help="share the past's computation among the K candidates (on: none implemented yet)")
+                        help="share the past's computation among the K candidates (End2End-TCN; both: measure each)")
     args = parser.parse_args(argv)
     shared = ("off", "on") if args.shared_past == "both" else (args.shared_past,)
     out = run(common.comma_list(args.models), common.comma_list(args.ks, int), shared=shared, quick=args.quick,

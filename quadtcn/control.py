@@ -9,9 +9,8 @@ The predictor is any function ``(variables, past_states [P, 12], past_commands [
 future_commands [K, F, 4]) -> (mean [K, F, 6], spread [K, F, 6] or None)`` (SI units: body rate
 rad/s, velocity m/s): one past shared by K candidate futures. ``broadcast_past`` builds it from a
 Model by copying the past to K windows and calling the model's batched predict; ``ensemble_past``
-does the same for stacked ensemble variables and returns the member spread. A predictor that
-computes the shared past once (End2End-TCN's past positions, the stepped TCN of the hybrids) plugs
-in with the same signature.
+does the same for stacked ensemble variables and returns the member spread; ``shared_past``
+computes End2End-TCN's past positions once per call instead of K times (same signature).
 
 Attitude along a candidate is integrated from the predicted body rates with the exact Euler
 kinematics (``physics.euler_rates``, forward Euler at the model's dt); position integrates the
@@ -29,6 +28,7 @@ import jax.numpy as jnp
 
 from . import physics, vehicles, windows
 from .errors import ConfigError
+from .models import end2end
 from .models.base import Model, Variables
 
 PredictFn = Callable[[Variables, jax.Array, jax.Array, jax.Array], tuple[jax.Array, "jax.Array | None"]]
@@ -121,9 +121,9 @@ def broadcast_past(model: Model) -> PredictFn:
     return predict
 
 
-def ensemble_past(model: Model) -> PredictFn:
-    """``broadcast_past`` over stacked ensemble variables (leading member axis): (mean, std over members)."""
-    single = broadcast_past(model)
+def over_members(single: PredictFn) -> PredictFn:
+    """A predictor over stacked ensemble variables (leading member axis) from a one-member one:
+    (mean, std over members), the members vmapped."""
 
     def predict(stacked, past_states, past_commands, future_commands):
         preds = jax.vmap(lambda v: single(v, past_states, past_commands, future_commands)[0])(stacked)
@@ -132,12 +132,38 @@ def ensemble_past(model: Model) -> PredictFn:
     return predict
 
 
-def predictor_fn(model: Model, members: int) -> PredictFn:
-    """``ensemble_past`` for an ensemble of ``members`` > 1, else ``broadcast_past`` of the one member
-    (stacked variables with a member axis of 1 are accepted and squeezed)."""
+def ensemble_past(model: Model) -> PredictFn:
+    """``broadcast_past`` over stacked ensemble variables (leading member axis): (mean, std over members)."""
+    return over_members(broadcast_past(model))
+
+
+def has_shared_past(model: Model) -> bool:
+    """Whether ``shared_past`` computes ``model``'s past once (End2End-TCN) rather than per candidate."""
+    return model.name == "end2end_tcn" and isinstance(model.config, end2end.End2EndConfig)
+
+
+def shared_past(model: Model) -> PredictFn:
+    """The predictor (signature of ``broadcast_past``) that evaluates the shared past once per call.
+
+    End2End-TCN: its network's P past positions run once (batch 1, ``TCN.warm``) and the K candidate
+    futures continue from them (``TCN.extend``, ``end2end.shared_past_apply``); the prediction equals
+    ``broadcast_past``'s up to float rounding. Other models fall back to ``broadcast_past``: the
+    physics, LSTM and hybrid rollouts read the past only through their initial state (and the
+    hybrids' network over it), so there is little to share.
+    """
+    if not has_shared_past(model):
+        return broadcast_past(model)
+    fn = end2end.shared_past_apply(model.config)
+    return lambda variables, *window: (fn(variables, *window), None)
+
+
+def predictor_fn(model: Model, members: int, *, shared: bool = True) -> PredictFn:
+    """The predictor of ``model``'s ``members`` (> 1: mean and member spread, vmapped over the
+    stacked variables; 1: the one member, a member axis of 1 accepted and squeezed). shared:
+    ``shared_past`` where the model supports it, else ``broadcast_past``."""
+    single = shared_past(model) if shared else broadcast_past(model)
     if members > 1:
-        return ensemble_past(model)
-    single = broadcast_past(model)
+        return over_members(single)
     return lambda stacked, *args: single(jax.tree.map(lambda x: x[0], stacked), *args)
 
 
@@ -273,12 +299,13 @@ def reference_window(pos: jax.Array, vel: jax.Array, yaw: jax.Array) -> Referenc
 
 
 def for_predictor(predictor: Any, config: MPPIConfig | None = None, *, vehicle: vehicles.Vehicle | None = None,
-                  **overrides) -> tuple[MPPI, Variables]:
+                  shared_past: bool = True, **overrides) -> tuple[MPPI, Variables]:
     """(MPPI, variables for its ``step``) for a loaded ``quadtcn.saving.Predictor``.
 
     The horizon is the model's future_steps and dt its sample interval (model.json); the vehicle is
-    the model's (or ``vehicle``); an ensemble gets the risk-aware cost. ``overrides`` replace fields
-    of ``config`` (default ``MPPIConfig()``).
+    the model's (or ``vehicle``); an ensemble gets the risk-aware cost. shared_past: compute the past
+    once per step where the model supports it (``shared_past``; same commands up to rounding).
+    ``overrides`` replace fields of ``config`` (default ``MPPIConfig()``).
     """
     meta = predictor.metadata
     vehicle = vehicle or predictor.vehicle
@@ -287,5 +314,5 @@ def for_predictor(predictor: Any, config: MPPIConfig | None = None, *, vehicle: 
     if meta.get("future_steps") is None or meta.get("dt") is None:
         raise ConfigError(f"control.for_predictor: {predictor.model.name}'s model.json has no future_steps or dt")
     config = dataclasses.replace(config or MPPIConfig(), horizon=int(meta["future_steps"]), **overrides)
-    fn = predictor_fn(predictor.model, predictor.members)
+    fn = predictor_fn(predictor.model, predictor.members, shared=shared_past)
     return make_mppi(fn, config, vehicle, float(meta["dt"])), predictor.variables

@@ -118,7 +118,7 @@ def test_mpc_rate_json(tmp_path, capsys):
     rows = out["points"]
     assert [(r["model"], r["size"], r["k"], r["shared_past"]) for r in rows] == [
         ("physics", None, 4, False), ("physics", None, 8, False), ("end2end_tcn", "tiny", 4, False),
-        ("end2end_tcn", "tiny", 8, False)]
+        ("end2end_tcn", "tiny", 8, False), ("end2end_tcn", "tiny", 4, True), ("end2end_tcn", "tiny", 8, True)]
     assert all(positive(r["steps_per_s"]) and r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)
-    assert len(out["notes"]) == 2  # shared past: not implemented yet, said so per model
+    assert len(out["notes"]) == 1 and out["notes"][0].startswith("physics")  # physics has no shared past
     assert "| end2end_tcn | tiny | 8 |" in capsys.readouterr().out

@@ -1,5 +1,6 @@
 """MPPI (quadtcn.control) on toy predictors with known optima; the closed-loop experiment end to end."""
 
+import dataclasses
 import json
 
 import jax
@@ -118,6 +119,61 @@ def test_broadcast_past_equals_one_window_per_candidate():
     for k in range(3):
         one = windows.make_batch(past_s, past_u, futures[k])
         np.testing.assert_allclose(mean[k], model.predict(variables, one)[0], atol=1e-5)
+
+
+def random_variables(variables, seed=0):
+    """``variables`` with every parameter and batch-norm statistic randomised (the linear head and
+    anchor gates away from their zero start, running variances positive)."""
+    leaves, tree = jax.tree.flatten({"params": variables["params"], "batch_stats": variables["batch_stats"]})
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    noisy = [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
+    out = jax.tree.unflatten(tree, noisy)
+    out["batch_stats"] = jax.tree.map(jnp.abs, out["batch_stats"])  # means may be negative; abs keeps var > 0
+    return dict(variables, **out)
+
+
+def random_window(k=8, seed=1):
+    r = np.random.default_rng(seed)
+    past_s = r.normal(size=(P, 12)).astype(np.float32)
+    past_s[:, 2] = 2.5 + 0.1 * r.normal(size=P)  # a heading far from 0: the heading frame rotates
+    past_u = (HOVER + 0.1 * (HI - LO) * r.normal(size=(P, 4))).astype(np.float32)
+    futures = (HOVER + 0.1 * (HI - LO) * r.normal(size=(k, F, 4))).astype(np.float32)
+    return jnp.asarray(past_s), jnp.asarray(past_u), jnp.asarray(futures)
+
+
+@pytest.mark.parametrize("sg", [False, True])
+def test_shared_past_equals_the_batched_prediction(sg):
+    config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), sg=sg, sg_join=1 if sg else 0)
+    model = models.build("end2end_tcn", config)
+    flights = [build_flight(40, DT, 0, "f0")]
+    batch = windows.gather(windows.make_windows(flights, windows.WindowSpec(P, F)), np.arange(2))
+    variables = random_variables(model.init(jax.random.PRNGKey(0), batch, norm=windows.fit_normalization(flights)))
+    window = random_window()
+    assert control.has_shared_past(model)
+    plain, none = jax.jit(control.broadcast_past(model))(variables, *window)
+    shared, spread = jax.jit(control.shared_past(model))(variables, *window)
+    assert none is None and spread is None and shared.shape == (8, F, 6)
+    assert float(jnp.std(plain[:, :, 3:])) > 1e-2  # the candidates' predictions differ: a real comparison
+    np.testing.assert_allclose(shared, plain, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(plain))))
+    # ensembles: members vmapped, same mean and spread
+    stacked = ensemble.stack([variables, random_variables(variables, seed=3)])
+    plain2 = control.predictor_fn(model, 2, shared=False)(stacked, *window)
+    shared2 = control.predictor_fn(model, 2)(stacked, *window)
+    for a, b in zip(shared2, plain2):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
+    # one MPPI step: the same command either way
+    mppi_config = control.MPPIConfig(samples=8, horizon=F, hold=2)
+    commands = []
+    for predict in (control.broadcast_past(model), control.shared_past(model)):
+        mppi = control.make_mppi(predict, mppi_config, VEHICLE, DT)
+        u, _, _ = mppi.step(variables, mppi.init(jax.random.PRNGKey(2)), window[0], window[1], climb_reference(0.5))
+        commands.append(np.asarray(u))
+    np.testing.assert_allclose(commands[1], commands[0], rtol=1e-5)
+    toy = toy_model()  # other models fall back to the copied past
+    assert not control.has_shared_past(toy)
+    toy_variables = toy.init(None, None)
+    np.testing.assert_array_equal(control.shared_past(toy)(toy_variables, *window)[0],
+                                  control.broadcast_past(toy)(toy_variables, *window)[0])
 
 
 def test_config_is_checked():

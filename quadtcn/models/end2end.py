@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from .. import tcn
+from .. import tcn, windows
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
@@ -177,6 +177,69 @@ def anchor(config: End2EndConfig, net: jax.Array, last: jax.Array, params: dict)
     return last + gain[None] * delta
 
 
+def _stage_variables(variables: dict, i: int) -> dict:
+    return {"params": variables["params"][f"stage_{i}"], "batch_stats": variables["batch_stats"][f"stage_{i}"]}
+
+
+def _prepare(config: End2EndConfig, variables: dict, batch: dict):
+    """(x [B, P+F, 16] normalised network input, norm in the network's frame, the batch in that
+    frame, the world-frame last state [B, 12])."""
+    common.require_keys(batch, ("inputs", "future_commands", "last_state"), "end2end_tcn")
+    norm, world_last = variables["consts"]["norm"], jnp.asarray(batch["last_state"], jnp.float32)
+    if config.frame == "heading":
+        batch, norm = frames.batch_to_heading(batch), frames.heading_norm(norm)
+    return normalized_inputs(batch, norm), norm, batch, world_last
+
+
+def _sg_inputs(x: jax.Array, horizon: int):
+    """(first network's input: future positions zeroed, future commands [B, P+F, 4]: past positions zeroed)."""
+    is_future = (jnp.arange(x.shape[1]) >= x.shape[1] - horizon)[None, :, None]
+    return jnp.where(is_future, 0.0, x), jnp.where(is_future, x[..., 12:], 0.0)
+
+
+def _networks_full(config, nets, variables, x, horizon, *, train, rng):
+    """([B, F, 6] network output at the future positions, new batch stats): every position evaluated."""
+    rngs = jax.random.split(rng, len(nets)) if rng is not None else [None] * len(nets)
+    stage = lambda i, h: nets[i].apply(_stage_variables(variables, i), h, train=train, rng=rngs[i])  # noqa: E731
+    if config.sg:
+        first_in, future_commands = _sg_inputs(x, horizon)
+        h, stats0 = stage(0, first_in)
+        out, stats1 = stage(1, jnp.concatenate([h, future_commands], axis=-1))
+        return out[:, -horizon:], {"stage_0": stats0, "stage_1": stats1}
+    out, stats0 = stage(0, x)
+    return out[:, -horizon:], {"stage_0": stats0}
+
+
+def _networks_shared(config, nets, variables, x, horizon):
+    """[B, F, 6] network output at the future positions, eval mode, for rows sharing one past
+    (x[:, :P] equal in every row): the past positions once (batch 1, ``TCN.warm``), the future
+    ones per row after them (``TCN.extend``)."""
+    past = x.shape[1] - horizon
+    if config.sg:
+        # the first network sees no future command, so all of it is shared
+        first_in, future_commands = _sg_inputs(x, horizon)
+        h, _ = nets[0].apply(_stage_variables(variables, 0), first_in[:1])
+        x = jnp.concatenate([jnp.broadcast_to(h, (x.shape[0],) + h.shape[1:]), future_commands], axis=-1)
+    last = len(nets) - 1
+    _, _, cache = nets[last].warm(_stage_variables(variables, last), x[:1, :past])
+    return nets[last].extend(_stage_variables(variables, last), cache, x[:, past:])[0]
+
+
+def _finish(config, variables, net_out, x, norm, batch, world_last):
+    """[B, F, 6] SI prediction (world frame) from the network output at the future positions."""
+    horizon = net_out.shape[1]
+    pred = net_out
+    if config.linear_head:
+        pred = pred + jnp.einsum("bfd,fdo->bfo", linear_features(x, horizon), variables["params"]["linear_head"])
+    if config.anchored:
+        last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
+        pred = anchor(config, pred, last, variables["params"])
+    pred = common.denormalize_targets(pred, norm)
+    if config.frame == "heading":
+        pred = frames.velocity_to_world(pred, world_last)
+    return pred
+
+
 def make_model(config: End2EndConfig | None = None) -> Model:
     """The End2End-TCN predictor for ``config`` (default: Table II's 8-block size)."""
     config = config or End2EndConfig()
@@ -198,39 +261,36 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         return common.make_variables(params, stats, {"norm": norm})
 
     def apply(variables, batch, *, train=False, rng=None):
-        common.require_keys(batch, ("inputs", "future_commands", "last_state"), "end2end_tcn")
-        norm = variables["consts"]["norm"]
-        world_last = jnp.asarray(batch["last_state"], jnp.float32)
-        if config.frame == "heading":
-            batch, norm = frames.batch_to_heading(batch), frames.heading_norm(norm)
-        x = normalized_inputs(batch, norm)
+        x, norm, framed, world_last = _prepare(config, variables, batch)
         horizon = batch["future_commands"].shape[1]
-        rngs = jax.random.split(rng, len(nets)) if rng is not None else [None] * len(nets)
-        stage = lambda i, h: nets[i].apply(  # noqa: E731
-            {"params": variables["params"][f"stage_{i}"], "batch_stats": variables["batch_stats"][f"stage_{i}"]},
-            h, train=train, rng=rngs[i])
-        if config.sg:
-            past = x.shape[1] - horizon
-            is_future = (jnp.arange(x.shape[1]) >= past)[None, :, None]
-            first_in = jnp.where(is_future, 0.0, x)
-            h, stats0 = stage(0, first_in)
-            future_commands = jnp.where(is_future, x[..., 12:], 0.0)
-            out, stats1 = stage(1, jnp.concatenate([h, future_commands], axis=-1))
-            new_stats = {"stage_0": stats0, "stage_1": stats1}
-        else:
-            out, stats0 = stage(0, x)
-            new_stats = {"stage_0": stats0}
-        pred = out[:, -horizon:]
-        if config.linear_head:
-            pred = pred + jnp.einsum("bfd,fdo->bfo", linear_features(x, horizon), variables["params"]["linear_head"])
-        if config.anchored:
-            last = common.normalize_targets(common.state_targets(batch["last_state"]), norm)
-            pred = anchor(config, pred, last, variables["params"])
+        out, new_stats = _networks_full(config, nets, variables, x, horizon, train=train, rng=rng)
         if not train:
             new_stats = variables["batch_stats"]
-        pred = common.denormalize_targets(pred, norm)
-        if config.frame == "heading":
-            pred = frames.velocity_to_world(pred, world_last)
-        return pred, new_stats
+        return _finish(config, variables, out, x, norm, framed, world_last), new_stats
 
     return Model("end2end_tcn", config, init, apply)
+
+
+def shared_past_apply(config: End2EndConfig | None = None):
+    """``fn(variables, past_states [P, 12], past_commands [P, 4], future_commands [K, F, 4]) ->
+    [K, F, 6]``: End2End-TCN's eval-mode prediction (body rate rad/s, world velocity m/s at
+    t0+1 .. t0+F) of K candidate futures after ONE shared past (SI units, as ``make_model``).
+
+    The network's past positions are evaluated once (batch 1) and the K futures continue their
+    convolution caches (``tcn.TCN.extend``), so the past's work is not repeated K times; equal to
+    ``make_model(config).predict`` of the K windows up to float rounding. Traceable (jit it).
+    """
+    config = config or End2EndConfig()
+    nets = networks(config)
+
+    def fn(variables, past_states, past_commands, future_commands):
+        k = future_commands.shape[0]
+        # the cheap elementwise parts (frame, normalisation, linear head, anchoring) run on the K
+        # windows through the model's own code; only the networks' past positions are shared
+        batch = windows.make_batch(jnp.broadcast_to(past_states, (k,) + past_states.shape),
+                                   jnp.broadcast_to(past_commands, (k,) + past_commands.shape), future_commands)
+        x, norm, framed, world_last = _prepare(config, variables, batch)
+        out = _networks_shared(config, nets, variables, x, future_commands.shape[1])
+        return _finish(config, variables, out, x, norm, framed, world_last)
+
+    return fn
