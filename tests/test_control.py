@@ -196,8 +196,9 @@ def test_correlated_noise_has_unit_variance_and_the_asked_correlation():
 def test_closed_loop_experiment(tmp_path, monkeypatch):
     monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path / "cache"))
     out = tmp_path / "cl"
-    assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "8",
-                             "--future", "10"]) == 0
+    # the smallest run that still flies every controller: K = 4, 0.2 s (10 MPPI steps), P = 4, F = 6
+    assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "4",
+                             "--future", "6", "--seconds", "0.2", "--samples", "4"]) == 0
     record = json.loads((out / "results.json").read_text())
     assert record["experiment"] == "closed_loop" and "provenance" in record and "dataset" in record
     assert set(record["controllers"]) == {"cascaded", "mppi_physics", "mppi_end2end_tcn"}
