@@ -105,7 +105,7 @@ def test_integrate_path_position_and_yaw():
     np.testing.assert_allclose(euler[..., :2], 0.0, atol=1e-7)
 
 
-def test_broadcast_past_equals_one_window_per_candidate():
+def test_broadcast_past_equals_one_window_per_candidate(quick_compiles):
     flights = [build_flight(60, DT, 0, "f0")]
     spec = windows.WindowSpec(P, F)
     w = windows.make_windows(flights, spec)
@@ -142,7 +142,7 @@ def random_window(k=8, seed=1):
 
 
 @pytest.mark.parametrize("sg", [False, True])
-def test_shared_past_equals_the_batched_prediction(sg):
+def test_shared_past_equals_the_batched_prediction(sg, quick_compiles):
     config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), sg=sg, sg_join=1 if sg else 0)
     model = models.build("end2end_tcn", config)
     flights = [build_flight(40, DT, 0, "f0")]
@@ -193,8 +193,9 @@ def test_correlated_noise_has_unit_variance_and_the_asked_correlation():
     np.testing.assert_allclose(np.asarray(control.noise_filter(4, 0.0)), np.eye(4))
 
 
-def test_closed_loop_experiment(tmp_path, monkeypatch):
-    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path / "cache"))
+def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_compiles):
+    # the test budget's built-in flights, shared with tests/test_experiments.py's cache in one session
+    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path_factory.getbasetemp() / "sim-cache"))
     out = tmp_path / "cl"
     # the smallest run that still flies every controller: K = 4, 0.2 s (10 MPPI steps), P = 4, F = 6
     assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "4",
