@@ -67,6 +67,24 @@ def ranks(record: dict, model: str = "end2end_tcn") -> str:
     return f"{model} rank: " + "; ".join(parts)
 
 
+CONTROLLER_COLUMNS = (("position_rmse_m", "position RMSE m", ".3f"), ("max_error_m", "max error m", ".3f"),
+                      ("saturated_fraction", "saturated", ".3f"), ("crashes", "crashes", "d"),
+                      ("ms_per_step", "ms per step", ".1f"))
+
+
+def controller_table(record: dict) -> list[str]:
+    """A closed-loop run's table: one row per controller, plus each predictor's velocity MSE at the
+    last step ahead along the flights it flew (where recorded)."""
+    heads = [title for _, title, _ in CONTROLLER_COLUMNS] + ["velocity MSE at F along its flights"]
+    lines = ["| controller | " + " | ".join(heads) + " |", "|" + "---|" * (len(heads) + 1)]
+    for name, row in record["controllers"].items():
+        cells = [format(row[key], spec) if row.get(key) is not None else "-" for key, _, spec in CONTROLLER_COLUMNS]
+        along = row.get("prediction_mse_velocity")
+        cells.append(f"{along[-1]:.4g}" if along else "-")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def run_section(run_dir) -> str:
     record = load_run(run_dir)
     prov, data = record.get("provenance") or {}, record["dataset"]
@@ -86,6 +104,8 @@ def run_section(run_dir) -> str:
         lines.append(f"- vehicle: {record['vehicle']['name']}; least squares R^2 "
                      + ", ".join(f"{k} {v:.3f}" for k, v in (ident.get("r2") or {}).items())
                      + f"; motor delay {ident.get('delay_steps')} samples, lag {ident.get('tau_s')} s")
+    if "controllers" in record:
+        return "\n".join(lines + ["", *controller_table(record)]) + "\n"
     lines += ["", metrics.markdown_table(record["models"], dt=data["dt"], extra_columns=("params", "train_seconds"))]
     checks = hold_checks(record)
     if checks:

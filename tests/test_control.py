@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import build_flight
-from experiments import closed_loop
+from experiments import closed_loop, report
 from quadtcn import control, ensemble, models, vehicles, windows
 from quadtcn.models.base import Model
 
@@ -214,6 +214,11 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     assert record["controllers"]["cascaded"]["crashes"] == 0
     assert record["controllers"]["cascaded"]["position_rmse_m"] < 0.5
     assert (out / "closed_loop.png").stat().st_size > 0 and (out / "models" / "end2end_tcn").is_dir()
+    # docs/results.md's closed-loop table comes from this results.json
+    assert report.main([str(out), "--out", str(tmp_path / "results.md")]) == 0
+    text = (tmp_path / "results.md").read_text()
+    assert "| controller | position RMSE m" in text and "| mppi_end2end_tcn |" in text
+    assert record["provenance"]["command"] in text
 
 
 def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_path):
