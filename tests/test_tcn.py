@@ -17,6 +17,7 @@ CONFIGS = [
     tcn.TCNConfig(widths=(5, 5, 8, 8), kernel_size=3, dilations=(1, 3), batch_norm=False, skip_every=0),
 ]
 IN_DIM = 3
+pytestmark = pytest.mark.usefixtures("quick_compiles")  # tiny nets: compiling, not running, takes the time
 
 
 def randomized_variables(net: tcn.TCN, seed: int = 0):
