@@ -12,6 +12,8 @@ import pytest
 from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, tables, train_rate
 
 TINY_WINDOW = ["--past", "8", "--future", "4"]
+# tiny settings: compiling, not running, takes the time (the tests check the programs, not the speed)
+pytestmark = pytest.mark.usefixtures("quick_compiles")
 
 
 def positive(x) -> bool:
