@@ -20,6 +20,7 @@ from quadtcn.models import end2end
 from quadtcn.models.base import Model
 
 P, F = 6, 4
+pytestmark = pytest.mark.usefixtures("quick_compiles")  # tiny models trained a few steps
 
 
 # ----------------------------------------------------------------------------- stand-in model
