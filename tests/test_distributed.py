@@ -32,6 +32,8 @@ OPTIONS = dict(batch_size=16, learning_rate=1e-2, schedule="constant", max_steps
 BATCH_SEEDS, MEMBER_SEEDS = (0, 1), (0, 1, 2, 3)
 INTERRUPT_AT = 5  # the interrupted 4-device run stops after this step (last checkpoint: step 4)
 TIMEOUT_S = 120  # a hung subprocess fails the test instead of blocking CI
+# Tiny fits: compiling, not running, takes the time; the workers compile the same way (see _main).
+pytestmark = pytest.mark.usefixtures("quick_compiles")
 
 
 class Interrupt(Exception):
@@ -96,6 +98,7 @@ def _process_worker(out: Path, port: int, process_id: int) -> None:
 def _main(argv: list[str]) -> None:
     mode, out = argv[0], Path(argv[1])
     jax.config.update("jax_num_cpu_devices", 4 if mode == "devices" else 2)
+    jax.config.update("jax_disable_most_optimizations", True)  # as the quick_compiles fixture on the pytest side
     if mode == "devices":
         _devices_worker(out)
     else:
