@@ -1,5 +1,6 @@
 """Export: the jax.export artifact and the ONNX file reproduce the saved model's predictions."""
 
+import dataclasses
 import json
 
 import jax
@@ -20,8 +21,8 @@ def data():
                          windows.fit_normalization(flights[:1]))
 
 
-def saved(tmp_path, data, name: str, members: int = 1):
-    config = models.default_config(name, size="tiny")
+def saved(tmp_path, data, name: str, members: int = 1, **config_overrides):
+    config = dataclasses.replace(models.default_config(name, size="tiny"), **config_overrides)
     model = models.build(name, config)
     example = windows.gather(data.train, np.arange(4))
     stacked = ensemble.stack([model.init(jax.random.PRNGKey(s), example, norm=data.norm) for s in range(members)])
@@ -67,7 +68,8 @@ def test_physics_exports_and_wrong_shapes_are_refused(tmp_path, data):
 
 
 def test_tcn_hybrid_gets_the_jax_artifact_and_a_reason_for_no_onnx(tmp_path, data):
-    path = saved(tmp_path, data, "motor_hybrid")
+    # one block of two layers: jax2onnx's time grows with the square of the rollout body's size
+    path = saved(tmp_path, data, "motor_hybrid", blocks=1, dilations=(1, 2))
     result = export.export(path, tmp_path / "out", batch=B)
     batch, inputs = arrays(data)
     mean, _ = export.load_jax(tmp_path / "out")(*inputs)
