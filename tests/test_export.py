@@ -68,8 +68,8 @@ def test_physics_exports_and_wrong_shapes_are_refused(tmp_path, data):
 
 
 def test_tcn_hybrid_gets_the_jax_artifact_and_a_reason_for_no_onnx(tmp_path, data):
-    # one block of two layers: jax2onnx's time grows with the square of the rollout body's size
-    path = saved(tmp_path, data, "motor_hybrid", blocks=1, dilations=(1, 2))
+    # a one-block TCN with two-tap kernels: jax2onnx's time grows with the square of the rollout body's size
+    path = saved(tmp_path, data, "motor_hybrid", blocks=1, dilations=(1,), kernel_size=2)
     result = export.export(path, tmp_path / "out", batch=B)
     batch, inputs = arrays(data)
     mean, _ = export.load_jax(tmp_path / "out")(*inputs)
