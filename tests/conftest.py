@@ -47,10 +47,10 @@ def terminal_sigint():
     signal.signal(signal.SIGINT, previous)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session", autouse=True)
 def quick_compiles():
-    """Compile with little optimisation (``jax_disable_most_optimizations``) for a module of tests on
-    tiny configs that train a few steps: there compiling, not running, takes most of the time."""
+    """Compile with little optimisation (``jax_disable_most_optimizations``) in every test: the tests
+    run tiny configs for a few steps, where compiling, not running, takes most of the time."""
     import jax
 
     previous = jax.config.read("jax_disable_most_optimizations")
