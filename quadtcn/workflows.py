@@ -132,7 +132,7 @@ def vehicle_errors(vehicle, test: windows.Windows, norm: dict) -> dict[str, tupl
 def identify_vehicle(dataset: Dataset, split: windows.Split, given) -> "identify.Fit":
     """Stage 1 of identification (``identify.least_squares``) on the training flights of ``split``,
     starting from ``given`` (a Vehicle, preset name or TOML path)."""
-    from . import identify, vehicles
+    from . import identify
 
     by_name = {f.name: f for f in dataset.flights}
     return identify.least_squares([by_name[n] for n in split.train], vehicles.resolve(given), dataset.dt)
@@ -369,7 +369,7 @@ def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = Fals
                    progress: bool = True) -> Evaluation:
     """The MSE per horizon step of the saved model in ``model_dir`` on ``data`` (``saved_model_windows``);
     with ``json_path`` the record is also written there as JSON."""
-    from . import io, metrics
+    from . import metrics
     from .evaluate import summarize
 
     saved = saved_model_windows(model_dir, data=data, test_only=test_only, column_map=column_map, stride=stride,
@@ -406,8 +406,6 @@ def write_predictions(model_dir, out, *, data: str | None = None, test_only: boo
     spread (member std) for ensembles; plus columns and dt.
     """
     import numpy as np
-
-    from . import io
 
     saved = saved_model_windows(model_dir, data=data, test_only=test_only, column_map=column_map, stride=stride)
     test = saved.windows

@@ -24,6 +24,17 @@ def build_flight(n: int = 200, dt: float = 0.01, seed: int = 0, name: str = "fli
     return from_table(name, random_table(n, dt, seed))
 
 
+def tiny_fit_data(past: int, future: int):
+    """FitData of windows (past, future) from two short random flights: train on one, validate on
+    the other, normalised by the training flight."""
+    from quadtcn import fitting, windows
+
+    flights = [build_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((80, 90))]
+    spec = windows.WindowSpec(past, future)
+    return fitting.FitData(windows.make_windows(flights[:1], spec), windows.make_windows(flights[1:], spec),
+                           windows.fit_normalization(flights[:1]))
+
+
 @pytest.fixture
 def make_flight():
     """Factory fixture: ``make_flight(n=200, dt=0.01, seed=0, name="flight") -> Flight``."""

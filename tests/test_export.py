@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 
-from conftest import build_flight
+from conftest import tiny_fit_data
 from quadtcn import cli, ensemble, export, models, saving, train, windows
 
 P, F, B = 6, 4, 3
@@ -15,10 +15,7 @@ P, F, B = 6, 4, 3
 
 @pytest.fixture(scope="module")
 def data():
-    flights = [build_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((80, 90))]
-    spec = windows.WindowSpec(P, F)
-    return train.FitData(windows.make_windows(flights[:1], spec), windows.make_windows(flights[1:], spec),
-                         windows.fit_normalization(flights[:1]))
+    return tiny_fit_data(P, F)
 
 
 def saved(tmp_path, data, name: str, members: int = 1, **config_overrides):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import quadtcn
-from conftest import build_flight
+from conftest import tiny_fit_data
 from quadtcn import ensemble, io, models, saving, train, windows
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.models import end2end
@@ -23,10 +23,7 @@ P, F = 6, 4
 
 @pytest.fixture(scope="module")
 def data():
-    flights = [build_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((80, 90))]
-    spec = windows.WindowSpec(P, F)
-    return train.FitData(windows.make_windows(flights[:1], spec), windows.make_windows(flights[1:], spec),
-                         windows.fit_normalization(flights[:1]))
+    return tiny_fit_data(P, F)
 
 
 def constant_model() -> Model:
