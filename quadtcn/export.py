@@ -41,11 +41,15 @@ UNITS = {
     "mean": "body_rate rad/s (0:3), vel m/s (3:6)",
     "std": "body_rate rad/s (0:3), vel m/s (3:6), spread over ensemble members",
 }
-# Models whose ONNX file onnxruntime runs and matches (tested); every export is attempted and
-# checked under onnxruntime, a failure is recorded in the result and export.json.
+# Models whose ONNX file onnxruntime runs and matches (tested); each conversion is checked under
+# onnxruntime, and a failure is recorded in the result and export.json.
 ONNX_MODELS = ("hold", "physics", "physics_sysid", "end2end_tcn", "lstm_hybrid")
-# The TCN hybrids convert but onnxruntime rejects the graph (their stepped TCN inside the rollout loop).
+# The TCN hybrids are not attempted: jax2onnx 0.17.1 takes about half a minute for even a one-block
+# hybrid (its time grows with the square of the rollout body) and writes a graph onnxruntime rejects
+# (the stepped TCN inside the rollout loop), so trying would only make the user wait for no file.
 NOT_ONNX = ("motor_hybrid", "accel_error_hybrid", "combined_hybrid")
+NOT_ONNX_REASON = ("not attempted: jax2onnx's graph of a TCN hybrid (its stepped TCN inside the rollout loop) "
+                   "is rejected by onnxruntime; use the jax_export artifact")
 
 
 class ExportResult(NamedTuple):
@@ -102,7 +106,12 @@ def export(model_dir: str | os.PathLike, out_dir: str | os.PathLike, *, batch: i
     jax_path = out / JAX_FILE
     io.atomic_write(jax_path, lambda handle: handle.write(exported.serialize()))
     command_level = float(np.mean(predictor.norm["command_mean"])) if "command_mean" in predictor.norm else 0.0
-    onnx_path, onnx_error = (_to_onnx(fn, structs, out / ONNX_FILE, command_level) if onnx else (None, "not requested"))
+    if not onnx:
+        onnx_path, onnx_error = None, "not requested"
+    elif predictor.model.name in NOT_ONNX:
+        onnx_path, onnx_error = None, NOT_ONNX_REASON
+    else:
+        onnx_path, onnx_error = _to_onnx(fn, structs, out / ONNX_FILE, command_level)
     metadata = {
         "model_name": meta.get("model_name"), "model_dir": str(Path(model_dir).absolute()), "members": predictor.members,
         "batch": batch, "past_steps": past, "future_steps": future, "dt": meta.get("dt"),

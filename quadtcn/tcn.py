@@ -281,9 +281,21 @@ class TCN:
         return self._decode(variables, cache, x_new, "extend")
 
     def param_count(self) -> int:
-        """Trainable parameters, counted without allocating them."""
-        shapes = jax.eval_shape(self.init, jax.random.PRNGKey(0))
-        return count_params(shapes["params"])
+        """Trainable parameters, counted from the shapes ``TemporalBlock`` declares (no tracing: the
+        hybrids' width search counts dozens of candidate networks; a test checks it against init)."""
+        c, total = self.config, 0
+        widths_in = (self.in_dim,) + c.widths[:-1]
+        bias = 0 if c.batch_norm else 1  # the layers right before batch norm have no bias
+        for i, (c_in, w) in enumerate(zip(widths_in, c.widths)):
+            convs = len(c.dilations)
+            total += c.kernel_size * (c_in + (convs - 1) * w) * w + (convs - 1 + bias) * w
+            src = skip_source(c, i)
+            for width in (c_in,) + (() if src is None else (widths_in[src],)):
+                total += (width + bias) * w if width != w else 0  # 1x1 proj / skip where widths differ
+            total += 2 * w if c.batch_norm else 0  # batch norm scale and bias
+        if self.out_dim is not None:
+            total += (self.features + 1) * self.out_dim
+        return total
 
 
 def count_params(tree) -> int:

@@ -1,9 +1,16 @@
 """Shared fixtures: small synthetic flights."""
 
-import numpy as np
+import os
+
+# XLA's CPU fusion emitters roughly double compile time, and the tests' tiny configs spend most of
+# their time compiling; set before jax starts its backend (subprocesses inherit it).
+QUICK_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), QUICK_XLA_FLAGS]))
+
+import numpy as np  # noqa: E402
 import pytest
 
-from quadtcn.flight import COLUMNS, Flight, from_table
+from quadtcn.flight import COLUMNS, Flight, from_table  # noqa: E402
 
 
 def random_table(n: int = 200, dt: float = 0.01, seed: int = 0, t_start: float = 0.0) -> np.ndarray:

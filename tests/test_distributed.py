@@ -20,6 +20,7 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import QUICK_XLA_FLAGS
 from quadtcn import distributed, train
 from quadtcn.errors import ConfigError
 
@@ -110,7 +111,7 @@ def _main(argv: list[str]) -> None:
 
 def _spawn(*args) -> subprocess.Popen:
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(HERE), str(HERE.parent), os.environ.get("PYTHONPATH", "")]))
-    env.pop("XLA_FLAGS", None)
+    env["XLA_FLAGS"] = QUICK_XLA_FLAGS  # the test session's compile flags, not a device count a user may have set
     return subprocess.Popen([sys.executable, str(Path(__file__).resolve()), *map(str, args)], env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 

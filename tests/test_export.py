@@ -65,14 +65,14 @@ def test_physics_exports_and_wrong_shapes_are_refused(tmp_path, data):
 
 
 def test_tcn_hybrid_gets_the_jax_artifact_and_a_reason_for_no_onnx(tmp_path, data):
-    # a one-block TCN with two-tap kernels: jax2onnx's time grows with the square of the rollout body's size
     path = saved(tmp_path, data, "motor_hybrid", blocks=1, dilations=(1,), kernel_size=2)
     result = export.export(path, tmp_path / "out", batch=B)
     batch, inputs = arrays(data)
     mean, _ = export.load_jax(tmp_path / "out")(*inputs)
     np.testing.assert_allclose(mean, saving.load(path).predict(batch), atol=1e-5, rtol=1e-5)
     assert result.onnx_path is None and not (tmp_path / "out" / export.ONNX_FILE).exists()
-    assert result.onnx_error and json.loads((tmp_path / "out" / export.META_FILE).read_text())["onnx_error"]
+    assert result.onnx_error == export.NOT_ONNX_REASON
+    assert json.loads((tmp_path / "out" / export.META_FILE).read_text())["onnx_error"] == export.NOT_ONNX_REASON
 
 
 def test_cli_export(tmp_path, data, capsys):

@@ -101,7 +101,7 @@ def test_vmapped_init_and_apply_shapes(name, batch):
 def test_table2_parameter_counts(size):
     config = default_config("end2end_tcn", size)
     assert len(config.widths) == int(size)
-    count = end2end.param_count(config)  # jax.eval_shape: nothing allocated
+    count = end2end.param_count(config)  # from the shapes: nothing allocated
     assert abs(count / end2end.PAPER_PARAMS[size] - 1) < 0.05
 
 

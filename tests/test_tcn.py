@@ -221,9 +221,13 @@ def test_width_for_budget_hits_target():
     assert abs(make(width).param_count() - 50_000) <= abs(make(width - 1).param_count() - 50_000)
 
 
-def test_param_count_matches_allocation():
-    net = tcn.TCN(CONFIGS[1], IN_DIM, 5)
-    assert net.param_count() == tcn.count_params(jax.jit(net.init)(jax.random.PRNGKey(0))["params"])
+@pytest.mark.parametrize("config, out_dim", [
+    (CONFIGS[1], 5), (CONFIGS[0], None),
+    (tcn.TCNConfig(widths=(3, 5, 5, 4), kernel_size=3, dilations=(1, 2), skip_every=2, batch_norm=False), 2),
+    (tcn.TCNConfig(widths=(6, 4, 6), kernel_size=1, dilations=(1,), skip_every=3), 3)])
+def test_param_count_matches_allocation(config, out_dim):
+    net = tcn.TCN(config, IN_DIM, out_dim)
+    assert net.param_count() == tcn.count_params(jax.eval_shape(net.init, jax.random.PRNGKey(0))["params"])
 
 
 def test_eval_network_has_forward_mode_and_second_derivatives():
