@@ -2,9 +2,11 @@
 
 import os
 
-# XLA's CPU fusion emitters roughly double compile time, and the tests' tiny configs spend most of
-# their time compiling; set before jax starts its backend (subprocesses inherit it).
-QUICK_XLA_FLAGS = "--xla_cpu_use_fusion_emitters=false"
+# The tests' tiny configs spend most of their time compiling. XLA's CPU fusion emitters roughly
+# double the backend's compile time (the other two passes take about a tenth more); set before jax
+# starts its backend (subprocesses inherit it).
+QUICK_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_cpu_enable_concurrency_optimized_scheduler=false "
+                   "--xla_cpu_copy_insertion_use_region_analysis=false")
 os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), QUICK_XLA_FLAGS]))
 
 import numpy as np  # noqa: E402
