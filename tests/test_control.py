@@ -157,8 +157,8 @@ def test_shared_past_equals_the_batched_prediction(sg, quick_compiles):
     np.testing.assert_allclose(shared, plain, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(plain))))
     # ensembles: members vmapped, same mean and spread
     stacked = ensemble.stack([variables, random_variables(variables, seed=3)])
-    plain2 = control.predictor_fn(model, 2, shared=False)(stacked, *window)
-    shared2 = control.predictor_fn(model, 2)(stacked, *window)
+    plain2 = jax.jit(control.predictor_fn(model, 2, shared=False))(stacked, *window)
+    shared2 = jax.jit(control.predictor_fn(model, 2))(stacked, *window)
     for a, b in zip(shared2, plain2):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(b))))
     # one MPPI step: the same command either way
