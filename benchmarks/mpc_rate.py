@@ -9,6 +9,12 @@ and scored, the plan moved. Per (model, K): steps per second (1 / median), p50 a
 repeated steps after a compiling warm-up. ``--shared-past on`` computes the past once per step and
 shares it with the K candidates (End2End-TCN; other models have no shared-past predictor, so
 those points are skipped with a note). ``--quick``: fewer calls (about 2 s per point).
+
+What bounds a point: ``predictor_gflop`` is the predictor's work per control step (XLA's cost
+analysis of the K-candidate prediction, which is nearly all of a step's time), and
+``matmul_bound_steps_per_s`` the rate were that work done at this machine's float32 2048^3 matmul
+rate (``matmul_gflops``, measured once per run) and the rest of the step were free: no formulation
+of the same arithmetic on this machine gets much past it.
 """
 
 from __future__ import annotations
@@ -47,6 +53,15 @@ def model_and_variables(spec: str, past: int, future: int):
     return name, size or None, model, model.init(jax.random.PRNGKey(0), example)
 
 
+def predictor_gflop(predict, variables, k: int, past: int, future: int) -> float:
+    """GFLOP of one K-candidate prediction (XLA's cost analysis of the lowered predictor: no compile)."""
+    window = common.synthetic_batch(1, past, future)
+    futures = jnp.asarray(np.repeat(window["future_commands"], k, axis=0))
+    args = (variables, jnp.asarray(window["past_states"][0]), jnp.asarray(window["past_commands"][0]), futures)
+    cost = jax.jit(lambda *a: predict(*a)[0]).lower(*args).cost_analysis()
+    return float(cost["flops"]) / 1e9
+
+
 def measure(model, variables, predict, k: int, past: int, future: int, *, quick: bool) -> dict:
     """Timing of one MPPI configuration: steps_per_s, p50_ms, p99_ms."""
     config = control.MPPIConfig(samples=k, horizon=future, hold=2)
@@ -73,6 +88,7 @@ def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past
         future: int = common.FUTURE_STEPS) -> dict:
     out = common.window_header(past, future, quick)
     out["hold"], out["dt"], out["points"], out["notes"] = 2, DT, [], []
+    out["matmul_gflops"] = common.matmul_gflops()
     for spec in model_specs:
         name, size, model, variables = model_and_variables(spec, past, future)
         for mode in shared:
@@ -84,16 +100,20 @@ def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past
             for k in ks:
                 row = {"model": name, "size": size, "k": k, "shared_past": mode == "on"}
                 row.update(measure(model, variables, predict, k, past, future, quick=quick))
+                row["predictor_gflop"] = predictor_gflop(predict, variables, k, past, future)
+                row["matmul_bound_steps_per_s"] = out["matmul_gflops"] / row["predictor_gflop"]
                 out["points"].append(row)
     return out
 
 
 COLUMNS = [("model", "model", "s"), ("size", "size", "s"), ("k", "K", "d"), ("shared_past", "shared past", ""),
-           ("steps_per_s", "steps/s", ".1f"), ("p50_ms", "p50 ms", ".2f"), ("p99_ms", "p99 ms", ".2f")]
+           ("steps_per_s", "steps/s", ".1f"), ("p50_ms", "p50 ms", ".2f"), ("p99_ms", "p99 ms", ".2f"),
+           ("predictor_gflop", "predictor GFLOP", ".3f"), ("matmul_bound_steps_per_s", "matmul bound steps/s", ".1f")]
 
 
 def report(out: dict) -> str:
-    lines = [common.title(out), f"P={out['past_steps']} F={out['future_steps']}, commands held {out['hold']} steps", "",
+    lines = [common.title(out), f"P={out['past_steps']} F={out['future_steps']}, commands held {out['hold']} steps; "
+             f"float32 matmul {out['matmul_gflops']:.1f} GFLOP/s", "",
              common.markdown_table(out["points"], COLUMNS)]
     return "\n".join(lines + [f"note: {n}" for n in out["notes"]])
 

@@ -134,5 +134,21 @@ def test_mpc_rate_json(tmp_path, capsys):
         ("physics", None, 4, False), ("physics", None, 8, False), ("end2end_tcn", "tiny", 4, False),
         ("end2end_tcn", "tiny", 8, False), ("end2end_tcn", "tiny", 4, True), ("end2end_tcn", "tiny", 8, True)]
     assert all(positive(r["steps_per_s"]) and r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)
+    # the bound: the predictor's work at the machine's matmul rate; more candidates, more work
+    assert positive(out["matmul_gflops"]) and all(positive(r["matmul_bound_steps_per_s"]) for r in rows)
+    assert rows[3]["predictor_gflop"] > rows[2]["predictor_gflop"] > 0
     assert len(out["notes"]) == 1 and out["notes"][0].startswith("physics")  # physics has no shared past
     assert "| end2end_tcn | tiny | 8 |" in capsys.readouterr().out
+
+
+def test_conv_forms_json(tmp_path, capsys):
+    from benchmarks import conv_forms
+
+    path = tmp_path / "conv.json"
+    conv_forms.main(["--quick", "--width", "3", "--kernel", "2", "--dilation", "2", "--json", str(path), *TINY_WINDOW])
+    out = read(path)
+    assert out["program"] == "conv_forms" and "xla_flags" in out and positive(out["matmul_gflops"])
+    rows = out["rows"]  # every form at every shape (each checked equal to nwc's output inside the program)
+    assert [(r["shape"], r["form"]) for r in rows] == [(s, f) for s in ("mpc", "batch256", "batch1") for f in conv_forms.FORMS]
+    assert all(positive(r["gflops"]) and positive(r["fraction_of_matmul"]) for r in rows)
+    assert "| mpc | nwc |" in capsys.readouterr().out
