@@ -10,8 +10,8 @@ repeated steps after a compiling warm-up. ``--shared-past on`` computes the past
 shares it with the K candidates (End2End-TCN; other models have no shared-past predictor, so
 those points are skipped with a note). ``--quick``: fewer calls (about 2 s per point).
 
-What bounds a point: ``predictor_gflop`` is the predictor's work per control step (XLA's cost
-analysis of the K-candidate prediction, which is nearly all of a step's time), and
+What bounds a point: ``predictor_ms`` is the K-candidate prediction alone (compiled by itself),
+``predictor_gflop`` its work per control step (XLA's cost analysis), and
 ``matmul_bound_steps_per_s`` the rate were that work done at this machine's float32 2048^3 matmul
 rate (``matmul_gflops``, measured once per run) and the rest of the step were free: no formulation
 of the same arithmetic on this machine gets much past it.
@@ -53,13 +53,17 @@ def model_and_variables(spec: str, past: int, future: int):
     return name, size or None, model, model.init(jax.random.PRNGKey(0), example)
 
 
-def predictor_gflop(predict, variables, k: int, past: int, future: int) -> float:
-    """GFLOP of one K-candidate prediction (XLA's cost analysis of the lowered predictor: no compile)."""
+def predictor_cost(predict, variables, k: int, past: int, future: int, *, quick: bool) -> dict:
+    """The K-candidate prediction alone: predictor_gflop (XLA's cost analysis) and predictor_ms (median)."""
     window = common.synthetic_batch(1, past, future)
     futures = jnp.asarray(np.repeat(window["future_commands"], k, axis=0))
     args = (variables, jnp.asarray(window["past_states"][0]), jnp.asarray(window["past_commands"][0]), futures)
-    cost = jax.jit(lambda *a: predict(*a)[0]).lower(*args).cost_analysis()
-    return float(cost["flops"]) / 1e9
+    lowered = jax.jit(lambda *a: predict(*a)[0]).lower(*args)
+    compiled = lowered.compile()
+    times = common.time_budget(lambda: compiled(*args), min_calls=5, max_calls=50 if quick else 300,
+                               budget_s=1.0 if quick else 5.0, warmup=2)
+    return {"predictor_gflop": float(lowered.cost_analysis()["flops"]) / 1e9,
+            "predictor_ms": 1e3 * common.median(times)}
 
 
 def measure(model, variables, predict, k: int, past: int, future: int, *, quick: bool) -> dict:
@@ -100,7 +104,7 @@ def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past
             for k in ks:
                 row = {"model": name, "size": size, "k": k, "shared_past": mode == "on"}
                 row.update(measure(model, variables, predict, k, past, future, quick=quick))
-                row["predictor_gflop"] = predictor_gflop(predict, variables, k, past, future)
+                row.update(predictor_cost(predict, variables, k, past, future, quick=quick))
                 row["matmul_bound_steps_per_s"] = out["matmul_gflops"] / row["predictor_gflop"]
                 out["points"].append(row)
     return out
@@ -108,7 +112,7 @@ def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past
 
 COLUMNS = [("model", "model", "s"), ("size", "size", "s"), ("k", "K", "d"), ("shared_past", "shared past", ""),
            ("steps_per_s", "steps/s", ".1f"), ("p50_ms", "p50 ms", ".2f"), ("p99_ms", "p99 ms", ".2f"),
-           ("predictor_gflop", "predictor GFLOP", ".3f"), ("matmul_bound_steps_per_s", "matmul bound steps/s", ".1f")]
+           ("predictor_ms", "predictor ms", ".2f"), ("predictor_gflop", "predictor GFLOP", ".3f"), ("matmul_bound_steps_per_s", "matmul bound steps/s", ".1f")]
 
 
 def report(out: dict) -> str:

@@ -136,6 +136,7 @@ def test_mpc_rate_json(tmp_path, capsys):
     assert all(positive(r["steps_per_s"]) and r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)
     # the bound: the predictor's work at the machine's matmul rate; more candidates, more work
     assert positive(out["matmul_gflops"]) and all(positive(r["matmul_bound_steps_per_s"]) for r in rows)
+    assert all(positive(r["predictor_ms"]) for r in rows)
     assert rows[3]["predictor_gflop"] > rows[2]["predictor_gflop"] > 0
     assert len(out["notes"]) == 1 and out["notes"][0].startswith("physics")  # physics has no shared past
     assert "| end2end_tcn | tiny | 8 |" in capsys.readouterr().out
