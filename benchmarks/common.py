@@ -188,6 +188,15 @@ def stamp(out: dict[str, Any], program: str, argv: list[str] | None) -> dict[str
     return out
 
 
+def finish(out: dict[str, Any], report: Callable[[dict], str], program: str, argv: list[str] | None,
+           json_path: str | os.PathLike | None) -> dict[str, Any]:
+    """A program's last step: print its report, stamp the program and command, write the JSON."""
+    print(report(out))
+    stamp(out, program, argv)
+    write_json(json_path, out)
+    return out
+
+
 def git_commit() -> str | None:
     """The checkout's commit (with "+dirty" for uncommitted changes), or None outside git."""
     root = Path(__file__).resolve().parents[1]

@@ -118,10 +118,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     out = run(quick=args.quick, width=args.width, kernel_size=args.kernel, dilation=args.dilation, past=args.past,
               future=args.future)
-    print(report(out))
-    common.stamp(out, "conv_forms", argv)
-    common.write_json(args.json, out)
-    return out
+    return common.finish(out, report, "conv_forms", argv, args.json)
 
 
 if __name__ == "__main__":

@@ -104,10 +104,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     out = run(common.comma_list(args.sizes), quick=args.quick, calls=args.calls, batch=args.batch,
               past=args.past, future=args.future, matmul_n=args.matmul_n)
-    print(report(out))
-    common.stamp(out, "forward_rate", argv)
-    common.write_json(args.json, out)
-    return out
+    return common.finish(out, report, "forward_rate", argv, args.json)
 
 
 if __name__ == "__main__":

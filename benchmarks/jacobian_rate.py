@@ -73,10 +73,7 @@ def main(argv=None) -> dict:
                         help="seconds of timed calls per function, at least 3 calls (default 2, quick 0.5)")
     args = parser.parse_args(argv)
     out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, budget_s=args.budget)
-    print(report(out))
-    common.stamp(out, "jacobian_rate", argv)
-    common.write_json(args.json, out)
-    return out
+    return common.finish(out, report, "jacobian_rate", argv, args.json)
 
 
 if __name__ == "__main__":

@@ -132,10 +132,7 @@ def main(argv=None) -> dict:
     shared = ("off", "on") if args.shared_past == "both" else (args.shared_past,)
     out = run(common.comma_list(args.models), common.comma_list(args.ks, int), shared=shared, quick=args.quick,
               past=args.past, future=args.future)
-    print(report(out))
-    common.stamp(out, "mpc_rate", argv)
-    common.write_json(args.json, out)
-    return out
+    return common.finish(out, report, "mpc_rate", argv, args.json)
 
 
 if __name__ == "__main__":

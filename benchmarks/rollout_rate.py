@@ -84,10 +84,7 @@ def main(argv=None) -> dict:
     args = parser.parse_args(argv)
     out = run(common.comma_list(args.batches, int), quick=args.quick, hybrids=common.comma_list(args.models),
               sizes=common.comma_list(args.sizes), future=args.future, past=args.past, budget_s=args.budget)
-    print(report(out))
-    common.stamp(out, "rollout_rate", argv)
-    common.write_json(args.json, out)
-    return out
+    return common.finish(out, report, "rollout_rate", argv, args.json)
 
 
 if __name__ == "__main__":

@@ -125,10 +125,7 @@ def main(argv=None) -> dict:
     out = run(quick=args.quick, size=args.size, batch_size=args.batch, steps=args.steps,
               ensemble=common.comma_list(args.ensemble, int), past=args.past, future=args.future,
               matmul_n=args.matmul_n)
-    print(report(out))
-    common.stamp(out, "train_rate", argv)
-    common.write_json(args.json, out)
-    return out
+    return common.finish(out, report, "train_rate", argv, args.json)
 
 
 if __name__ == "__main__":
