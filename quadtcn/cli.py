@@ -301,7 +301,8 @@ Inputs past_states [B, P, 12], past_commands [B, P, 4], future_commands [B, F, 4
 std [B, F, 6] (body rate rad/s, velocity m/s); export.json lists names, shapes and units.
 Files: predict.jax_export (jax.export, StableHLO; jax.export.deserialize) and predict.onnx (jax2onnx,
 checked under onnxruntime) for hold, physics, physics_sysid, end2end_tcn and lstm_hybrid; the TCN
-hybrids (motor, accel_error, combined) get no ONNX file (onnxruntime rejects their rollout loop);
+hybrids (motor, accel_error, combined) get no ONNX file and no attempt (onnxruntime rejects
+jax2onnx's graph of their rollout loop);
 export.json's onnx_error says why a file is missing."""
 
 
