@@ -87,10 +87,10 @@ def measure(shape: str, batch: int, steps: int, padded: bool, width: int, kernel
 
 
 def run(*, quick: bool = False, width: int = 28, kernel_size: int = 5, dilation: int = 8,
-        past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS) -> dict:
+        past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS, matmul_n: int = 2048) -> dict:
     out = common.window_header(past, future, quick)
     out.update(width=width, kernel_size=kernel_size, dilation=dilation, xla_flags=os.environ.get("XLA_FLAGS", ""))
-    out["matmul_gflops"] = common.matmul_gflops()
+    out["matmul_gflops"] = common.matmul_gflops(matmul_n)
     out["rows"] = []
     for shape, (batch, steps, padded) in shapes(past, future).items():
         out["rows"] += measure(shape, batch, steps, padded, width, kernel_size, dilation, out["matmul_gflops"],
@@ -115,9 +115,10 @@ def main(argv=None) -> dict:
     parser.add_argument("--width", type=int, default=28, help="channels in and out (the quick End2End-TCN: 28)")
     parser.add_argument("--kernel", type=int, default=5)
     parser.add_argument("--dilation", type=int, default=8)
+    parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
     args = parser.parse_args(argv)
     out = run(quick=args.quick, width=args.width, kernel_size=args.kernel, dilation=args.dilation, past=args.past,
-              future=args.future)
+              future=args.future, matmul_n=args.matmul_n)
     return common.finish(out, report, "conv_forms", argv, args.json)
 
 

@@ -89,10 +89,10 @@ def measure(model, variables, predict, k: int, past: int, future: int, *, quick:
 
 
 def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past: int = common.PAST_STEPS,
-        future: int = common.FUTURE_STEPS) -> dict:
+        future: int = common.FUTURE_STEPS, matmul_n: int = 2048) -> dict:
     out = common.window_header(past, future, quick)
     out["hold"], out["dt"], out["points"], out["notes"] = 2, DT, [], []
-    out["matmul_gflops"] = common.matmul_gflops()
+    out["matmul_gflops"] = common.matmul_gflops(matmul_n)
     for spec in model_specs:
         name, size, model, variables = model_and_variables(spec, past, future)
         for mode in shared:
@@ -128,10 +128,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated name or name@size")
     parser.add_argument("--shared-past", choices=("off", "on", "both"), default="off",
                         help="share the past's computation among the K candidates (End2End-TCN; both: measure each)")
+    parser.add_argument("--matmul-n", type=int, default=2048, help="side of the reference matmul")
     args = parser.parse_args(argv)
     shared = ("off", "on") if args.shared_past == "both" else (args.shared_past,)
     out = run(common.comma_list(args.models), common.comma_list(args.ks, int), shared=shared, quick=args.quick,
-              past=args.past, future=args.future)
+              past=args.past, future=args.future, matmul_n=args.matmul_n)
     return common.finish(out, report, "mpc_rate", argv, args.json)
 
 

@@ -126,7 +126,7 @@ def test_mpc_rate_json(tmp_path, capsys):
 
     path = tmp_path / "mpc.json"
     mpc_rate.main(["--models", "physics,end2end_tcn@tiny", "--ks", "4,8", "--quick", "--shared-past", "both",
-                   "--json", str(path), *TINY_WINDOW])
+                   "--matmul-n", "128", "--json", str(path), *TINY_WINDOW])
     out = read(path)
     assert "machine" in out
     rows = out["points"]
@@ -146,7 +146,8 @@ def test_conv_forms_json(tmp_path, capsys):
     from benchmarks import conv_forms
 
     path = tmp_path / "conv.json"
-    conv_forms.main(["--quick", "--width", "3", "--kernel", "2", "--dilation", "2", "--json", str(path), *TINY_WINDOW])
+    conv_forms.main(["--quick", "--width", "3", "--kernel", "2", "--dilation", "2", "--matmul-n", "128", "--json", str(path),
+                     *TINY_WINDOW])
     out = read(path)
     assert out["program"] == "conv_forms" and "xla_flags" in out and positive(out["matmul_gflops"])
     rows = out["rows"]  # every form at every shape (each checked equal to nwc's output inside the program)
