@@ -11,7 +11,8 @@ shares it with the K candidates (End2End-TCN; other models have no shared-past p
 those points are skipped with a note). ``--quick``: fewer calls (about 2 s per point).
 
 What bounds a point: ``predictor_ms`` is the K-candidate prediction alone (compiled by itself),
-``predictor_gflop`` its work per control step (XLA's cost analysis), and
+``predictor_gflop`` its work per control step (XLA's cost analysis; not given for the physics
+rollout, whose loop body the analysis counts once), and
 ``matmul_bound_steps_per_s`` the rate were that work done at this machine's float32 2048^3 matmul
 rate (``matmul_gflops``, measured once per run) and the rest of the step were free: no formulation
 of the same arithmetic on this machine gets much past it.
@@ -53,16 +54,24 @@ def model_and_variables(spec: str, past: int, future: int):
     return name, size or None, model, model.init(jax.random.PRNGKey(0), example)
 
 
-def predictor_cost(predict, variables, k: int, past: int, future: int, *, quick: bool) -> dict:
-    """The K-candidate prediction alone: predictor_gflop (XLA's cost analysis) and predictor_ms (median)."""
+def shared_window(k: int, past: int, future: int):
+    """(past_states [P, 12], past_commands [P, 4], future_commands [K, F, 4]) of one synthetic window,
+    its future copied to the K candidates."""
     window = common.synthetic_batch(1, past, future)
     futures = jnp.asarray(np.repeat(window["future_commands"], k, axis=0))
-    args = (variables, jnp.asarray(window["past_states"][0]), jnp.asarray(window["past_commands"][0]), futures)
+    return jnp.asarray(window["past_states"][0]), jnp.asarray(window["past_commands"][0]), futures
+
+
+def predictor_cost(predict, variables, k: int, past: int, future: int, *, quick: bool) -> dict:
+    """The K-candidate prediction alone: predictor_ms (median) and predictor_gflop (XLA's cost
+    analysis; None for a program with a loop, whose body the analysis counts once, not per trip)."""
+    args = (variables, *shared_window(k, past, future))
     lowered = jax.jit(lambda *a: predict(*a)[0]).lower(*args)
     compiled = lowered.compile()
     times = common.time_budget(lambda: compiled(*args), min_calls=5, max_calls=50 if quick else 300,
                                budget_s=1.0 if quick else 5.0, warmup=2)
-    return {"predictor_gflop": float(lowered.cost_analysis()["flops"]) / 1e9,
+    looped = "stablehlo.while" in lowered.as_text()
+    return {"predictor_gflop": None if looped else float(lowered.cost_analysis()["flops"]) / 1e9,
             "predictor_ms": 1e3 * common.median(times)}
 
 
@@ -70,9 +79,8 @@ def measure(model, variables, predict, k: int, past: int, future: int, *, quick:
     """Timing of one MPPI configuration: steps_per_s, p50_ms, p99_ms."""
     config = control.MPPIConfig(samples=k, horizon=future, hold=2)
     mppi = control.make_mppi(predict, config, vehicles.PELICAN, DT)
-    window = common.synthetic_batch(1, past, future)
-    past_s, past_u = jnp.asarray(window["past_states"][0]), jnp.asarray(window["past_commands"][0])
-    last = window["past_states"][0, -1]
+    past_s, past_u, _ = shared_window(1, past, future)
+    last = np.asarray(past_s[-1])
     t = DT * np.arange(1, future + 1)[:, None]
     reference = control.reference_window(last[3:6] + t * np.array([0.5, 0.0, 0.0]), np.tile([0.5, 0.0, 0.0], (future, 1)),
                                          np.full(future, last[2]))
@@ -105,7 +113,8 @@ def run(model_specs=MODELS, ks=KS, *, shared=("off",), quick: bool = False, past
                 row = {"model": name, "size": size, "k": k, "shared_past": mode == "on"}
                 row.update(measure(model, variables, predict, k, past, future, quick=quick))
                 row.update(predictor_cost(predict, variables, k, past, future, quick=quick))
-                row["matmul_bound_steps_per_s"] = out["matmul_gflops"] / row["predictor_gflop"]
+                gflop = row["predictor_gflop"]
+                row["matmul_bound_steps_per_s"] = None if gflop is None else out["matmul_gflops"] / gflop
                 out["points"].append(row)
     return out
 

@@ -134,8 +134,10 @@ def test_mpc_rate_json(tmp_path, capsys):
         ("physics", None, 4, False), ("physics", None, 8, False), ("end2end_tcn", "tiny", 4, False),
         ("end2end_tcn", "tiny", 8, False), ("end2end_tcn", "tiny", 4, True), ("end2end_tcn", "tiny", 8, True)]
     assert all(positive(r["steps_per_s"]) and r["p99_ms"] >= r["p50_ms"] > 0 for r in rows)
-    # the bound: the predictor's work at the machine's matmul rate; more candidates, more work
-    assert positive(out["matmul_gflops"]) and all(positive(r["matmul_bound_steps_per_s"]) for r in rows)
+    # the bound: the predictor's work at the machine's matmul rate; more candidates, more work; none
+    # for the physics rollout (a loop, whose body XLA's cost analysis counts once)
+    assert positive(out["matmul_gflops"]) and all(positive(r["matmul_bound_steps_per_s"]) for r in rows[2:])
+    assert all(r["predictor_gflop"] is None and r["matmul_bound_steps_per_s"] is None for r in rows[:2])
     assert all(positive(r["predictor_ms"]) for r in rows)
     assert rows[3]["predictor_gflop"] > rows[2]["predictor_gflop"] > 0
     assert len(out["notes"]) == 1 and out["notes"][0].startswith("physics")  # physics has no shared past
