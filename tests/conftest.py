@@ -8,6 +8,9 @@ import os
 QUICK_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_cpu_enable_concurrency_optimized_scheduler=false "
                    "--xla_cpu_copy_insertion_use_region_analysis=false")
 os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), QUICK_XLA_FLAGS]))
+# Python tracebacks in every MLIR op's location cost about a tenth of lowering and compiling.
+os.environ.setdefault("JAX_INCLUDE_FULL_TRACEBACKS_IN_LOCATIONS", "false")
+os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
 
 import numpy as np  # noqa: E402
 import pytest
