@@ -8,6 +8,7 @@ and writes results.json and table.md into --out.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -27,7 +28,7 @@ def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     model = models.build(name, configs.model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)))
     example = gather(setup.test, np.arange(2))
     variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
-    predict = jax.jit(lambda b: model.predict(variables, b))
+    predict = functools.partial(jax.jit(model.predict), variables)  # variables an argument, not constants
     start = time.perf_counter()
     pred, target, _ = predict_windows(predict, setup.test, batch_size=common.eval_batch_size(setup))
     entry = {"params": 0, "train_seconds": 0.0, "train_steps": 0, "eval_seconds": time.perf_counter() - start}

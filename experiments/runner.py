@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import time
 from typing import NamedTuple
 
@@ -45,7 +46,8 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     result = workflows.fit_and_save(model, None, data, train_config, seed=setup.args.seed, members=members,
                                     model_dir=setup.out_dir / "models" / tag, checkpoint_dir=ckpt_dir,
                                     split=setup.split, extra=extra, resume=resume, progress=not setup.args.no_progress)
-    predict = jax.jit(lambda b: ensemble.ensemble_predict(model, result.variables, b))
+    # ensemble_predict compiles once per model and batch shape, the variables an argument (not constants)
+    predict = functools.partial(ensemble.ensemble_predict, model, result.variables)
     start = time.perf_counter()
     batch = eval_batch_size(setup)
     pred, target, std = predict_windows(predict, setup.test, batch_size=batch)

@@ -27,7 +27,6 @@ from typing import NamedTuple
 import numpy as np
 from scipy.signal import lfilter, savgol_filter
 
-from . import vehicles
 from .columns import euler_to_matrix
 from .errors import DataError
 from .flight import Flight

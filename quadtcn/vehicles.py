@@ -292,7 +292,7 @@ def write_vehicle(v: Vehicle, path) -> Path:
 
     Hand-written: the standard library reads TOML but does not write it, and the layout is flat.
     """
-    lines = [f"# quadtcn vehicle description; fields: see quadtcn.vehicles.FIELDS_DOC"]
+    lines = ["# quadtcn vehicle description; fields: see quadtcn.vehicles.FIELDS_DOC"]
     for key, value in to_dict(v).items():
         lines.append(f"# {FIELDS_DOC[key]}")
         lines.append(f"{key} = {_toml_value(value)}")

@@ -5,12 +5,16 @@ the CLI prints them."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 from pathlib import Path
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 from . import io, readers, recipes, sim, vehicles, windows
 from .errors import DataError
 from .flight import TARGET_COLUMNS, Flight, check_same_rate
+
+if TYPE_CHECKING:  # imported where used: the CLI's light commands never load them
+    from . import identify, train
 
 
 class Dataset(NamedTuple):
@@ -122,7 +126,7 @@ def vehicle_errors(vehicle, test: windows.Windows, norm: dict) -> dict[str, tupl
     for name in ("physics", "hold"):
         model = models.build(name, models.default_config(name, dt_s=test.dt, vehicle=vehicle))
         variables = model.init(jax.random.PRNGKey(0), windows.gather(test, np.arange(1)), norm=norm)
-        preds[name], target, _ = predict_windows(jax.jit(lambda b, m=model, v=variables: m.predict(v, b)), test)
+        preds[name], target, _ = predict_windows(functools.partial(jax.jit(model.predict), variables), test)
     for label, cols in (("body rate", slice(0, 3)), ("velocity", slice(3, 6))):
         mse = {n: ((p[..., cols] - target[..., cols]) ** 2).mean(axis=(0, 2)) for n, p in preds.items()}
         out[label] = (float(mse["physics"][0]), float(mse["hold"][0]), float(mse["physics"][-1]), float(mse["hold"][-1]))
