@@ -47,6 +47,13 @@ def tiny_fit_data(past: int, future: int):
                            windows.fit_normalization(flights[:1]))
 
 
+def shared_sim_cache(tmp_path_factory) -> str:
+    """A built-in-flights cache folder for the whole session: under pytest-xdist the workers' base
+    folders share a parent, so one worker's flights serve the others (the cache writes atomically)."""
+    base = tmp_path_factory.getbasetemp()
+    return str((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "sim-cache")
+
+
 @pytest.fixture
 def make_flight():
     """Factory fixture: ``make_flight(n=200, dt=0.01, seed=0, name="flight") -> Flight``."""

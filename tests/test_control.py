@@ -8,7 +8,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from conftest import build_flight
+from conftest import build_flight, shared_sim_cache
 from experiments import closed_loop, report
 from quadtcn import control, ensemble, models, vehicles, windows
 from quadtcn.models.base import Model
@@ -195,7 +195,7 @@ def test_correlated_noise_has_unit_variance_and_the_asked_correlation():
 
 def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_compiles):
     # the test budget's built-in flights, shared with tests/test_experiments.py's cache in one session
-    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path_factory.getbasetemp() / "sim-cache"))
+    monkeypatch.setenv("QUADTCN_CACHE", shared_sim_cache(tmp_path_factory))
     out = tmp_path / "cl"
     # the smallest run that still flies every controller: K = 4, 0.2 s (10 MPPI steps), P = 4, F = 6
     assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "4",

@@ -5,6 +5,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import shared_sim_cache
 
 import quadtcn
 from quadtcn import recipes
@@ -22,7 +23,7 @@ MODEL_KEYS = {"params", "train_seconds", "mse_velocity", "mse_body_rate", "p50_v
 
 @pytest.fixture(autouse=True)
 def _cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("QUADTCN_CACHE", str(tmp_path_factory.getbasetemp() / "sim-cache"))
+    monkeypatch.setenv("QUADTCN_CACHE", shared_sim_cache(tmp_path_factory))
 
 
 def _check_schema(out, experiment, models):
