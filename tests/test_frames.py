@@ -80,12 +80,13 @@ def test_heading_hybrids_turn_with_the_world(make_flight, name, overrides):
     variables = _nonzero_heads(model.init(jax.random.PRNGKey(0), batch, norm=norm))
     yaw, shift = -2.5, np.array([-4.0, 2.0, 1.0])
     moved_batch = _moved(batch, yaw, shift)
+    apply = jax.jit(model.apply, static_argnames="train")  # one program per mode serves both batches
     for train in (False, True):
-        pred = np.asarray(model.apply(variables, batch, train=train)[0])
-        moved = np.asarray(model.apply(variables, moved_batch, train=train)[0])
+        pred = np.asarray(apply(variables, batch, train=train)[0])
+        moved = np.asarray(apply(variables, moved_batch, train=train)[0])
         np.testing.assert_allclose(moved[..., :3], pred[..., :3], atol=2e-4)
         rotated = np.asarray(frames.rotate_xy(jnp.asarray(pred[..., 3:6]), jnp.full(pred.shape[0], yaw)))
         np.testing.assert_allclose(moved[..., 3:6], rotated, atol=2e-4)
-    world = models.build(name, dataclasses.replace(config, frame="world"))
-    moved_world = np.asarray(world.predict(variables, moved_batch))
-    assert np.abs(moved_world[..., :3] - np.asarray(world.predict(variables, batch))[..., :3]).max() > 1e-3
+    world = jax.jit(models.build(name, dataclasses.replace(config, frame="world")).predict)
+    moved_world = np.asarray(world(variables, moved_batch))
+    assert np.abs(moved_world[..., :3] - np.asarray(world(variables, batch))[..., :3]).max() > 1e-3

@@ -71,7 +71,8 @@ def test_save_load_predicts_identically(data, tmp_path):
     assert predictor.config == config and predictor.members == 2 and predictor.model.name == "end2end_tcn"
     assert_same_tree(predictor.variables, stacked)
     batch = windows.gather(data.val, np.arange(7))
-    expected = np.stack([np.asarray(model.apply(m, batch)[0]) for m in members])
+    apply = jax.jit(model.apply)
+    expected = np.stack([np.asarray(apply(m, batch)[0]) for m in members])
     np.testing.assert_allclose(predictor.predict(batch), expected.mean(axis=0), rtol=1e-5, atol=1e-6)
     mean, std = predictor.predict_with_spread(batch)
     np.testing.assert_allclose(std, expected.std(axis=0), rtol=1e-4, atol=1e-6)

@@ -113,13 +113,11 @@ def test_without_truth_effects_the_nominal_model_reproduces_the_flight():
     # (same RK4 substeps), which would fail for any off-by-one or mismatch in recorded u.
     flight = sim.simulate_flights(IDEAL).truth[0]
     params = vehicle_params(PELICAN)
-    states = np.asarray(
-        physics.rollout(params, jnp.asarray(flight.states[0], jnp.float32), jnp.asarray(flight.u[1:], jnp.float32), 0.01, substeps=IDEAL.substeps)
-    )
+    replay = jax.jit(lambda u: physics.rollout(params, jnp.asarray(flight.states[0], jnp.float32), u, 0.01,
+                                               substeps=IDEAL.substeps))  # one program for both replays
+    states = np.asarray(replay(jnp.asarray(flight.u[1:], jnp.float32)))
     np.testing.assert_allclose(states, flight.states[1:], atol=2e-3)
-    shifted = np.asarray(
-        physics.rollout(params, jnp.asarray(flight.states[0], jnp.float32), jnp.asarray(flight.u[:-1], jnp.float32), 0.01, substeps=IDEAL.substeps)
-    )
+    shifted = np.asarray(replay(jnp.asarray(flight.u[:-1], jnp.float32)))
     assert np.abs(shifted - flight.states[1:]).max() > 10 * np.abs(states - flight.states[1:]).max()
 
 
