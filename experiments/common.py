@@ -40,6 +40,7 @@ class Setup(NamedTuple):
     vehicle: vehicles.Vehicle = vehicles.PELICAN  # the vehicle named by --vehicle (nominal physics)
     fit: identify.Fit | None = None  # stage-1 identification from it on the training flights
     started: float | None = None  # time.time() when the experiment started
+    git_at_start: tuple[str, bool] | None = None  # (commit, dirty) when it started: the code it imported
 
     def vehicle_for(self, model_name: str) -> vehicles.Vehicle | None:
         """The vehicle ``model_name`` integrates (``workflows.vehicle_for``)."""
@@ -81,7 +82,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
             fit_vehicle: bool = True) -> Setup:
     """Load the data, split by flight, build windows and the output folder; with ``fit_vehicle``
     (experiments with physics-based models) also the least-squares fit of --vehicle on the training flights."""
-    started = time.time()
+    started, git_at_start = time.time(), git_state()
     budget = recipes.recipe(args.budget)
     given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
     sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
@@ -113,7 +114,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
     return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
                  data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant, data.groups,
-                 given, fit, started)
+                 given, fit, started, git_at_start)
 
 
 def eval_batch_size(setup: Setup, most: int = 512) -> int:
@@ -151,7 +152,7 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
         "experiment": experiment,
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
         "machine": machine(),
-        "provenance": provenance(setup.started),
+        "provenance": provenance(setup.started, setup.git_at_start),
         "dataset": dataset_record(setup),
         "past_steps": setup.spec.past_steps,
         "future_steps": setup.spec.future_steps,
@@ -172,13 +173,9 @@ def write_outputs(setup: Setup, record: dict, table: str) -> None:
     print(f"wrote {setup.out_dir}")
 
 
-def provenance(started: float | None) -> dict:
-    """How the run was made: command line, UTC start and wall time, CPU/GPU and cores, versions, git commit."""
+def git_state() -> tuple[str, bool]:
+    """(HEAD commit, whether tracked files differ from it) of the checkout this code runs from; ("", False) outside git."""
     import subprocess
-
-    import jax
-
-    import quadtcn
 
     def git(*cmd):
         try:
@@ -187,14 +184,31 @@ def provenance(started: float | None) -> dict:
         except (OSError, subprocess.SubprocessError):
             return ""
 
+    return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no"))
+
+
+def provenance(started: float | None, git_at_start: tuple[str, bool] | None = None) -> dict:
+    """How the run was made: command line, UTC start and wall time, CPU/GPU and cores, versions, git commit.
+
+    The commit is the one at the start (``git_at_start``: the code the run imported); a checkout
+    that changed before the end is recorded as ``git_changed_during_run`` with the end's state.
+    """
+    import jax
+
+    import quadtcn
+
     cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo") if line.startswith("model name")),
                platform.processor())
-    return {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-            "started_utc": _dt.datetime.fromtimestamp(started or time.time(), _dt.timezone.utc).isoformat(timespec="seconds"),
-            "wall_seconds": round(time.time() - started, 1) if started else None,
-            "cpu": cpu, "cores": os.cpu_count(), "devices": [str(d.device_kind) for d in jax.devices()],
-            "jax": jax.__version__, "quadtcn": quadtcn.__version__,
-            "git_commit": git("rev-parse", "HEAD"), "git_dirty": bool(git("status", "--porcelain", "--untracked-files=no"))}
+    now = git_state()
+    commit, dirty = git_at_start or now
+    record = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
+              "started_utc": _dt.datetime.fromtimestamp(started or time.time(), _dt.timezone.utc).isoformat(timespec="seconds"),
+              "wall_seconds": round(time.time() - started, 1) if started else None,
+              "cpu": cpu, "cores": os.cpu_count(), "devices": [str(d.device_kind) for d in jax.devices()],
+              "jax": jax.__version__, "quadtcn": quadtcn.__version__, "git_commit": commit, "git_dirty": dirty}
+    if git_at_start is not None and now != git_at_start:
+        record["git_changed_during_run"] = f"{now[0][:10]}{' (dirty)' if now[1] else ''} at the end"
+    return record
 
 
 def _read_lines(path: str) -> list[str]:

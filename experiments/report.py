@@ -94,7 +94,9 @@ def run_section(run_dir) -> str:
                   f"- started {prov.get('started_utc')}, {prov.get('wall_seconds')} s; {prov.get('cpu')}, "
                   f"{prov.get('cores')} cores, devices {', '.join(prov.get('devices') or [])}",
                   f"- quadtcn {prov.get('quadtcn')}, jax {prov.get('jax')}, commit {str(prov.get('git_commit'))[:10]}"
-                  + (" (dirty tree)" if prov.get("git_dirty") else "")]
+                  + (" (dirty tree)" if prov.get("git_dirty") else "")
+                  + (f"; the checkout changed during the run: {prov['git_changed_during_run']}"
+                     if prov.get("git_changed_during_run") else "")]
     lines.append(f"- data: {data['source']}, test flights: {', '.join(data['test_flights'])}")
     if data.get("group_split"):
         lines.append(f"- groups held out: test {', '.join(data['group_split']['test'])}; "

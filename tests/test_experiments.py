@@ -92,6 +92,24 @@ def test_table1_every_code_path_figures_and_saved_models(tmp_path):
     assert (out / "fig5_error_vs_horizon.png").exists()
 
 
+def test_provenance_names_the_commit_a_run_started_from(tmp_path):
+    from experiments import common
+
+    now = common.git_state()
+    same = common.provenance(None, now)
+    assert (same["git_commit"], same["git_dirty"]) == now and "git_changed_during_run" not in same
+    moved = common.provenance(None, ("0123456789abcdef", False))  # a commit made while the run trained
+    assert moved["git_commit"] == "0123456789abcdef" and moved["git_dirty"] is False
+    assert moved["git_changed_during_run"].startswith(now[0][:10])
+    run = tmp_path / "run"
+    run.mkdir()
+    hold = {"mse_velocity": [0.1], "mse_body_rate": [0.2], "params": 0, "train_seconds": 0.0}
+    record = {"experiment": "table1_comparison", "provenance": moved, "models": {"hold": hold},
+              "dataset": {"source": "x", "test_flights": ["f"], "dt": 0.01}}
+    (run / "results.json").write_text(json.dumps(record))
+    assert "the checkout changed during the run" in report.run_section(run)
+
+
 def test_quick_budget_caps_the_baselines_unless_equal_epochs():
     quick = recipes.RECIPES["quick"]
     capped = configs.train_config("combined_hybrid", quick, 0)
