@@ -201,7 +201,7 @@ class FixedStepRK(diffrax.AbstractSolver):
     diffrax's own ERKs evaluate stages inside a while loop, which costs ~3x the arithmetic
     when one small step sits inside ``lax.scan`` (as in a rollout); this solver unrolls them
     so XLA fuses the whole step. Fixed steps only (no error estimate); it plugs into
-    ``diffrax.diffeqsolve`` like any solver (``integrate_interval`` calls its ``step``).
+    ``diffrax.diffeqsolve`` like any solver.
     """
 
     a_lower: tuple[tuple[float, ...], ...] = eqx.field(static=True)  # rows 2.. of the Butcher matrix
@@ -268,27 +268,32 @@ def get_solver(name: str) -> diffrax.AbstractSolver:
 def integrate_interval(field, y0, args, dt: float, *, solver: str = "rk4", substeps: int = 1):
     """y(dt) for dy/dt = field(t, y, args) from y(0) = y0 (any pytree): `substeps` fixed steps.
 
-    The diffrax solver's own ``step`` on a ``diffrax.ODETerm``, called once per substep: the
-    result is ``diffeqsolve`` with ``ConstantStepSize`` (a test checks it), without its loop
-    machinery (step-size control, events, save bookkeeping), which a fixed step never uses and
-    which doubled the traced program of every rollout and its compile time. Straight-line steps
-    support reverse mode (``jax.grad``, ``jax.jacrev``), forward mode (``jax.jvp``,
-    ``jax.jacfwd``) and second derivatives (``jax.hessian``), which MPC linearisations need.
-    A fixed-step solve cannot fail; non-finite states are reported by ``check_finite_rollout``.
+    One cheap ``diffeqsolve`` per sample interval: constant step dt/substeps, save at t1 only,
+    max_steps = substeps, no error checking (``throw=False``: a fixed-step solve cannot fail,
+    and non-finite states are reported by ``check_finite_rollout``). ``DirectAdjoint``: the solve
+    supports reverse mode (``jax.grad``, ``jax.jacrev``), forward mode (``jax.jvp``, ``jax.jacfwd``)
+    and second derivatives (``jax.hessian``), which MPC linearisations need; diffrax's default
+    adjoint allows reverse mode only. For these few fixed steps it costs no more (measured: the
+    same forward rate and gradient time at batch 256 / 4096).
     """
     if not isinstance(substeps, numbers.Integral) or substeps < 1:
         raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
-    method, term, h = get_solver(solver), diffrax.ODETerm(field), dt / int(substeps)
-
-    def one(i, carry):
-        y, solver_state = carry
-        y, _, _, solver_state, _ = method.step(term, i * h, (i + 1) * h, y, args, solver_state, False)
-        return y, solver_state
-
-    carry = (y0, method.init(term, 0.0, h, y0, args))
-    if substeps == 1:
-        return one(0, carry)[0]
-    return jax.lax.fori_loop(0, int(substeps), one, carry)[0]
+    substeps = int(substeps)
+    solution = diffrax.diffeqsolve(
+        diffrax.ODETerm(field),
+        get_solver(solver),
+        0.0,
+        dt,
+        dt / substeps,
+        y0,
+        args=args,
+        saveat=diffrax.SaveAt(t1=True),
+        stepsize_controller=diffrax.ConstantStepSize(),
+        max_steps=substeps,
+        throw=False,
+        adjoint=diffrax.DirectAdjoint(),
+    )
+    return jax.tree.map(lambda y: y[-1], solution.ys)
 
 
 def step(

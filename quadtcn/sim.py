@@ -32,9 +32,7 @@ from .flight import Flight
 
 # Bump when the generated data would change for the same config (invalidates caches).
 # sim-2: caches also hold the hidden plant states (PlantTrace); the flights are bit-identical to sim-1.
-# sim-3: integrate_interval steps the solver directly; float rounding differs, and the closed loop
-# carries it to up to ~0.03 in a 20 s flight's states.
-GENERATOR_VERSION = "sim-3"
+GENERATOR_VERSION = "sim-2"
 
 
 @dataclasses.dataclass(frozen=True)
