@@ -116,9 +116,10 @@ def test_broadcast_past_equals_one_window_per_candidate(quick_compiles):
     futures = jnp.asarray(batch["future_commands"])
     mean, spread = control.broadcast_past(model)(variables, past_s, past_u, futures)
     assert spread is None and mean.shape == (3, F, 6)
+    predict = jax.jit(model.predict)
     for k in range(3):
         one = windows.make_batch(past_s, past_u, futures[k])
-        np.testing.assert_allclose(mean[k], model.predict(variables, one)[0], atol=1e-5)
+        np.testing.assert_allclose(mean[k], predict(variables, one)[0], atol=1e-5)
 
 
 def random_variables(variables, seed=0):

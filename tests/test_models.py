@@ -268,16 +268,17 @@ def test_linear_head_reads_fixed_causal_features_and_starts_at_zero(batch):
     model = build("end2end_tcn", tiny("end2end_tcn"))  # on by default
     variables = model.init(jax.random.PRNGKey(0), batch)
     assert variables["params"]["linear_head"].shape == (batch["future_commands"].shape[1], end2end.LINEAR_FEATURES, 6)
-    np.testing.assert_allclose(model.predict(variables, batch),
+    predict = jax.jit(model.predict)  # three batches through one program
+    np.testing.assert_allclose(predict(variables, batch),
                                plain.predict(plain.init(jax.random.PRNGKey(0), batch), batch), rtol=1e-6, atol=1e-6)
     head = jax.random.normal(jax.random.PRNGKey(5), variables["params"]["linear_head"].shape) * 0.1
     variables = {**variables, "params": {**variables["params"], "linear_head": head}}
-    pred = np.asarray(model.predict(variables, batch))
+    pred = np.asarray(predict(variables, batch))
     later = batch["future_commands"].copy()
     later[:, 3:] += 20.0
     changed = dict(batch, future_commands=later, inputs=batch["inputs"].copy())
     changed["inputs"][:, -later.shape[1]:, 12:] = later
-    pred2 = np.asarray(model.predict(variables, changed))
+    pred2 = np.asarray(predict(variables, changed))
     np.testing.assert_allclose(pred2[:, :3], pred[:, :3], rtol=1e-6, atol=1e-6)
     assert not np.allclose(pred2[:, 3:], pred[:, 3:])
 
