@@ -12,7 +12,6 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -198,16 +197,11 @@ def finish(out: dict[str, Any], report: Callable[[dict], str], program: str, arg
 
 
 def git_commit() -> str | None:
-    """The checkout's commit (with "+dirty" for uncommitted changes), or None outside git."""
-    root = Path(__file__).resolve().parents[1]
-    try:
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return (commit + ("+dirty" if dirty else "")) or None
+    """The checkout's short commit (with "+dirty" for uncommitted changes), or None outside git."""
+    from experiments.common import git_state  # the experiments' provenance reads the same two facts
+
+    commit, dirty = git_state()
+    return (commit[:7] + ("+dirty" if dirty else "")) or None
 
 
 def window_header(past: int, future: int, quick: bool) -> dict[str, Any]:
