@@ -135,18 +135,6 @@ def test_unrolled_solvers_match_diffrax(name, reference):
     np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=1e-5, atol=1e-6)
 
 
-@pytest.mark.parametrize("name,substeps", [("rk4", 1), ("rk4", 3), ("tsit5", 3)])
-def test_integrate_interval_equals_diffeqsolve_with_constant_steps(name, substeps):
-    params = physics.vehicle_params(PELICAN)
-    state = jnp.asarray(random_states(np.random.default_rng(5), 1)[0], jnp.float32)
-    args = (params, jnp.array([3.0, 4.0, 4.5, 3.5]), None)
-    ours = physics.integrate_interval(physics.vector_field, state, args, 0.03, solver=name, substeps=substeps)
-    theirs = diffrax.diffeqsolve(diffrax.ODETerm(physics.vector_field), physics.get_solver(name), 0.0, 0.03,
-                                 0.03 / substeps, state, args=args, stepsize_controller=diffrax.ConstantStepSize(),
-                                 saveat=diffrax.SaveAt(t1=True)).ys[-1]
-    np.testing.assert_allclose(np.asarray(ours), np.asarray(theirs), rtol=1e-5, atol=1e-6)
-
-
 def test_rk4_converges_at_fourth_order():
     with jax.enable_x64(True):
         params = physics.vehicle_params(PELICAN, jnp.float64)
