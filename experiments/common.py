@@ -41,9 +41,13 @@ class Setup(NamedTuple):
     fit: identify.Fit | None = None  # stage-1 identification from it on the training flights
     started: float | None = None  # time.time() when the experiment started
     git_at_start: tuple[str, bool] | None = None  # (commit, dirty) when it started: the code it imported
+    prior: vehicles.Vehicle | None = None  # the run's trained physics_sysid: what every hybrid corrects
 
     def vehicle_for(self, model_name: str) -> vehicles.Vehicle | None:
-        """The vehicle ``model_name`` integrates (``workflows.vehicle_for``)."""
+        """The vehicle ``model_name`` integrates (``workflows.vehicle_for``): a hybrid the run's
+        trained ``physics_sysid`` once it is there (``prior``), else the least-squares fit."""
+        if self.prior is not None and model_name in workflows.HYBRIDS:
+            return self.prior
         return workflows.vehicle_for(model_name, self.vehicle, self.fit.vehicle if self.fit else self.vehicle)
 
 
@@ -61,9 +65,12 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--future", default=recipes.FUTURE,
                    help=f"prediction horizon: steps (90) or seconds (default {recipes.FUTURE})")
     p.add_argument("--seeds", type=int, default=1, help="ensemble members trained together per model (default 1)")
-    p.add_argument("--epochs", type=int, help="override the budget's epochs for End2End-TCN and LSTM-Hybrid (every learned model in the paper "
-                        "budget or with table1's --equal-epochs)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the split, the synthetic flights and the initialisation")
+    p.add_argument("--steps", type=int, help="optimiser steps of every trained model (default: the budget's, "
+                   "quadtcn.recipes)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the order of the training "
+                   "windows (members of --seeds N use seed * 1000 + i)")
+    p.add_argument("--split-seed", type=int, default=0, help="seed of the split and the built-in flights: change "
+                   "--seed alone to see how much training draws move a result on the same data")
     p.add_argument("--test-flights", help="comma-separated flight or group names to hold out as test (a flight pulls in "
                    "its whole group; default: ~10%% of the groups by seed)")
     p.add_argument("--split-by", metavar="REGEX", help="group flights equal once the first match is removed "
@@ -85,11 +92,11 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
     started, git_at_start = time.time(), git_state()
     budget = recipes.recipe(args.budget)
     given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
-    sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.seed)
+    sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.split_seed)
     if not args.data:
         log(f"data: built-in synthetic flights ({sim_config.n_flights} x {sim_config.seconds:.0f} s, "
             f"seed {sim_config.seed}; cached after the first run)")
-    dataset = workflows.load_dataset(args.data, seed=args.seed, sim_config=sim_config, skip_bad=args.skip_bad,
+    dataset = workflows.load_dataset(args.data, seed=args.split_seed, sim_config=sim_config, skip_bad=args.skip_bad,
                                      column_map=args.column_map)
     for name, reason in dataset.skipped:
         log(f"skipped {name}: {reason}")
@@ -97,8 +104,9 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         log(f"note: {note}")
     spec = workflows.window_spec(args.past, args.future, dataset.dt)
     test_names = args.test_flights.split(",") if args.test_flights else None
-    data = workflows.prepare(dataset, spec, seed=args.seed, test_names=test_names, train_stride=budget.train_stride,
-                             eval_stride=budget.test_stride, max_train_windows=budget.max_train_windows,
+    data = workflows.prepare(dataset, spec, seed=args.split_seed, test_names=test_names,
+                             train_stride=budget.train_stride, eval_stride=budget.test_stride,
+                             max_train_windows=budget.max_train_windows, max_val_windows=budget.max_val_windows,
                              split_by=args.split_by)
     for note in data.notes:
         log(f"note: {note}")
@@ -111,7 +119,8 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
     out_dir.mkdir(parents=True, exist_ok=True)
     log(f"data: {dataset.source}: {len(dataset.flights)} flights at {1 / dataset.dt:.0f} Hz; "
         f"P={spec.past_steps}, F={spec.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
-        f"val {len(data.split.val)}, test {len(data.split.test)} ({len(data.test)} windows, stride {budget.test_stride})")
+        f"val {len(data.split.val)} ({len(data.val)} windows), test {len(data.split.test)} ({len(data.test)} windows, "
+        f"stride {budget.test_stride})")
     return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
                  data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant, data.groups,
                  given, fit, started, git_at_start)
@@ -160,6 +169,8 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
         "identified_vehicle": vehicles.to_dict(setup.fit.vehicle) if setup.fit else None,
         "identification": {"r2": setup.fit.r2, "delay_steps": setup.fit.delay_steps, "tau_s": setup.fit.tau_s,
                            "samples": setup.fit.samples} if setup.fit else None,
+        "seeds": {"seed": setup.args.seed, "split_seed": setup.args.split_seed, "members": setup.args.seeds},
+        "prior_vehicle": vehicles.to_dict(setup.prior) if setup.prior else None,
         "models": entries,
     }
 

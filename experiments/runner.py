@@ -22,6 +22,7 @@ class Outcome(NamedTuple):
     pred: np.ndarray  # [N, F, 6] ensemble mean, SI
     std: np.ndarray | None  # [N, F, 6] calibrated ensemble spread (None for one member)
     target: np.ndarray  # [N, F, 6]
+    variables: dict | None = None  # the trained stacked variables (leading member axis)
 
 
 def count_params(variables, members: int) -> int:
@@ -54,9 +55,12 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     eval_seconds = time.perf_counter() - start
     entry = {"params": count_params(result.variables, members), "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
-             "eval_seconds": eval_seconds, "members": members, "best_epoch": list(result.best_epoch)}
+             "batch_size": train_config.batch_size, "eval_seconds": eval_seconds, "members": members,
+             "best_epoch": list(result.best_epoch), "initial_val_loss": result.initial_val_loss,
+             "best_val_loss": _best_val(result)}
     calibrated = None
     if members > 1:
+        entry.update(member_errors(model, result.variables, setup.test, batch))
         val_pred, val_target, val_std = predict_windows(predict, setup.val, batch_size=batch)
         scale = metrics.fit_spread_scale(val_pred, val_std, val_target)
         calibrated = std * scale[None]
@@ -65,4 +69,27 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     entry.update(summarize(pred, target, calibrated))
     log(f"{tag}: {entry['params']:,} params, trained in {entry['train_seconds']:.0f} s; "
         f"MSE at {setup.spec.future_steps * setup.dt:.2f} s: vel {entry['mse_velocity'][-1]:.4g}, rate {entry['mse_body_rate'][-1]:.4g}")
-    return Outcome(entry, pred, calibrated, target)
+    return Outcome(entry, pred, calibrated, target, result.variables)
+
+
+def _best_val(result) -> list[float] | None:
+    """Each member's validation error of its kept variables: the lowest it scored, from before the
+    first step on (None: no validation)."""
+    if result.initial_val_loss is None:
+        return None
+    scores = [result.initial_val_loss] + [h["val_loss_members"] for h in result.history if h["val_loss_members"]]
+    return np.min(np.asarray(scores, np.float64), axis=0).tolist()
+
+
+def member_errors(model, variables, test, batch_size: int) -> dict:
+    """Every member scored on its own: {"members_mse_velocity", "members_mse_body_rate": [K][F]}, so a
+    table can give the mean and spread over members as seeds, not only the ensemble mean's error."""
+    out = {"members_mse_velocity": [], "members_mse_body_rate": []}
+    for k in range(ensemble.num_members(variables)):
+        one = jax.tree.map(lambda x: x[k:k + 1], variables)
+        pred, target, _ = predict_windows(functools.partial(ensemble.ensemble_predict, model, one), test,
+                                          batch_size=batch_size)
+        mse = metrics.mse_per_step(pred, target)
+        out["members_mse_velocity"].append(mse["velocity"].tolist())
+        out["members_mse_body_rate"].append(mse["body_rate"].tolist())
+    return out

@@ -12,7 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 
-from quadtcn import metrics
+from quadtcn import identify, metrics, workflows
+from quadtcn.models import hybrid
 
 from . import common, configs, floors, table1_figures
 from .reference import evaluate_untrained
@@ -26,19 +27,17 @@ UNTRAINED = ("physics", "hold")
 def main(argv=None) -> int:
     p = common.parser("table1_comparison", __doc__)
     p.add_argument("--models", help=f"comma-separated subset of: {', '.join(MODELS)} (default all)")
-    p.add_argument("--hybrid-train-mode", choices=("single_step", "multi_step"), default="single_step",
-                   help="train the TCN hybrids teacher-forced one step at a time (the paper) or through the rollout")
+    p.add_argument("--hybrid-train-mode", choices=hybrid.TRAIN_MODES, default=hybrid.HybridConfig.train_mode,
+                   help="how the TCN hybrids train: teacher-forced one step at a time (single_step, the paper's) "
+                        f"or through the free rollout (multi_step); default {hybrid.HybridConfig.train_mode}")
     p.add_argument("--hybrid-frame", choices=("world", "heading"), default="world",
                    help="what the networks inside the TCN hybrids and LSTM-Hybrid see: world-frame states (the papers', "
                         "the default) or the heading frame of the window's last state (End2End-TCN's default)")
-    p.add_argument("--equal-epochs", action="store_true",
-                   help="train every learned model for End2End-TCN's epochs (the quick budget otherwise caps the "
-                        "TCN hybrids and physics_sysid in steps to fit 15 minutes)")
     args = p.parse_args(argv)
     names = common.parse_models(args.models, MODELS)
     setup = common.prepare(args, "table1_comparison")
     entries, outcomes = {}, {}
-    for name in names:
+    for name in training_order(names):
         if name in UNTRAINED:
             entries[name] = evaluate_untrained(setup, name)
             continue
@@ -48,7 +47,11 @@ def main(argv=None) -> int:
         if hasattr(config, "frame") and name != "end2end_tcn":
             config = dataclasses.replace(config, frame=args.hybrid_frame)
         outcome = run_model(setup, name, config, train_config)
-        entries[name], outcomes[name] = outcome.entry, outcome
+        if name == "physics_sysid":  # every hybrid after it corrects this fit, and starts as it
+            setup = setup._replace(prior=identify.vehicle_from_variables(config.vehicle, outcome.variables, member=0))
+        if name in names:
+            entries[name], outcomes[name] = outcome.entry, outcome
+    entries = {name: entries[name] for name in names}  # the table in the order asked for
     noise, predictability = floors.noise_floor(setup), floors.predictability_floor(setup)
     gust_blind = floors.predictability_floor(setup, gust_known=False)
     table = (metrics.markdown_table(entries, dt=setup.dt, extra_columns=("params", "train_steps", "train_seconds"))
@@ -64,6 +67,15 @@ def main(argv=None) -> int:
     common.write_outputs(setup, record, table)
     table1_figures.make_all(setup, record, outcomes, log=print)
     return 0
+
+
+def training_order(names: tuple[str, ...]) -> tuple[str, ...]:
+    """``names`` with physics_sysid first whenever a hybrid is among them (added if missing): the
+    hybrids are built on its fit. Its members are alike (its start and data order do not depend on
+    the member seed), so member 0 is the fit."""
+    if not set(names) & set(workflows.HYBRIDS):
+        return names
+    return ("physics_sysid",) + tuple(n for n in names if n != "physics_sysid")
 
 
 if __name__ == "__main__":

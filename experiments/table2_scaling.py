@@ -62,11 +62,9 @@ def main(argv=None) -> int:
         calls = 50 if budget.name != "test" else 3
         hz = forward_rate_hz("end2end_tcn", full, setup, calls=calls)
         config = trained_config(size, budget)
-        tc = configs.train_config("end2end_tcn", budget, args.seed)
-        if budget.scaling_steps:
-            steps_per_epoch = max(1, len(setup.train) // tc.batch_size)
-            epochs = max(1, -(-budget.scaling_steps // steps_per_epoch))
-            tc = dataclasses.replace(tc, epochs=epochs, max_steps_per_epoch=min(steps_per_epoch, budget.scaling_steps))
+        tc = configs.train_config("end2end_tcn", budget, args.seed, args.steps)
+        if budget.scaling_steps and not args.steps:
+            tc = dataclasses.replace(tc, steps=budget.scaling_steps)
         outcome = run_model(setup, "end2end_tcn", config, tc, tag=f"end2end_tcn_{size}")
         entry = dict(outcome.entry)
         entry.update({"layers": int(size), "params_full_size": models.param_count("end2end_tcn", full),

@@ -56,7 +56,7 @@ def main(argv=None) -> int:
     rows = common.parse_models(args.rows, tuple(ROWS))
     setup = common.prepare(args, "table3_ablation", fit_vehicle=False)  # End2End-TCN only: no physics
     base_model, base_train = configs.for_model("end2end_tcn", setup)
-    base_train = dataclasses.replace(base_train, epochs=args.epochs or setup.budget.ablation_epochs or base_train.epochs)
+    base_train = dataclasses.replace(base_train, steps=args.steps or setup.budget.ablation_steps or base_train.steps)
     entries = {}
     for row in rows:
         change = ROWS[row]

@@ -13,6 +13,7 @@ Bad input prints one line ``error: ...`` and exits with status 2.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import sys
 from pathlib import Path
@@ -92,12 +93,16 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--past", default=recipes.PAST, help=f"past window: steps or seconds with an s suffix (default {recipes.PAST})")
     t.add_argument("--future", default=recipes.FUTURE, help=f"horizon: steps or seconds with an s suffix (default {recipes.FUTURE})")
     t.add_argument("--size", help="End2End-TCN named size (tiny, quick, 5, 8, 10, 12)")
-    t.add_argument("--epochs", type=int, help=f"training epochs (default: the recipe's: {_by_recipe('epochs')})")
+    t.add_argument("--steps", type=int, help="optimiser steps (default: the recipe's: "
+                   + ", ".join(f"{n} {r.steps or 'none'}" for n, r in recipes.RECIPES.items()) + ")")
+    t.add_argument("--epochs", type=int, help="training epochs instead of steps (default: the recipe's steps, or its "
+                   f"epochs where it has none: {_by_recipe('epochs')})")
     t.add_argument("--batch-size", type=int, help=f"batch size (default: the recipe's: {_by_recipe('batch_size')})")
     t.add_argument("--stride", type=int,
                    help=f"steps between training windows (default: the recipe's: {_by_recipe('train_stride')})")
     t.add_argument("--seeds", type=int, default=1, help="ensemble members (default 1)")
-    t.add_argument("--seed", type=int, default=0, help="seed of the split and the initialisation")
+    t.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the order of the windows")
+    t.add_argument("--split-seed", type=int, default=0, help="seed of the split and the built-in flights")
     t.add_argument("--learning-rate", type=float, help="peak AdamW learning rate, cosine decay "
                    f"(default: the recipe's: {_by_recipe('learning_rate')})")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
@@ -249,13 +254,17 @@ def _train(args) -> int:
     info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
     recipe = recipes.recipe(args.recipe)
     train_config = workflows.train_config_for(recipe, seed=args.seed, epochs=args.epochs, batch_size=args.batch_size,
-                                              learning_rate=args.learning_rate)
+                                              learning_rate=args.learning_rate, steps=args.steps)
+    if args.epochs and not args.steps:  # --epochs asks for passes, not the recipe's steps
+        train_config = dataclasses.replace(train_config, steps=None)
     stride = args.stride or recipe.train_stride
+    lead = info.process_id == 0
     plan = workflows.plan_training(
         args.model, data=args.data, past=args.past, future=args.future, size=args.size, train_stride=stride,
-        eval_stride=max(stride, recipe.test_stride), max_train_windows=recipe.max_train_windows, seed=args.seed,
-        skip_bad=args.skip_bad, column_map=args.column_map, split_by=args.split_by, vehicle=args.vehicle)
-    lead = info.process_id == 0
+        eval_stride=max(stride, recipe.test_stride), max_train_windows=recipe.max_train_windows,
+        max_val_windows=recipe.max_val_windows, seed=args.seed, split_seed=args.split_seed, skip_bad=args.skip_bad,
+        column_map=args.column_map, split_by=args.split_by, vehicle=args.vehicle,
+        prior_steps=train_config.steps or recipe.steps or 1000, progress=lead and not args.no_progress)
     if lead:
         _notes(plan.notes, plan.skipped)
     out = Path(args.out)

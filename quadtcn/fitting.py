@@ -23,7 +23,7 @@ LOSSES = ("l1", "l2", "wl2")
 HORIZON_WEIGHTINGS = ("uniform", "linear")
 # The TrainConfig fields a recipe sets (quadtcn.recipes.Recipe has the same names).
 RECIPE_FIELDS = ("epochs", "batch_size", "learning_rate", "weight_decay", "schedule", "loss", "patience",
-                 "max_steps_per_epoch")
+                 "max_steps_per_epoch", "steps", "validations")
 _DEFAULT = recipes.DEFAULT
 
 
@@ -54,6 +54,11 @@ class TrainConfig:
     output_weights: tuple[float, ...] = (1.0,) * TARGET_DIM  # wl2: weight of each of the 6 outputs
     horizon_weighting: str = "uniform"  # wl2: uniform | linear (weight h / F at horizon h)
     max_steps_per_epoch: int | None = _DEFAULT.max_steps_per_epoch  # (recipe) cap; None = every full batch
+    # Optimiser steps in all (None: epochs x steps per epoch). When set, "epochs" become ``validations``
+    # periods of equal length (at most one pass each), so a small dataset gets many passes and a
+    # large one a fraction of a pass; the total is rounded up to whole periods (``periods``).
+    steps: int | None = None
+    validations: int = 8  # with steps: how many times validation runs (after each period)
     val_every: int = 1  # validate every this many epochs (and after the last)
     patience: int | None = _DEFAULT.patience  # (recipe) stop after this many epochs with no member improving
     checkpoint_every: int = 500  # save a checkpoint every this many steps (and at the end)
@@ -65,9 +70,9 @@ class TrainConfig:
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("loss", self.loss, LOSSES)
         _check_choice("horizon_weighting", self.horizon_weighting, HORIZON_WEIGHTINGS)
-        for name in ("epochs", "batch_size", "val_every", "checkpoint_every", "keep_checkpoints"):
+        for name in ("epochs", "batch_size", "val_every", "checkpoint_every", "keep_checkpoints", "validations"):
             _check_positive_int(name, getattr(self, name))
-        for name in ("eval_batch_size", "max_steps_per_epoch", "patience"):
+        for name in ("eval_batch_size", "max_steps_per_epoch", "patience", "steps"):
             if getattr(self, name) is not None:
                 _check_positive_int(name, getattr(self, name))
         if not (self.learning_rate > 0 and math.isfinite(self.learning_rate)):
@@ -101,6 +106,15 @@ class TrainConfig:
             values["output_weights"] = tuple(values["output_weights"])
         return cls(**values)
 
+    def periods(self, n_train: int) -> "TrainConfig":
+        """This config for ``n_train`` training windows with ``steps`` spread over ``validations``
+        periods (epochs of min(one pass, steps / validations) batches); unchanged without ``steps``."""
+        full = n_train // self.batch_size
+        if self.steps is None or full < 1:
+            return self
+        per = min(full, math.ceil(self.steps / self.validations))
+        return dataclasses.replace(self, epochs=math.ceil(self.steps / per), max_steps_per_epoch=per)
+
     @classmethod
     def from_recipe(cls, name_or_recipe: "str | recipes.Recipe", **overrides: Any) -> "TrainConfig":
         """The training settings of a recipe (a name in ``quadtcn.recipes.NAMES`` or a ``Recipe``),
@@ -131,7 +145,9 @@ class FitResult(NamedTuple):
         members; val_loss None on epochs without validation), train_loss_members, val_loss_members,
         samples_per_s (training windows per second through the whole K-member step, leaving out
         each epoch's first step, which may include compiling; None for a one-step epoch).
-    best_epoch: per member, the epoch (1-based) whose variables were kept; 0 = as initialised.
+    best_epoch: per member, the epoch (1-based) whose variables were kept; 0 = as initialised
+        (validation scores the initial variables before the first step, so they can be kept).
+    initial_val_loss: per member, the validation error before the first step (None: no validation).
     train_seconds: wall-clock seconds spent in training steps and validation (s), over all resumes.
     window: {"past_steps", "future_steps", "dt"} of the training windows.
     notes: one-line messages for the caller to show, e.g. that ``resume`` passed over a damaged
@@ -150,6 +166,7 @@ class FitResult(NamedTuple):
     window: dict[str, Any]
     stopped_early: bool
     notes: tuple[str, ...] = ()
+    initial_val_loss: tuple[float, ...] | None = None
 
     def predictor(self):
         """This fit as a ``quadtcn.Predictor`` (ensemble mean and spread), without saving it.

@@ -215,6 +215,7 @@ def _to_vehicle(start: Vehicle, thrust, torque, command_range, delay_s, tau) -> 
     return dataclasses.replace(
         start, name=f"{start.name}-identified", inertia_kg_m2=inertia, rotor_angles_deg=torque["angles"], spin=spin,
         command_range=tuple(command_range), thrust_coeffs=tuple(float(c) * m for c in thrust[:3]),
+        rotor_thrust_coeffs=(),
         torque_per_thrust_m=gains[2] * izz / m, linear_drag_per_s=max(float(thrust[3]), 0.0),
         rotational_drag_n_m_s=drag, com_offset_m=com, motor_delay_s=delay_s, motor_tau_s=tau,
         identified=("least squares: thrust per unit mass, torque per unit inertia, drag, centre of mass, motor "
@@ -229,16 +230,15 @@ def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int
     diffrax rollout; returns (vehicle, FitResult). ``data`` is a ``train.FitData``; ``progress``
     shows the training bar.
 
-    The model keeps a thrust curve per rotor; the vehicle written out carries their mean.
+    The model keeps a thrust curve per rotor; the vehicle carries them (``rotor_thrust_coeffs``) and
+    their mean (``thrust_coeffs``), so it integrates exactly as the trained model does.
     """
     from . import models, train
     from .models.reference import PhysicsConfig
 
     config = PhysicsConfig(vehicle=start, dt_s=dt)
-    per_epoch = max(1, min(steps, len(data.train) // batch_size))
-    train_config = train.TrainConfig(epochs=max(1, math.ceil(steps / per_epoch)), batch_size=batch_size,
-                                     learning_rate=learning_rate, schedule="cosine", loss="l1",
-                                     max_steps_per_epoch=per_epoch, patience=None, seed=seed)
+    train_config = train.TrainConfig(steps=steps, batch_size=batch_size, learning_rate=learning_rate,
+                                     schedule="cosine", loss="l1", patience=None, seed=seed)
     result = train.fit(models.build("physics_sysid", config), None, data, train_config, [seed], out_dir=out_dir,
                        progress=progress)
     return vehicle_from_variables(start, result.variables, member=0), result
@@ -246,7 +246,7 @@ def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int
 
 def vehicle_from_variables(start: Vehicle, variables: dict, member: int | None = None) -> Vehicle:
     """The Vehicle a trained ``physics_sysid`` model holds (``member`` of stacked ensemble variables)."""
-    from .models.reference import identified_params
+    from .models.reference import THRUST_TERMS, identified_params
 
     pick = (lambda x: np.asarray(x)[member]) if member is not None else np.asarray
     params = {k: pick(v) for k, v in variables["params"]["log_scale"].items()}
@@ -257,7 +257,8 @@ def vehicle_from_variables(start: Vehicle, variables: dict, member: int | None =
     return dataclasses.replace(
         start, mass_kg=float(p["mass"]), arm_length_m=float(p["arm_length"]),
         inertia_kg_m2=tuple(float(x) for x in p["inertia"]),
-        thrust_coeffs=tuple(float(np.mean(p[k])) for k in ("thrust_quad", "thrust_lin", "thrust_const")),
+        thrust_coeffs=tuple(float(np.mean(p[k])) for k in THRUST_TERMS),
+        rotor_thrust_coeffs=tuple(tuple(float(p[k][i]) for k in THRUST_TERMS) for i in range(4)),
         torque_per_thrust_m=float(p["cq_ct"]), linear_drag_per_s=float(p["k_t"]),
         rotational_drag_n_m_s=float(p["k_r"]),
         identified=(start.identified + "; " if start.identified else "") + "refined by the gradient fit through the "

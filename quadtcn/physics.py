@@ -63,16 +63,17 @@ def vehicle_params(vehicle: Vehicle, dtype=jnp.float32) -> Params:
     """The parameter pytree the physics model and hybrids consume, from a ``Vehicle``.
 
     Keys (SI units): mass [], arm_length [], inertia [3] (diagonal, kg m^2),
-    thrust_quad / thrust_lin / thrust_const [4] (N per u^2, u, 1), cq_ct [] (m),
+    thrust_quad / thrust_lin / thrust_const [4] (N per u^2, u, 1; per rotor when the vehicle has
+    ``rotor_thrust_coeffs``), cq_ct [] (m),
     k_t [] (1/s), k_r [] (N m s), g [] (m/s^2); geometry rotor_sin / rotor_cos / spin [4];
     the command range u_min, u_max []. Identification trains some of these; the geometry and
     range are fixed.
     """
-    a, b, c = vehicle.thrust_coeffs
+    a, b, c = np.asarray(vehicle.rotor_thrust_coeffs or (vehicle.thrust_coeffs,) * 4, np.float64).T
     angles = np.radians(vehicle.rotor_angles_deg)
     values = {
         "mass": vehicle.mass_kg, "arm_length": vehicle.arm_length_m, "inertia": vehicle.inertia_kg_m2,
-        "thrust_quad": (a,) * 4, "thrust_lin": (b,) * 4, "thrust_const": (c,) * 4,
+        "thrust_quad": a, "thrust_lin": b, "thrust_const": c,
         "cq_ct": vehicle.torque_per_thrust_m, "k_t": vehicle.linear_drag_per_s,
         "k_r": vehicle.rotational_drag_n_m_s, "g": GRAVITY,
         "rotor_sin": np.sin(angles), "rotor_cos": np.cos(angles), "spin": vehicle.spin,

@@ -17,6 +17,26 @@ from .errors import ConfigError
 PAST = "0.64s"
 FUTURE = "0.90s"
 
+# Seconds of one training step (K = 1 member, batch 32, quick sizes, P = 64, F = 90) on the
+# 2-core reference host, measured by ``python -m benchmarks.step_cost`` (benchmarks/README.md).
+# The quick budget's step count is derived from them (``steps_within``).
+STEP_SECONDS = {"physics_sysid": 0.020, "end2end_tcn": 0.074, "motor_hybrid": 0.071,
+                "accel_error_hybrid": 0.062, "combined_hybrid": 0.119, "lstm_hybrid": 0.034}
+# Seconds of training the quick main job (Table I, six trained models, one member) may spend on
+# that host; the rest of its 15 minutes goes to data, identification, compiling and evaluation.
+QUICK_TRAIN_SECONDS = 660.0
+
+
+def steps_within(seconds: float, step_seconds: dict[str, float] = STEP_SECONDS, multiple: int = 100) -> int:
+    """Optimiser steps that every model of ``step_seconds`` can take, all the same number, with the
+    steps of all of them together costing at most ``seconds``; rounded down to ``multiple``.
+
+    Equal steps at one batch size give every model the same training windows (the paper's equal
+    epochs), whatever the dataset's size; the cost per step sets how many fit the time.
+    """
+    per_step = sum(step_seconds.values())
+    return max(multiple, int(seconds / per_step) // multiple * multiple)
+
 
 @dataclasses.dataclass(frozen=True)
 class Recipe:
@@ -27,6 +47,11 @@ class Recipe:
     epochs: int
     batch_size: int
     learning_rate: float
+    # Every trained model's optimiser steps (TrainConfig.steps; None: ``epochs`` passes), validated
+    # ``validations`` times, each time on at most ``max_val_windows`` validation windows.
+    steps: int | None = None
+    validations: int = 8
+    max_val_windows: int | None = None
     weight_decay: float = 1e-4
     schedule: str = "cosine"
     loss: str = "l1"
@@ -42,22 +67,23 @@ class Recipe:
     past: str = PAST
     future: str = FUTURE
     # Experiments: Table II divides each size's widths by this and trains it this many steps
-    # (None: the recipe's epochs); Table III trains each row this many epochs (None: the recipe's).
+    # (None: the recipe's); Table III trains each row this many steps (None: the recipe's).
     scaling_width_divisor: int = 1
     scaling_steps: int | None = None
-    ablation_epochs: int | None = None
+    ablation_steps: int | None = None
     # Built-in synthetic flights generated when no dataset is given.
     sim_flights: int = 54
     sim_seconds: float = 60.0
 
 
 RECIPES = {
-    "quick": Recipe("quick", epochs=5, batch_size=64, learning_rate=3e-3, train_stride=5, test_stride=10,
-                    end2end_size="quick", scaling_width_divisor=8, scaling_steps=400, ablation_epochs=1),
+    "quick": Recipe("quick", epochs=5, batch_size=32, learning_rate=3e-3, steps=steps_within(QUICK_TRAIN_SECONDS),
+                    max_val_windows=512, train_stride=5, test_stride=10, end2end_size="quick",
+                    scaling_width_divisor=8, scaling_steps=400, ablation_steps=600),
     "paper": Recipe("paper", epochs=50, batch_size=64, learning_rate=1e-3, train_stride=1, test_stride=1,
                     end2end_size="5"),
-    "test": Recipe("test", epochs=1, batch_size=16, learning_rate=3e-3, max_steps_per_epoch=4, train_stride=20,
-                   max_train_windows=256, test_stride=40, end2end_size="tiny", scaling_width_divisor=32,
+    "test": Recipe("test", epochs=1, batch_size=16, learning_rate=3e-3, steps=4, validations=1, max_val_windows=64,
+                   train_stride=20, max_train_windows=256, test_stride=40, end2end_size="tiny", scaling_width_divisor=32,
                    scaling_steps=2, sim_flights=6, sim_seconds=8.0),
 }
 NAMES = tuple(RECIPES)

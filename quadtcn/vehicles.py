@@ -42,6 +42,8 @@ FIELDS_DOC = {
     "command_range": "(lowest, highest) command the motors accept; commands are clipped to it",
     "command_resolution": "command quantisation step (0: continuous); the simulator rounds to it",
     "thrust_coeffs": "(a, b, c) of one rotor's thrust T = a u^2 + b u + c, N",
+    "rotor_thrust_coeffs": "(a, b, c) of each rotor 1..4 when they differ (identified vehicles; their mean is "
+                           "thrust_coeffs); empty: every rotor has thrust_coeffs",
     "torque_per_thrust_m": "reaction torque per newton of thrust (C_Q / C_T), m",
     "motor_tau_s": "first-order time constant from command to thrust, s (0: instantaneous)",
     "motor_delay_s": "dead time from a logged command to its thrust, s (0: none)",
@@ -72,6 +74,7 @@ class Vehicle:
     linear_drag_per_s: float = 0.0
     rotational_drag_n_m_s: float = 0.0
     com_offset_m: tuple[float, float] = (0.0, 0.0)
+    rotor_thrust_coeffs: tuple[tuple[float, float, float], ...] = ()
     identified: str = ""
 
     def __post_init__(self):
@@ -84,6 +87,7 @@ class Vehicle:
                 object.__setattr__(self, name, tuple(float(v) for v in value))
             except (TypeError, ValueError):
                 raise ConfigError(f"vehicle {self.name}: {name} needs {size} numbers, got {value!r}") from None
+        object.__setattr__(self, "rotor_thrust_coeffs", _rotor_coeffs(self))
         for name in ("mass_kg", "arm_length_m", "torque_per_thrust_m", "command_resolution", "motor_tau_s",
                      "motor_delay_s", "linear_drag_per_s", "rotational_drag_n_m_s"):
             try:
@@ -120,6 +124,18 @@ class Vehicle:
         if abs(a) < 1e-30:
             return -c / b
         return (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+
+
+def _rotor_coeffs(v: Vehicle) -> tuple[tuple[float, float, float], ...]:
+    """``rotor_thrust_coeffs`` as tuples of floats: none, or four (a, b, c)."""
+    value = v.rotor_thrust_coeffs
+    try:
+        rows = tuple(tuple(float(c) for c in row) for row in value)
+        if len(rows) not in (0, 4) or any(len(row) != 3 for row in rows):
+            raise TypeError
+    except (TypeError, ValueError):
+        raise ConfigError(f"vehicle {v.name}: rotor_thrust_coeffs needs four (a, b, c) or none, got {value!r}") from None
+    return rows
 
 
 def check_vehicle(v: Vehicle, where: str | None = None) -> None:
@@ -251,7 +267,8 @@ def resolve(vehicle: "str | Path | Vehicle | dict | None") -> Vehicle:
 # ----------------------------------------------------------------------------- dict and TOML
 def to_dict(v: Vehicle) -> dict:
     """JSON/TOML-ready dict (tuples become lists)."""
-    return {k: list(x) if isinstance(x, tuple) else x for k, x in dataclasses.asdict(v).items()}
+    listed = lambda x: [listed(y) for y in x] if isinstance(x, (tuple, list)) else x  # noqa: E731
+    return {k: listed(x) for k, x in dataclasses.asdict(v).items()}
 
 
 def from_dict(data: dict, *, where: str = "vehicle") -> Vehicle:

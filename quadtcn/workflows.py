@@ -142,21 +142,28 @@ def identify_vehicle(dataset: Dataset, split: windows.Split, given) -> "identify
     return identify.least_squares([by_name[n] for n in split.train], vehicles.resolve(given), dataset.dt)
 
 
+# The models that learn a correction of a rigid body: they start as exactly the physics they correct.
+HYBRIDS = ("motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid")
+
+
 def vehicle_for(model_name: str, given, fitted):
     """The vehicle a model integrates: nominal ``physics`` the given one (a ``generic`` start, which is
     no vehicle, its least-squares fit); ``physics_sysid`` starts its gradient fit from the fit, and the
     hybrids and LSTM-Hybrid learn residuals around it; the others integrate none (None)."""
     if model_name == "physics":
         return fitted if given.command_unit == "unknown" else given
-    if model_name in ("physics_sysid", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid"):
+    if model_name == "physics_sysid" or model_name in HYBRIDS:
         return fitted
     return None
 
 
 def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_names=None,
             train_stride: int = 1, eval_stride: int = 1, max_train_windows: int | None = None,
-            groups=None, split_by: str | None = None) -> Prepared:
+            max_val_windows: int | None = None, groups=None, split_by: str | None = None) -> Prepared:
     """Split by whole groups of flights, window each part, fit normalisation on train.
+
+    ``max_train_windows`` / ``max_val_windows`` thin the training / validation windows evenly
+    (``windows.subsample``); the test windows are never thinned.
 
     Flights shorter than one window (P + F) are left out with a note (``window_flights``: a DataError
     naming each flight's length when none is long enough). ``groups`` (flight -> group)
@@ -191,8 +198,10 @@ def prepare(dataset: Dataset, spec: windows.WindowSpec, *, seed: int = 0, test_n
     if dataset.truth is not None:
         truth_test = part(split.test, eval_stride, {f.name: f for f in dataset.truth})
     norm = windows.fit_normalization([by_name[n] for n in split.train])
-    return Prepared(spec, split, train, part(split.val, eval_stride), part(split.test, eval_stride), truth_test, norm,
-                    groups, notes)
+    val = part(split.val, eval_stride)
+    if max_val_windows:
+        val = windows.subsample(val, max_windows=max_val_windows)
+    return Prepared(spec, split, train, val, part(split.test, eval_stride), truth_test, norm, groups, notes)
 
 
 def window_spec(past, future, dt: float) -> windows.WindowSpec:
@@ -207,13 +216,12 @@ def member_seeds(seed: int, members: int) -> list[int]:
 
 
 def train_config_for(recipe: recipes.Recipe, *, seed: int = 0, **overrides) -> "train.TrainConfig":
-    """A ``TrainConfig`` with ``recipe``'s training settings (epochs, batch size, learning rate, weight
-    decay, schedule, loss, patience, steps per epoch); ``overrides`` that are not None replace them."""
+    """A ``TrainConfig`` with ``recipe``'s training settings (``fitting.RECIPE_FIELDS``); ``overrides``
+    that are not None replace them."""
+    from .fitting import RECIPE_FIELDS
     from .train import TrainConfig
 
-    values = dict(epochs=recipe.epochs, batch_size=recipe.batch_size, learning_rate=recipe.learning_rate,
-                  weight_decay=recipe.weight_decay, schedule=recipe.schedule, loss=recipe.loss,
-                  patience=recipe.patience, max_steps_per_epoch=recipe.max_steps_per_epoch, seed=seed)
+    values = dict({name: getattr(recipe, name) for name in RECIPE_FIELDS}, seed=seed)
     values.update({key: value for key, value in overrides.items() if value is not None})
     return TrainConfig(**values)
 
@@ -251,18 +259,26 @@ class TrainingPlan(NamedTuple):
 
 def plan_training(model_name: str, *, data: str | None = None, past=recipes.PAST, future=recipes.FUTURE,
                   size: str | None = None, train_stride: int = 1, eval_stride: int = 10,
-                  max_train_windows: int | None = None, seed: int = 0, skip_bad: bool = False, column_map=None,
-                  split_by: str | None = None, vehicle=None) -> TrainingPlan:
-    """Load ``data`` (None: the built-in flights), split it with ``seed`` and window it; the config of
-    ``model_name`` (``size``) integrating ``vehicle`` (preset, TOML path or None for ``default_vehicle``),
-    identified on the training flights when the model needs it."""
-    from . import models
+                  max_train_windows: int | None = None, max_val_windows: int | None = None, seed: int = 0,
+                  split_seed: int = 0, skip_bad: bool = False, column_map=None, split_by: str | None = None,
+                  vehicle=None, prior_steps: int = 1000, progress: bool = False) -> TrainingPlan:
+    """Load ``data`` (None: the built-in flights), split it with ``split_seed`` and window it; the
+    config of ``model_name`` (``size``) integrating ``vehicle`` (preset, TOML path or None for
+    ``default_vehicle``), identified on the training flights when the model needs it. A hybrid
+    corrects ``physics_sysid`` trained ``prior_steps`` steps from that fit (``identify.refine``;
+    0: the least-squares fit itself), so it starts as the best physics there is. ``seed`` is the
+    initialisation's, recorded in the plan."""
+    from . import identify, models, train
 
     given = vehicles.resolve(vehicle or default_vehicle(data))  # a bad file fails before any work
-    dataset = load_dataset(data, seed=seed, skip_bad=skip_bad, column_map=column_map)
-    prepared = prepare(dataset, window_spec(past, future, dataset.dt), seed=seed, train_stride=train_stride,
-                       eval_stride=eval_stride, max_train_windows=max_train_windows, split_by=split_by)
+    dataset = load_dataset(data, seed=split_seed, skip_bad=skip_bad, column_map=column_map)
+    prepared = prepare(dataset, window_spec(past, future, dataset.dt), seed=split_seed, train_stride=train_stride,
+                       eval_stride=eval_stride, max_train_windows=max_train_windows, max_val_windows=max_val_windows,
+                       split_by=split_by)
     fitted = model_vehicle(model_name, given, dataset, prepared.split)
+    if model_name in HYBRIDS and prior_steps > 0:
+        fit_data = train.FitData(prepared.train, prepared.val, prepared.norm)
+        fitted, _ = identify.refine(fitted, fit_data, dt=dataset.dt, steps=prior_steps, seed=seed, progress=progress)
     config = models.default_config(model_name, size=size, dt_s=dataset.dt, vehicle=fitted)
     return TrainingPlan(model_name, config, dataset, prepared, fitted or given, seed, list(dataset.skipped),
                         (*dataset.notes, *prepared.notes))

@@ -110,21 +110,16 @@ def test_provenance_names_the_commit_a_run_started_from(tmp_path):
     assert "the checkout changed during the run" in report.run_section(run)
 
 
-def test_quick_budget_caps_the_baselines_unless_equal_epochs():
+def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time():
     quick = recipes.RECIPES["quick"]
-    capped = configs.train_config("combined_hybrid", quick, 0)
-    assert (capped.epochs, capped.max_steps_per_epoch) == (1, configs.QUICK_STEP_CAP["combined_hybrid"])
-    e2e = configs.train_config("end2end_tcn", quick, 0)
-    lstm = configs.train_config("lstm_hybrid", quick, 0)  # the paper's state of the art: never capped
-    assert (lstm.epochs, lstm.max_steps_per_epoch) == (e2e.epochs, e2e.max_steps_per_epoch)
-    for name in configs.QUICK_STEP_CAP:
-        equal = configs.train_config(name, quick, 0, capped=False)
-        assert (equal.epochs, equal.max_steps_per_epoch) == (e2e.epochs, e2e.max_steps_per_epoch) == (quick.epochs, None)
-    # table1's --equal-epochs reaches the train config; without it (other experiments) the caps hold
-    setup = lambda **flags: SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None,  # noqa: E731
-                                            args=SimpleNamespace(seed=0, epochs=None, **flags))
-    assert configs.for_model("motor_hybrid", setup(equal_epochs=True))[1].max_steps_per_epoch is None
-    assert configs.for_model("motor_hybrid", setup())[1].max_steps_per_epoch == configs.QUICK_STEP_CAP["motor_hybrid"]
+    steps = {name: configs.train_config(name, quick, 0).steps for name in recipes.STEP_SECONDS}
+    assert set(steps.values()) == {quick.steps}  # equal steps and batch: the same training windows
+    assert quick.steps * sum(recipes.STEP_SECONDS.values()) <= recipes.QUICK_TRAIN_SECONDS
+    assert (quick.steps + 100) * sum(recipes.STEP_SECONDS.values()) > recipes.QUICK_TRAIN_SECONDS  # no slack left
+    assert recipes.steps_within(10.0, {"a": 0.5, "b": 0.5}, multiple=5) == 10
+    assert recipes.steps_within(0.1, {"a": 1.0}) == 100  # never below one multiple
+    setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, args=SimpleNamespace(seed=0, steps=7))
+    assert configs.for_model("motor_hybrid", setup)[1].steps == 7  # --steps reaches every model
 
 
 def test_table2_scaling(tmp_path, capsys):

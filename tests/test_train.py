@@ -437,11 +437,24 @@ def test_defaults_come_from_the_recipe():
                   "max_steps_per_epoch"):
         assert getattr(default, field) == getattr(recipes.DEFAULT, field), field
     quick = train.TrainConfig.from_recipe(recipes.DEFAULT)
-    assert quick == default
+    # a recipe's budget is in steps; TrainConfig() counts epochs (TrainConfig(epochs=3) means 3 passes)
+    assert quick.steps == recipes.DEFAULT.steps and default.steps is None
+    assert dataclasses.replace(quick, steps=None) == default
     test = train.TrainConfig.from_recipe("test", seed=3, epochs=2)
-    assert (test.batch_size, test.max_steps_per_epoch) == (recipes.recipe("test").batch_size,
-                                                          recipes.recipe("test").max_steps_per_epoch)
+    assert (test.batch_size, test.steps) == (recipes.recipe("test").batch_size, recipes.recipe("test").steps)
     assert (test.seed, test.epochs) == (3, 2)
+
+
+@pytest.mark.parametrize("n_train, steps, validations, expected", [
+    (16 * 40, 12, 4, (4, 3)),      # a large set: periods of steps / validations batches, less than a pass
+    (16 * 2, 12, 4, (6, 2)),       # a small one: periods of one pass, as many as the steps need
+    (16 * 40, 10, 4, (4, 3)),      # rounded up to whole periods
+])
+def test_steps_become_validation_periods(n_train, steps, validations, expected):
+    config = train.TrainConfig(steps=steps, validations=validations, batch_size=16).periods(n_train)
+    assert (config.epochs, config.max_steps_per_epoch) == expected
+    assert config.epochs * config.max_steps_per_epoch >= steps
+    assert train.TrainConfig(epochs=3, batch_size=16).periods(n_train).epochs == 3  # no steps: unchanged
     with pytest.raises(ConfigError, match="unknown recipe 'fast'"):
         train.TrainConfig.from_recipe("fast")
     with pytest.raises(ConfigError, match="unknown field.s. epoch "):

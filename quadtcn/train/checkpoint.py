@@ -51,6 +51,7 @@ class Run(NamedTuple):
     train_seconds: float  # s
     done: bool
     stopped_early: bool
+    initial_val: list[float] | None = None  # [K] validation error before the first step (None: not scored)
 
     @classmethod
     def fresh(cls, members: int) -> "Run":

@@ -86,6 +86,7 @@ def fit(
     built = resolve_model(model, config)
     seeds = check_seeds(seeds)
     distributed.check_options(data_parallel, shard)
+    train_config = train_config.periods(len(data.train))
     norm, val, example = _inputs(data, train_config)
     variables, dropout_keys = init_members(built, seeds, example, norm)
     common = dict(model_name=built.name, config=built.config, train_config=train_config, norm=norm, seeds=seeds,
@@ -125,6 +126,8 @@ def fit(
             steps = _Steps(lambda state, batch: programs.train_step(state, batch, target_std, weights),
                            lambda variables, batch, mask: programs.eval_step(variables, batch, mask, target_std, weights),
                            layout.load, layout.fix)
+            if val is not None and run.initial_val is None and not run.history and run.step_in_epoch == 0:
+                state, run = _score_start(state, run, val, steps, train_config)
             state, run = _loop(state, run, data.train, val, steps, train_config, steps_per_epoch,
                                _Saver(mgr, ident, stack.enter_context(checkpoint.deferred_interrupts())),
                                progress, callback)
@@ -152,6 +155,7 @@ def _result(state, run: checkpoint.Run, validated: bool, placement, notes: tuple
     k = len(common["seeds"])
     return FitResult(variables=final, history=run.history,
                      best_epoch=tuple(run.best_epoch) if validated else (len(run.history),) * k,
+                     initial_val_loss=None if run.initial_val is None else tuple(run.initial_val),
                      train_seconds=run.train_seconds, stopped_early=run.stopped_early, notes=notes, **common)
 
 
@@ -266,6 +270,17 @@ def _check_finite(loss: np.ndarray, step: int, epoch: int, mgr) -> None:
         raise DivergenceError(
             f"training diverged at step {step} (epoch {epoch}): loss {loss[bad[0]]} for member {int(bad[0])}{kept}"
         )
+
+
+def _score_start(state, run: checkpoint.Run, val, steps: _Steps, train_config: TrainConfig):
+    """Validate the initial variables and make them every member's best so far: a model that starts
+    as a good prior (a hybrid is its physics) keeps it unless training beats it on validation."""
+    current = {"params": state["params"], "batch_stats": state["batch_stats"], "consts": state["consts"]}
+    val_loss = _validate(steps, current, val, train_config.eval_batch_size or train_config.batch_size)
+    scored = np.where(np.isfinite(val_loss), val_loss, np.inf)  # a start that diverges is never kept
+    state = dict(state, best_val=jnp.asarray(scored, jnp.float32))
+    state = steps.fix(state) if steps.fix is not None else state
+    return state, run._replace(initial_val=val_loss.tolist())
 
 
 def _end_epoch(state, run: checkpoint.Run, val, steps: _Steps, train_config: TrainConfig, steps_per_epoch: int,

@@ -28,6 +28,8 @@ from ..errors import ConfigError
 from ..fitting import TrainConfig
 from ..models.base import Model, Variables
 
+# What validation scores (``eval_step``): the squared error the tables report, not the training loss.
+VALIDATION_LOSS = "l2"
 # The TrainConfig fields the optimiser and the compiled steps depend on.
 _STEP_FIELDS = ("learning_rate", "weight_decay", "schedule", "warmup_fraction", "loss", "grad_clip")
 
@@ -118,16 +120,19 @@ def train_step(model: Model, tx: optax.GradientTransformation, loss: str = "l1",
     return jax.jit(step, donate_argnums=donate, out_shardings=out)
 
 
-def eval_step(model: Model, loss: str = "l1", *, placement: distributed.Placement | None = None) -> Callable:
-    """jit(vmap(member loss)): (variables, batch, mask [B], target_std [6], weights [F, 6]) -> [K].
+def eval_step(model: Model, *, placement: distributed.Placement | None = None) -> Callable:
+    """jit(vmap(member error)): (variables, batch, mask [B], target_std [6], weights [F, 6]) -> [K].
 
-    Each member's loss summed over the windows whose mask is 1 (a padded last batch masks its
-    padding); divide by the number of windows for the mean.
+    Each member's validation error summed over the windows whose mask is 1 (a padded last batch
+    masks its padding); divide by the number of windows for the mean. The error is
+    ``VALIDATION_LOSS`` of the model's free F-step prediction (``train=False``: a hybrid rolls out
+    even when it trains teacher-forced), whatever the training loss: the tables' multi-step MSE,
+    each output scaled by its training std. ``weights`` is accepted for the step's signature.
     """
 
     def member_loss(variables, batch, mask, target_std, weights):
         pred = model.apply(variables, batch, train=False)[0]
-        return jnp.sum(per_window_loss(pred, batch["targets"], target_std, loss, weights) * mask)
+        return jnp.sum(per_window_loss(pred, batch["targets"], target_std, VALIDATION_LOSS, weights) * mask)
 
     vmapped = jax.vmap(member_loss, in_axes=(0, None, None, None, None))
     if placement is None:
@@ -178,7 +183,7 @@ def _compiled(key: Model | tuple[str, Any], settings: tuple, total_steps: int,
     model = key if isinstance(key, Model) else resolve_model(*key)
     tx = make_optimizer(train_config, total_steps)
     return Compiled(model, tx, train_step(model, tx, train_config.loss, placement=placement),
-                    eval_step(model, train_config.loss, placement=placement))
+                    eval_step(model, placement=placement))
 
 
 def _named(model: Any, config: Any) -> tuple[str, Any]:

@@ -1,0 +1,77 @@
+"""Seconds per training step of every model Table I trains, against the quick recipe's table.
+
+    python -m benchmarks.step_cost [--quick] [--json PATH] [--models a,b] [--steps N] [--batch B]
+
+Each model at the quick recipe's size and batch (one member, P = 64, F = 90, the step
+``quadtcn.train.fit`` runs, compile and one warm-up step excluded), the median of ``steps`` timed
+steps. ``quadtcn.recipes.STEP_SECONDS`` holds these numbers from the 2-core reference host; the
+report prints both, and the steps ``recipes.steps_within`` would give from this run's
+measurements, so a user on another machine sees what the quick budget's time becomes there.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+
+if __package__ in (None, ""):  # run as a script: make the repository root importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks import common  # noqa: E402
+from benchmarks.train_rate import member_program, time_steps  # noqa: E402
+from quadtcn import recipes, train  # noqa: E402
+from quadtcn.models import build, default_config  # noqa: E402
+
+
+def run(*, models=tuple(recipes.STEP_SECONDS), steps: int = 8, batch_size: int | None = None,
+        past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS, quick: bool = False) -> dict:
+    """{"rows": [{"model", "step_s", "recipe_step_s", "ratio"}], "steps_within": ...} as the JSON document."""
+    out = common.window_header(past, future, quick)
+    quick_recipe = recipes.recipe("quick")
+    batch_size = batch_size or quick_recipe.batch_size
+    batch = common.synthetic_batch(batch_size, past, future)
+    train_config = train.TrainConfig.from_recipe(quick_recipe, batch_size=batch_size)
+    rows = []
+    for name in models:
+        config = default_config(name, size=quick_recipe.end2end_size, dt_s=0.01, vehicle="pelican")
+        step, state, _ = member_program(build(name, config), train_config, 1, batch)
+        seconds, _ = time_steps(step, state, steps)
+        measured = float(np.median(seconds))
+        reference = recipes.STEP_SECONDS.get(name)
+        rows.append({"model": name, "step_s": measured, "recipe_step_s": reference,
+                     "ratio": measured / reference if reference else None})
+    out.update(batch_size=batch_size, steps=steps, rows=rows, quick_train_seconds=recipes.QUICK_TRAIN_SECONDS,
+               recipe_steps=quick_recipe.steps)
+    if set(models) == set(recipes.STEP_SECONDS):
+        out["steps_within"] = recipes.steps_within(recipes.QUICK_TRAIN_SECONDS, {r["model"]: r["step_s"] for r in rows})
+    return out
+
+
+COLUMNS = [("model", "model", "s"), ("step_s", "s per step", ".4f"), ("recipe_step_s", "recipes.STEP_SECONDS", ".3f"),
+           ("ratio", "measured / recipe", ".2f")]
+
+
+def report(out: dict) -> str:
+    lines = [common.title(out), f"batch {out['batch_size']}, median of {out['steps']} steps, one member", "",
+             common.markdown_table(out["rows"], COLUMNS)]
+    if "steps_within" in out:
+        lines += ["", f"quick recipe: {out['recipe_steps']} steps per model in {out['quick_train_seconds']:g} s of "
+                      f"training on the reference host; from this run's costs: {out['steps_within']}"]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> dict:
+    parser = common.parser(__doc__, "2 timed steps per model")
+    parser.add_argument("--models", default=",".join(recipes.STEP_SECONDS), help="comma-separated model names")
+    parser.add_argument("--steps", type=int, default=None, help="timed steps per model (default 8, quick 2)")
+    parser.add_argument("--batch", type=int, default=None, help="windows per step (default: the quick recipe's)")
+    args = parser.parse_args(argv)
+    out = run(models=common.comma_list(args.models), steps=args.steps or (2 if args.quick else 8),
+              batch_size=args.batch, past=args.past, future=args.future, quick=args.quick)
+    return common.finish(out, report, "step_cost", argv, args.json)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
