@@ -18,13 +18,14 @@ PAST = "0.64s"
 FUTURE = "0.90s"
 
 # Seconds of one training step (K = 1 member, batch 32, quick sizes, P = 64, F = 90) on the
-# 2-core reference host, measured by ``python -m benchmarks.step_cost`` (benchmarks/README.md).
+# 2-core reference host, quiet, measured by ``python -m benchmarks.step_cost`` (benchmarks/README.md).
 # The quick budget's step count is derived from them (``steps_within``).
-STEP_SECONDS = {"physics_sysid": 0.020, "end2end_tcn": 0.074, "motor_hybrid": 0.071,
-                "accel_error_hybrid": 0.062, "combined_hybrid": 0.119, "lstm_hybrid": 0.034}
-# Seconds of training the quick main job (Table I, six trained models, one member) may spend on
-# that host; the rest of its 15 minutes goes to data, identification, compiling and evaluation.
-QUICK_TRAIN_SECONDS = 660.0
+STEP_SECONDS = {"physics_sysid": 0.011, "end2end_tcn": 0.040, "motor_hybrid": 0.058,
+                "accel_error_hybrid": 0.043, "combined_hybrid": 0.070, "lstm_hybrid": 0.019}
+# Seconds of training the quick main job (Table I, six trained models, one member) may spend on a
+# quiet reference host. The rest of its 15 minutes goes to data, identification, compiling and
+# evaluation, and to a host up to 1.5x slower (a shared host measured 1.3-1.9x these costs).
+QUICK_TRAIN_SECONDS = 480.0
 
 
 def steps_within(seconds: float, step_seconds: dict[str, float] = STEP_SECONDS, multiple: int = 100) -> int:
