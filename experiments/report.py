@@ -137,7 +137,8 @@ def findings(record: dict) -> list[str]:
         hold = models["hold"]
         bad = [n for n in TRAINED if n in models and not all(
             math.isfinite(x) and x <= 10 * h for q in ("velocity", "body_rate")
-            for x, h in zip(models[n][f"mse_{q}"], hold[f"mse_{q}"]))]
+            for errors in models[n].get(f"members_mse_{q}") or [models[n][f"mse_{q}"]]  # every member
+            for x, h in zip(errors, hold[f"mse_{q}"]))]
         out.append("- Every trained model finite and within 10x hold-last-state at every step." if not bad
                    else f"- Non-finite or above 10x hold at some step: {', '.join(bad)}.")
     return out
