@@ -11,6 +11,7 @@ measurements, so a user on another machine sees what the quick budget's time bec
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -26,7 +27,8 @@ from quadtcn.models import build, default_config  # noqa: E402
 
 
 def run(*, models=tuple(recipes.STEP_SECONDS), steps: int = 8, batch_size: int | None = None,
-        past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS, quick: bool = False) -> dict:
+        past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS, quick: bool = False,
+        train_mode: str | None = None, members: int = 1) -> dict:
     """{"rows": [{"model", "step_s", "recipe_step_s", "ratio"}], "steps_within": ...} as the JSON document."""
     out = common.window_header(past, future, quick)
     quick_recipe = recipes.recipe("quick")
@@ -36,15 +38,17 @@ def run(*, models=tuple(recipes.STEP_SECONDS), steps: int = 8, batch_size: int |
     rows = []
     for name in models:
         config = default_config(name, size=quick_recipe.end2end_size, dt_s=0.01, vehicle="pelican")
-        step, state, _ = member_program(build(name, config), train_config, 1, batch)
+        if train_mode and hasattr(config, "train_mode"):
+            config = dataclasses.replace(config, train_mode=train_mode)
+        step, state, _ = member_program(build(name, config), train_config, members, batch)
         seconds, _ = time_steps(step, state, steps)
         measured = float(np.median(seconds))
         reference = recipes.STEP_SECONDS.get(name)
         rows.append({"model": name, "step_s": measured, "recipe_step_s": reference,
                      "ratio": measured / reference if reference else None})
-    out.update(batch_size=batch_size, steps=steps, rows=rows, quick_train_seconds=recipes.QUICK_TRAIN_SECONDS,
+    out.update(batch_size=batch_size, steps=steps, members=members, hybrid_train_mode=train_mode, rows=rows, quick_train_seconds=recipes.QUICK_TRAIN_SECONDS,
                recipe_steps=quick_recipe.steps)
-    if set(models) == set(recipes.STEP_SECONDS):
+    if set(models) == set(recipes.STEP_SECONDS) and members == 1 and not train_mode:
         out["steps_within"] = recipes.steps_within(recipes.QUICK_TRAIN_SECONDS, {r["model"]: r["step_s"] for r in rows})
     return out
 
@@ -54,7 +58,9 @@ COLUMNS = [("model", "model", "s"), ("step_s", "s per step", ".4f"), ("recipe_st
 
 
 def report(out: dict) -> str:
-    lines = [common.title(out), f"batch {out['batch_size']}, median of {out['steps']} steps, one member", "",
+    mode = f", hybrids {out['hybrid_train_mode']}" if out.get("hybrid_train_mode") else ""
+    lines = [common.title(out), f"batch {out['batch_size']}, median of {out['steps']} steps, "
+             f"{out['members']} member(s){mode}", "",
              common.markdown_table(out["rows"], COLUMNS)]
     if "steps_within" in out:
         lines += ["", f"quick recipe: {out['recipe_steps']} steps per model in {out['quick_train_seconds']:g} s of "
@@ -67,9 +73,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--models", default=",".join(recipes.STEP_SECONDS), help="comma-separated model names")
     parser.add_argument("--steps", type=int, default=None, help="timed steps per model (default 8, quick 2)")
     parser.add_argument("--batch", type=int, default=None, help="windows per step (default: the quick recipe's)")
+    parser.add_argument("--hybrid-train-mode", choices=("single_step", "multi_step"),
+                        help="the TCN hybrids' training mode (default: their config's)")
+    parser.add_argument("--members", type=int, default=1, help="ensemble members trained together (default 1)")
     args = parser.parse_args(argv)
     out = run(models=common.comma_list(args.models), steps=args.steps or (2 if args.quick else 8),
-              batch_size=args.batch, past=args.past, future=args.future, quick=args.quick)
+              batch_size=args.batch, past=args.past, future=args.future, quick=args.quick,
+              train_mode=args.hybrid_train_mode, members=args.members)
     return common.finish(out, report, "step_cost", argv, args.json)
 
 

@@ -48,6 +48,7 @@ def metadata_of(parts: dict[str, Any], split: Any = None, extra: dict | None = N
         "seeds": parts.get("seeds"),
         "members": ensemble.num_members(parts["variables"]),
         "best_epoch": parts.get("best_epoch"),
+        "initial_val_loss": parts.get("initial_val_loss"),  # before the first step (best_epoch 0 kept it)
         "train_seconds": parts.get("train_seconds"),
         "history": parts.get("history"),
         "split": _split_dict(split),

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, tables, train_rate
+from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, step_cost, tables, train_rate
 
 TINY_WINDOW = ["--past", "8", "--future", "4"]
 # tiny settings: compiling, not running, takes the time (the tests check the programs, not the speed)
@@ -108,6 +108,18 @@ def test_train_rate_json(tmp_path):
     # the two-member step does about twice the arithmetic of the one-member step
     ratio = out["ensemble"][1]["step_flops"] / out["ensemble"][0]["step_flops"]
     assert 1.5 < ratio < 2.5
+
+
+def test_step_cost_json(tmp_path, capsys):
+    path = tmp_path / "cost.json"
+    step_cost.main(["--models", "physics_sysid,motor_hybrid", "--steps", "1", "--batch", "2",
+                    "--hybrid-train-mode", "multi_step", "--json", str(path), *TINY_WINDOW])
+    out = read(path)
+    assert [r["model"] for r in out["rows"]] == ["physics_sysid", "motor_hybrid"]
+    assert all(positive(r["step_s"]) and r["ratio"] == pytest.approx(r["step_s"] / r["recipe_step_s"])
+               for r in out["rows"])
+    assert out["hybrid_train_mode"] == "multi_step" and "steps_within" not in out  # a subset: no budget
+    assert "motor_hybrid" in capsys.readouterr().out
 
 
 def test_timing_helpers():
