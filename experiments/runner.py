@@ -47,11 +47,13 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     result = workflows.fit_and_save(model, None, data, train_config, seed=setup.args.seed, members=members,
                                     model_dir=setup.out_dir / "models" / tag, checkpoint_dir=ckpt_dir,
                                     split=setup.split, extra=extra, resume=resume, progress=not setup.args.no_progress)
-    # ensemble_predict compiles once per model and batch shape, the variables an argument (not constants)
-    predict = functools.partial(ensemble.ensemble_predict, model, result.variables)
+    # one pass gives every member's prediction, so the ensemble's and each member's errors; compiled
+    # once per model and batch shape, the variables an argument (not constants)
+    predict = functools.partial(ensemble.member_predictions, model, result.variables)
     start = time.perf_counter()
     batch = eval_batch_size(setup)
-    pred, target, std = predict_windows(predict, setup.test, batch_size=batch)
+    preds, target, _ = predict_windows(predict, setup.test, batch_size=batch)  # [N, K, F, 6]
+    pred, std = preds.mean(axis=1), preds.std(axis=1)
     eval_seconds = time.perf_counter() - start
     entry = {"params": count_params(result.variables, members), "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
@@ -60,8 +62,9 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
              "best_val_loss": _best_val(result)}
     calibrated = None
     if members > 1:
-        entry.update(member_errors(model, result.variables, setup.test, batch))
-        val_pred, val_target, val_std = predict_windows(predict, setup.val, batch_size=batch)
+        entry.update(member_errors(preds, target))
+        val_preds, val_target, _ = predict_windows(predict, setup.val, batch_size=batch)
+        val_pred, val_std = val_preds.mean(axis=1), val_preds.std(axis=1)
         scale = metrics.fit_spread_scale(val_pred, val_std, val_target)
         calibrated = std * scale[None]
         entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})
@@ -81,15 +84,9 @@ def _best_val(result) -> list[float] | None:
     return np.min(np.asarray(scores, np.float64), axis=0).tolist()
 
 
-def member_errors(model, variables, test, batch_size: int) -> dict:
-    """Every member scored on its own: {"members_mse_velocity", "members_mse_body_rate": [K][F]}, so a
-    table can give the mean and spread over members as seeds, not only the ensemble mean's error."""
-    out = {"members_mse_velocity": [], "members_mse_body_rate": []}
-    for k in range(ensemble.num_members(variables)):
-        one = jax.tree.map(lambda x: x[k:k + 1], variables)
-        pred, target, _ = predict_windows(functools.partial(ensemble.ensemble_predict, model, one), test,
-                                          batch_size=batch_size)
-        mse = metrics.mse_per_step(pred, target)
-        out["members_mse_velocity"].append(mse["velocity"].tolist())
-        out["members_mse_body_rate"].append(mse["body_rate"].tolist())
-    return out
+def member_errors(preds: np.ndarray, target: np.ndarray) -> dict:
+    """Every member scored on its own (preds [N, K, F, 6]): {"members_mse_velocity",
+    "members_mse_body_rate": [K][F]}, so a table can give the mean and spread over members as
+    seeds, not only the ensemble mean's error."""
+    per_member = [metrics.mse_per_step(preds[:, k], target) for k in range(preds.shape[1])]
+    return {f"members_mse_{q}": [m[q].tolist() for m in per_member] for q in ("velocity", "body_rate")}

@@ -57,8 +57,33 @@ def make_ensemble_predict(model: Model) -> EnsembleFn:
     return predict
 
 
-_COMPILED: dict[Model, EnsembleFn] = {}
+def make_member_predict(model: Model) -> Callable[[Variables, Batch], jax.Array]:
+    """A jit-compiled ``(stacked_variables, batch) -> [B, K, F, 6]``: every member's own prediction
+    (eval mode, vmapped over the member axis, moved after the batch axis so batches concatenate)."""
+
+    @jax.jit
+    def predict(stacked: Variables, batch: Batch) -> jax.Array:
+        preds = jax.vmap(lambda v: model.apply(v, batch, train=False)[0])(stacked)  # [K, B, F, 6]
+        return jnp.swapaxes(preds, 0, 1)
+
+    return predict
+
+
+_COMPILED: dict[tuple[Model, Callable], Callable] = {}
 _MAX_CACHED = 32
+
+
+def _cached(model: Model, make: Callable[[Model], Callable]) -> Callable:
+    """``make(model)``, compiled once per model (afresh for a model with an unhashable config)."""
+    try:
+        fn = _COMPILED.get((model, make))
+    except TypeError:  # unhashable config
+        return make(model)
+    if fn is None:
+        if len(_COMPILED) >= _MAX_CACHED:
+            _COMPILED.clear()
+        fn = _COMPILED[(model, make)] = make(model)
+    return fn
 
 
 def ensemble_predict(model: Model, stacked_variables: Variables, batch: Batch) -> tuple[jax.Array, jax.Array]:
@@ -67,12 +92,9 @@ def ensemble_predict(model: Model, stacked_variables: Variables, batch: Batch) -
     The compiled function is cached per model (models with unhashable configs are
     recompiled on each call; hold ``make_ensemble_predict(model)`` to avoid that).
     """
-    try:
-        fn = _COMPILED.get(model)
-    except TypeError:  # unhashable config
-        return make_ensemble_predict(model)(stacked_variables, batch)
-    if fn is None:
-        if len(_COMPILED) >= _MAX_CACHED:
-            _COMPILED.clear()
-        fn = _COMPILED[model] = make_ensemble_predict(model)
-    return fn(stacked_variables, batch)
+    return _cached(model, make_ensemble_predict)(stacked_variables, batch)
+
+
+def member_predictions(model: Model, stacked_variables: Variables, batch: Batch) -> jax.Array:
+    """Every member's prediction, [B, K, F, 6] SI (``make_member_predict``, cached like ``ensemble_predict``)."""
+    return _cached(model, make_member_predict)(stacked_variables, batch)

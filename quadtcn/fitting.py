@@ -23,7 +23,7 @@ LOSSES = ("l1", "l2", "wl2")
 HORIZON_WEIGHTINGS = ("uniform", "linear")
 # The TrainConfig fields a recipe sets (quadtcn.recipes.Recipe has the same names).
 RECIPE_FIELDS = ("epochs", "batch_size", "learning_rate", "weight_decay", "schedule", "loss", "patience",
-                 "max_steps_per_epoch", "steps", "validations")
+                 "max_steps_per_epoch", "steps", "validations", "eval_batch_size")
 _DEFAULT = recipes.DEFAULT
 
 

@@ -53,6 +53,9 @@ class Recipe:
     steps: int | None = None
     validations: int = 8
     max_val_windows: int | None = None
+    # Windows per validation batch (None: batch_size): a rollout validated in large batches costs
+    # fewer sequential steps; the error is the same sum over windows.
+    eval_batch_size: int | None = None
     weight_decay: float = 1e-4
     schedule: str = "cosine"
     loss: str = "l1"
@@ -79,7 +82,7 @@ class Recipe:
 
 RECIPES = {
     "quick": Recipe("quick", epochs=5, batch_size=32, learning_rate=3e-3, steps=steps_within(QUICK_TRAIN_SECONDS),
-                    max_val_windows=512, train_stride=5, test_stride=10, end2end_size="quick",
+                    max_val_windows=512, eval_batch_size=256, train_stride=5, test_stride=10, end2end_size="quick",
                     scaling_width_divisor=8, scaling_steps=400, ablation_steps=600),
     "paper": Recipe("paper", epochs=50, batch_size=64, learning_rate=1e-3, train_stride=1, test_stride=1,
                     end2end_size="5"),

@@ -56,31 +56,24 @@ def test_an_untrained_hybrid_predicts_what_physics_sysid_predicts(trained_sysid,
                            rtol=1e-3, atol=1e-4)
 
 
-def test_selection_keeps_the_start_when_training_makes_validation_worse():
+def test_selection_scores_the_start_and_keeps_it_when_training_makes_validation_worse():
     data = tiny_fit_data(past=8, future=6)
     config = euler("motor_hybrid")
-    # a learning rate far too high: the zero-initialised head jumps, the corrections are noise
+    # a learning rate far too high: the zero-initialised heads jump, the corrections are noise
     result = train.fit("motor_hybrid", config, data, train.TrainConfig(steps=4, validations=2, batch_size=8,
-                                                                        learning_rate=1.0), seeds=[0])
-    start = result.initial_val_loss[0]
-    assert all(h["val_loss"] > start for h in result.history)  # the premise: training only made it worse
-    assert result.best_epoch == (0,)
-    model = build("motor_hybrid", config)
-    initial = model.init(jax.random.split(jax.random.PRNGKey(0))[0], windows.gather(data.train, np.arange(2)),
-                         norm=data.norm)
-    kept = jax.tree_util.tree_map(lambda x: x[0], result.variables["params"])
-    jax.tree_util.tree_map(np.testing.assert_array_equal, kept, initial["params"])
-
-
-def test_selection_scores_the_start_with_the_multi_step_error():
-    data = tiny_fit_data(past=8, future=6)
-    config = euler("motor_hybrid")
-    result = train.fit("motor_hybrid", config, data,
-                       train.TrainConfig(steps=2, validations=1, batch_size=8, learning_rate=1e-4), seeds=[0, 1])
-    # the untrained hybrid is its physics: its free 6-step rollout over every validation window,
-    # squared and scaled by the training std (the tables' MSE), not the L1 training loss
+                                                                        learning_rate=1.0), seeds=[0, 1])
+    # the start is scored with the tables' error: the untrained hybrid is its physics, so its free
+    # 6-step rollout over every validation window, squared and scaled by the training std
     physics = build("physics", dataclasses.replace(euler("physics"), vehicle=config.physics.vehicle))
     everything = windows.gather(data.val, np.arange(len(data.val)))
     pred = jax.jit(physics.predict)(physics.init(jax.random.PRNGKey(0), everything), everything)
     expected = np.mean(((np.asarray(pred) - everything["targets"]) / data.norm["target_std"]) ** 2)
     np.testing.assert_allclose(result.initial_val_loss, [expected, expected], rtol=1e-4)
+    # the premise: training only made it worse; then selection keeps each member's start
+    assert all(min(h["val_loss_members"]) > max(result.initial_val_loss) for h in result.history)
+    assert result.best_epoch == (0, 0)
+    model = build("motor_hybrid", config)
+    initial = model.init(jax.random.split(jax.random.PRNGKey(0))[0], windows.gather(data.train, np.arange(2)),
+                         norm=data.norm)
+    kept = jax.tree_util.tree_map(lambda x: x[0], result.variables["params"])
+    jax.tree_util.tree_map(np.testing.assert_array_equal, kept, initial["params"])

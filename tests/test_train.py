@@ -439,7 +439,7 @@ def test_defaults_come_from_the_recipe():
     quick = train.TrainConfig.from_recipe(recipes.DEFAULT)
     # a recipe's budget is in steps; TrainConfig() counts epochs (TrainConfig(epochs=3) means 3 passes)
     assert quick.steps == recipes.DEFAULT.steps and default.steps is None
-    assert dataclasses.replace(quick, steps=None) == default
+    assert dataclasses.replace(quick, steps=None, eval_batch_size=None) == default
     test = train.TrainConfig.from_recipe("test", seed=3, epochs=2)
     assert (test.batch_size, test.steps) == (recipes.recipe("test").batch_size, recipes.recipe("test").steps)
     assert (test.seed, test.epochs) == (3, 2)
