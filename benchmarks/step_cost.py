@@ -60,7 +60,7 @@ COLUMNS = [("model", "model", "s"), ("step_s", "s per step", ".4f"), ("recipe_st
 def report(out: dict) -> str:
     mode = f", hybrids {out['hybrid_train_mode']}" if out.get("hybrid_train_mode") else ""
     lines = [common.title(out), f"batch {out['batch_size']}, median of {out['steps']} steps, "
-             f"{out['members']} member(s){mode}", "",
+             f"{out.get('members', 1)} member(s){mode}", "",
              common.markdown_table(out["rows"], COLUMNS)]
     if "steps_within" in out:
         lines += ["", f"quick recipe: {out['recipe_steps']} steps per model in {out['quick_train_seconds']:g} s of "

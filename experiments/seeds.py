@@ -102,6 +102,25 @@ def rank_line(record: dict, model: str = "end2end_tcn") -> str:
         stats = {n: stat(m, q, k) for n, m in models.items()}
         order = sorted(stats, key=lambda n: stats[n].mean)
         open_ = [n for n in order if n != model and not resolved(stats[model], stats[n])]
-        mark = "resolved against every other row" if not open_ else f"unresolved against {', '.join(open_)}"
+        if stats[model].spread is None:
+            mark = "one seed: no difference resolved"
+        else:
+            mark = "resolved against every other row" if not open_ else f"unresolved against {', '.join(open_)}"
         parts.append(f"{label}: {order.index(model) + 1} of {len(order)} ({mark})")
     return f"{model} rank (mean over seeds; resolved: a difference above {RESOLVE_FACTOR:g} spreads): " + "; ".join(parts)
+
+
+def compare_lines(a: dict, b: dict, label_a: str, label_b: str) -> list[str]:
+    """Markdown rows: every model in both runs, ``b``'s mean error over ``a``'s at the check
+    horizons, marked resolved where the seeds separate them (``resolved``)."""
+    common = [n for n in a["models"] if n in b["models"]]
+    cols = checks(a)
+    lines = [f"| model | " + " | ".join(f"{label} {label_b} / {label_a}" for *_, label in cols) + " |",
+             "|" + "---|" * (len(cols) + 1)]
+    for name in common:
+        cells = []
+        for q, k, _ in cols:
+            sa, sb = stat(a["models"][name], q, k), stat(b["models"][name], q, k)
+            cells.append(f"{sb.mean / sa.mean:.3g}" + (" (resolved)" if resolved(sa, sb) else ""))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return lines

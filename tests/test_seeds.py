@@ -45,6 +45,8 @@ def test_rank_line_names_the_rows_the_seeds_do_not_separate():
     assert line.count("1 of 3 (unresolved against lstm_hybrid)") == 4  # both quantities, both horizons
     run["models"]["lstm_hybrid"] = entry([3.0, 3.1, 2.9])
     assert seeds.rank_line(run).count("1 of 3 (resolved against every other row)") == 4
+    run["models"]["end2end_tcn"] = entry([1.0])  # trained once
+    assert seeds.rank_line(run).count("1 of 3 (one seed: no difference resolved)") == 4
 
 
 def test_prior_lines_and_findings_flag_a_hybrid_above_its_prior():
@@ -73,3 +75,11 @@ def test_readme_block_is_replaced_between_its_markers(tmp_path):
     readme.write_text("no markers")
     with pytest.raises(DataError, match="no generated Table I block"):
         report.main([str(run), "--readme", str(readme)])
+
+
+def test_compare_marks_what_the_seeds_separate():
+    a = record({"motor_hybrid": entry([1.0, 1.1, 0.9]), "lstm_hybrid": entry([1.0, 1.1])})
+    b = record({"motor_hybrid": entry([0.5, 0.55, 0.45]), "lstm_hybrid": entry([0.95, 1.05]), "hold": entry([1.0])})
+    lines = seeds.compare_lines(a, b, "A", "B")
+    assert lines[2].startswith("| motor_hybrid | 0.5 (resolved)") and "resolved" not in lines[3]
+    assert len(lines) == 4  # only the models both runs have
