@@ -54,6 +54,9 @@ def test_ensemble_mean_and_spread_known_case(data):
     np.testing.assert_array_equal(single_std, 0.0)
     with pytest.raises(ConfigError, match="out of range"):
         ensemble.member(stacked, 3)
+    each = ensemble.member_predictions(constant_model(), stacked, batch)  # every member, after the batch axis
+    assert each.shape == (5, 3, F, 6)
+    np.testing.assert_allclose(each[:, :, 0, 0], np.tile([1.0, 3.0, 5.0], (5, 1)))
 
 
 def test_save_load_predicts_identically(data, tmp_path):
