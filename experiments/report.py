@@ -102,15 +102,9 @@ def run_section(run_dir) -> str:
     checks = hold_checks(record)
     if checks:
         lines += ["", "Against hold-last-state (MSE ratio; below 1 beats hold):", "", *checks]
-    if seeds.has_members(record):
-        lines += ["", "Each member scored on its own, as a seed (mean ± spread over seeds):", "", *seeds.seed_table(record)]
-    prior = seeds.prior_lines(record)
-    if prior:
-        lines += ["", f"The hybrids against the physics they correct (mean error ratio; bold above "
-                      f"{seeds.PRIOR_TOLERANCE:g}):", "", *prior]
-    rank = seeds.rank_line(record)
-    if rank:
-        lines += ["", rank]
+    summary = seeds.summary_lines(record)
+    if summary:
+        lines += ["", *summary]
     return "\n".join(lines) + "\n"
 
 

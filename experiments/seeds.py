@@ -124,3 +124,17 @@ def compare_lines(a: dict, b: dict, label_a: str, label_b: str) -> list[str]:
             cells.append(f"{sb.mean / sa.mean:.3g}" + (" (resolved)" if resolved(sa, sb) else ""))
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return lines
+
+
+def summary_lines(record: dict) -> list[str]:
+    """The seed table (with several members), the hybrids against physics_sysid and End2End-TCN's
+    rank, each under its heading: what a Table I run's table.md and its report section end with."""
+    lines = []
+    if has_members(record):
+        lines += ["Each member scored on its own, as a seed (mean ± spread over seeds):", "", *seed_table(record), ""]
+    prior = prior_lines(record)
+    if prior:
+        lines += [f"The hybrids against the physics they correct (mean error ratio; bold above {PRIOR_TOLERANCE:g}):",
+                  "", *prior, ""]
+    rank = rank_line(record)
+    return lines + ([rank] if rank else [])

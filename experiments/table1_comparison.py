@@ -60,7 +60,7 @@ def main(argv=None) -> int:
     if notes:
         table += "\n\n" + notes
     record = common.results_record(setup, "table1_comparison", entries)
-    table += "\n\n" + "\n".join(seed_lines(record))
+    table += "\n\n" + "\n".join(seeds.summary_lines(record))
     if noise is not None:
         record["noise_floor"] = noise
         record["predictability_floor"] = predictability
@@ -68,14 +68,6 @@ def main(argv=None) -> int:
     common.write_outputs(setup, record, table)
     table1_figures.make_all(setup, record, outcomes, log=print)
     return 0
-
-
-def seed_lines(record: dict) -> list[str]:
-    """With several members: each model's mean ± spread over them as seeds; always the hybrids
-    against physics_sysid and End2End-TCN's rank with what the seeds resolve."""
-    lines = [*seeds.seed_table(record), ""] if seeds.has_members(record) else []
-    prior = seeds.prior_lines(record)
-    return lines + ([*prior, ""] if prior else []) + [seeds.rank_line(record)]
 
 
 def training_order(names: tuple[str, ...]) -> tuple[str, ...]:

@@ -38,6 +38,11 @@ def num_members(stacked: Variables) -> int:
     return int(leaves[0].shape[0]) if leaves else 1
 
 
+def _member_predictions(model: Model, stacked: Variables, batch: Batch) -> jax.Array:
+    """[K, B, F, 6]: every member predicts the same batch in eval mode (vmapped over the member axis)."""
+    return jax.vmap(lambda v: model.apply(v, batch, train=False)[0])(stacked)
+
+
 def make_ensemble_predict(model: Model) -> EnsembleFn:
     """A jit-compiled ``(stacked_variables, batch) -> (mean, std)`` for ``model``.
 
@@ -46,27 +51,18 @@ def make_ensemble_predict(model: Model) -> EnsembleFn:
     single member has std 0.
     """
 
-    def member_predict(variables: Variables, batch: Batch) -> jax.Array:
-        return model.apply(variables, batch, train=False)[0]
-
     @jax.jit
     def predict(stacked: Variables, batch: Batch) -> tuple[jax.Array, jax.Array]:
-        preds = jax.vmap(member_predict, in_axes=(0, None))(stacked, batch)  # [K, B, F, 6]
+        preds = _member_predictions(model, stacked, batch)
         return jnp.mean(preds, axis=0), jnp.std(preds, axis=0)
 
     return predict
 
 
 def make_member_predict(model: Model) -> Callable[[Variables, Batch], jax.Array]:
-    """A jit-compiled ``(stacked_variables, batch) -> [B, K, F, 6]``: every member's own prediction
-    (eval mode, vmapped over the member axis, moved after the batch axis so batches concatenate)."""
-
-    @jax.jit
-    def predict(stacked: Variables, batch: Batch) -> jax.Array:
-        preds = jax.vmap(lambda v: model.apply(v, batch, train=False)[0])(stacked)  # [K, B, F, 6]
-        return jnp.swapaxes(preds, 0, 1)
-
-    return predict
+    """A jit-compiled ``(stacked_variables, batch) -> [B, K, F, 6]``: every member's own prediction,
+    the member axis after the batch axis so batches concatenate."""
+    return jax.jit(lambda stacked, batch: jnp.swapaxes(_member_predictions(model, stacked, batch), 0, 1))
 
 
 _COMPILED: dict[tuple[Model, Callable], Callable] = {}
