@@ -71,6 +71,9 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
                    "windows (members of --seeds N use seed * 1000 + i)")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the split and the built-in flights: change "
                    "--seed alone to see how much training draws move a result on the same data")
+    p.add_argument("--command-excitation", type=float, default=0.0, metavar="STD",
+                   help="built-in flights: smooth random offsets on the motor commands, std as a fraction of the "
+                   "command range (quadtcn simulate --command-excitation; default 0)")
     p.add_argument("--test-flights", help="comma-separated flight or group names to hold out as test (a flight pulls in "
                    "its whole group; default: ~10%% of the groups by seed)")
     p.add_argument("--split-by", metavar="REGEX", help="group flights equal once the first match is removed "
@@ -91,8 +94,11 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
     (experiments with physics-based models) also the least-squares fit of --vehicle on the training flights."""
     started, git_at_start = time.time(), git_state()
     budget = recipes.recipe(args.budget)
+    if args.data and args.command_excitation:
+        raise ConfigError(f"{experiment}: --command-excitation shapes the built-in flights; drop it with --data")
     given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
-    sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.split_seed)
+    sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.split_seed,
+                               command_excitation=args.command_excitation)
     if not args.data:
         log(f"data: built-in synthetic flights ({sim_config.n_flights} x {sim_config.seconds:.0f} s, "
             f"seed {sim_config.seed}; cached after the first run)")

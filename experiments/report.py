@@ -56,22 +56,11 @@ def hold_checks(record: dict) -> list[str]:
     return lines
 
 
-CONTROLLER_COLUMNS = (("position_rmse_m", "position RMSE m", ".3f"), ("max_error_m", "max error m", ".3f"),
-                      ("saturated_fraction", "saturated", ".3f"), ("crashes", "crashes", "d"),
-                      ("ms_per_step", "ms per step", ".1f"))
-
-
 def controller_table(record: dict) -> list[str]:
-    """A closed-loop run's table: one row per controller, plus each predictor's velocity MSE at the
-    last step ahead along the flights it flew (where recorded)."""
-    heads = [title for _, title, _ in CONTROLLER_COLUMNS] + ["velocity MSE at F along its flights"]
-    lines = ["| controller | " + " | ".join(heads) + " |", "|" + "---|" * (len(heads) + 1)]
-    for name, row in record["controllers"].items():
-        cells = [format(row[key], spec) if row.get(key) is not None else "-" for key, _, spec in CONTROLLER_COLUMNS]
-        along = row.get("prediction_mse_velocity")
-        cells.append(f"{along[-1]:.4g}" if along else "-")
-        lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    return lines
+    """A closed-loop run's tables, as the run wrote them (``closed_loop.tables``)."""
+    from . import closed_loop
+
+    return closed_loop.tables(record).split("\n")
 
 
 def run_section(run_dir) -> str:

@@ -31,14 +31,15 @@ def count_params(variables, members: int) -> int:
 
 
 def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, *, tag: str | None = None,
-              log=print) -> Outcome:
-    """Fit ``name`` (an ensemble of ``--seeds`` members), evaluate on the test windows, save it.
+              members: int | None = None, log=print, **fit_options) -> Outcome:
+    """Fit ``name`` (an ensemble of ``members``, default ``--seeds``), evaluate on the test windows, save it.
 
-    ``tag`` names the saved model and its checkpoints (default: the model name).
+    ``tag`` names the saved model and its checkpoints (default: the model name); ``fit_options`` go to
+    ``train.fit`` (``init_variables``: a warm start).
     """
     tag = tag or name
     model = models.build(name, config)
-    members = setup.args.seeds
+    members = members or setup.args.seeds
     data = train.FitData(train=setup.train, val=setup.val, norm=setup.norm)
     ckpt_dir = setup.out_dir / "checkpoints" / tag
     resume = bool(setup.args.resume) and ckpt_dir.exists()
@@ -46,7 +47,8 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     extra = {"source": setup.source, "vehicle": vehicles.to_dict(setup.vehicle_for(name) or setup.vehicle)}
     result = workflows.fit_and_save(model, None, data, train_config, seed=setup.args.seed, members=members,
                                     model_dir=setup.out_dir / "models" / tag, checkpoint_dir=ckpt_dir,
-                                    split=setup.split, extra=extra, resume=resume, progress=not setup.args.no_progress)
+                                    split=setup.split, extra=extra, resume=resume, progress=not setup.args.no_progress,
+                                    **fit_options)
     # one pass gives every member's prediction, so the ensemble's and each member's errors; compiled
     # once per model and batch shape, the variables an argument (not constants)
     predict = functools.partial(ensemble.member_predictions, model, result.variables)

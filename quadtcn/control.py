@@ -43,12 +43,15 @@ class MPPIConfig:
     hold: int = 2  # model steps each planned command is held (control interval = hold * dt)
     # lambda of the softmax weights exp(-(cost - best) / lambda), as a fraction of the gap between the
     # best and the median candidate's cost: a scale-free setting for any cost weights and model
-    temperature: float = 0.02
-    noise_std: float = 0.05  # std of the sampled command perturbations, fraction of the command range
+    temperature: float = 0.1
+    noise_std: float = 0.01  # std of the sampled command perturbations, fraction of the command range
     # correlation of the perturbations of successive intervals (AR(1) coefficient, 0: white); smooth
     # perturbations explore the long horizon with far fewer candidates than independent ones
-    noise_correlation: float = 0.9
+    noise_correlation: float = 0.97
     iterations: int = 1  # MPPI updates per control step (each re-samples around the new plan)
+    # gradient steps on the sampled plan per control step (jax.grad of the cost through the predictor)
+    refine_steps: int = 0
+    refine_sizes: int = 8  # step lengths tried per gradient step (one batched prediction)
     position_weight: float = 10.0  # per m^2
     velocity_weight: float = 1.0  # per (m/s)^2
     attitude_weight: tuple[float, float, float] = (0.5, 0.5, 2.0)  # roll, pitch, yaw, per rad^2
@@ -58,12 +61,15 @@ class MPPIConfig:
     risk_weight: float = 1.0  # ensembles: cost of the member spread, times the tracking weights
 
     def __post_init__(self):
-        ints = {"samples": self.samples, "horizon": self.horizon, "hold": self.hold, "iterations": self.iterations}
+        ints = {"samples": self.samples, "horizon": self.horizon, "hold": self.hold, "iterations": self.iterations,
+                "refine_sizes": self.refine_sizes}
         for name, value in ints.items():
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"MPPIConfig.{name} must be a positive integer, got {value!r}")
         if not self.temperature > 0 or not self.noise_std > 0:
             raise ConfigError(f"MPPIConfig: temperature and noise_std must be > 0, got {self.temperature}, {self.noise_std}")
+        if not isinstance(self.refine_steps, int) or self.refine_steps < 0:
+            raise ConfigError(f"MPPIConfig.refine_steps must be an integer >= 0, got {self.refine_steps!r}")
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ConfigError(f"MPPIConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
         if len(self.attitude_weight) != 3:
@@ -253,13 +259,28 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
     def init(key: jax.Array) -> MPPIState:
         return MPPIState(jnp.full((config.intervals, 4), hover, jnp.float32), key)
 
-    def costs(variables, plans, past_states, past_commands, reference):
+    def raw_costs(variables, plans, past_states, past_commands, reference):
         mean, spread = predict(variables, past_states, past_commands, expand(plans, config.hold, config.horizon))
         cost = tracking_cost(config, mean, past_states[-1], reference, dt)
         if spread is not None:
             cost = cost + spread_cost(config, spread)
-        cost = cost + command_cost(config, plans, past_commands[-1], bounds)
+        return cost + command_cost(config, plans, past_commands[-1], bounds), mean
+
+    def costs(*args):
+        cost, mean = raw_costs(*args)
         return jnp.where(jnp.isfinite(cost), cost, jnp.inf), mean
+
+    sizes = jnp.concatenate([jnp.zeros(1), jnp.logspace(-4.0, -1.0, config.refine_sizes - 1)]) * (hi - lo)
+
+    def refine(plan, variables, past_states, past_commands, reference):
+        # a steepest-descent step on the plan, its length chosen by one batched prediction over
+        # refine_sizes lengths (0 among them: a refinement never raises the predicted cost)
+        grad = jax.grad(lambda p: raw_costs(variables, p[None], past_states, past_commands, reference)[0][0])(plan)
+        grad = jnp.nan_to_num(grad)
+        direction = grad / (jnp.max(jnp.abs(grad)) + 1e-12)
+        plans = jnp.clip(plan[None] - sizes[:, None, None] * direction[None], lo, hi)
+        cost, _ = costs(variables, plans, past_states, past_commands, reference)
+        return plans[jnp.argmin(cost)]
 
     def update(carry, key, variables, past_states, past_commands, reference):
         plan = carry
@@ -281,6 +302,8 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
         for k in keys:
             plan, info = update(plan, k, variables, past_states, past_commands, reference)
             infos.append(info)
+        for _ in range(config.refine_steps):
+            plan = refine(plan, variables, past_states, past_commands, reference)
         command = jnp.clip(plan[0], lo, hi)
         shifted = jnp.concatenate([plan[1:], plan[-1:]], axis=0)
         _, plan_cost, _, predicted = infos[0]
@@ -291,10 +314,21 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
     return MPPI(config, init, step)
 
 
-def reference_window(pos: jax.Array, vel: jax.Array, yaw: jax.Array) -> Reference:
-    """A Reference from [F, 3] positions, [F, 3] velocities and [F] yaw (roll and pitch 0)."""
+def reference_window(pos: jax.Array, vel: jax.Array, yaw: jax.Array, acc: jax.Array | None = None,
+                     g: float = 9.81) -> Reference:
+    """A Reference from [F, 3] positions, [F, 3] velocities, [F] yaw and optionally [F, 3] world
+    accelerations (m/s^2). Roll and pitch: the tilt that points the thrust along acc + g (the
+    rigid body's differential flatness), or 0 without acc."""
     yaw = jnp.asarray(yaw, jnp.float32)
-    euler = jnp.stack([jnp.zeros_like(yaw), jnp.zeros_like(yaw), yaw], axis=-1)
+    if acc is None:
+        roll = pitch = jnp.zeros_like(yaw)
+    else:
+        force = jnp.asarray(acc, jnp.float32) + jnp.array([0.0, 0.0, g], jnp.float32)
+        cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+        fx, fy = cy * force[:, 0] + sy * force[:, 1], -sy * force[:, 0] + cy * force[:, 1]
+        roll = jnp.arcsin(jnp.clip(-fy / jnp.linalg.norm(force, axis=-1), -1.0, 1.0))
+        pitch = jnp.arctan2(fx, force[:, 2])
+    euler = jnp.stack([roll, pitch, yaw], axis=-1)
     return Reference(jnp.asarray(pos, jnp.float32), jnp.asarray(vel, jnp.float32), euler)
 
 

@@ -83,6 +83,10 @@ class SimConfig:
     wind_mean_max_ms: float = 0.3  # per-flight steady horizontal wind, magnitude up to this
     gust_std_ms: float = 0.3  # std of the smooth random gust velocity (each axis, vertical halved)
     gust_time_constant_s: float = 1.5  # gust correlation time (two cascaded first-order filters)
+    # --- excitation at the motor commands: smooth random offsets on the controller's commands, as a
+    # sampling MPC's candidates carry, so the data holds commands the cascade alone never sends
+    command_excitation: float = 0.0  # std of the offsets, fraction of the command range (0: none)
+    command_excitation_time_s: float = 0.5  # their correlation time, s (a first-order filter of white noise)
     # --- recording noise (std of additive Gaussian noise on the recorded states)
     noise_euler_rad: float = 0.002
     noise_pos_m: float = 0.002
@@ -181,6 +185,39 @@ def draw_disturbances(key: jax.Array, config: SimConfig, n: int) -> Disturbances
     )
 
 
+def command_excitation(config: SimConfig, key: jax.Array, n: int):
+    """(u [4], k) -> u plus flight sample k's excitation, rounded and clipped as the vehicle's
+    commands are; None when ``config.command_excitation`` is 0 (the flights then stay bit for bit
+    those made before the option existed: its draws come from a key of their own).
+
+    The offsets are white noise through a first-order filter of time constant
+    ``command_excitation_time_s``, scaled to ``command_excitation`` times the command range and
+    independent per motor (the cascade's own commands move the four together).
+    """
+    if config.command_excitation == 0:
+        return None
+    vehicle = sim_vehicle(config)
+    lo, hi = vehicle.command_range
+    rho = float(np.exp(-config.dt / config.command_excitation_time_s))
+    white = jax.random.normal(key, (n, 4))
+
+    def step(x, w):
+        x = rho * x + np.sqrt(1 - rho**2) * w
+        return x, x
+
+    _, offsets = jax.lax.scan(step, white[0], white[1:])
+    offsets = jnp.concatenate([white[:1], offsets]) * config.command_excitation * (hi - lo)
+    resolution = vehicle.command_resolution
+
+    def excite(u, k):
+        u = u + offsets[k]
+        if resolution > 0:
+            u = jnp.round(u / resolution) * resolution
+        return jnp.clip(u, lo, hi)
+
+    return excite
+
+
 def gust_step(gust: tuple[jax.Array, jax.Array], noise, decay) -> tuple[jax.Array, jax.Array]:
     """One sample of the two cascaded first-order gust filters driven by ``noise`` [3], m/s."""
     g1 = decay * gust[0] + jnp.sqrt(1 - decay**2) * noise
@@ -214,11 +251,15 @@ def simulate_traced(key: jax.Array, config: SimConfig) -> tuple[jax.Array, jax.A
     decay = jnp.exp(-dt / config.gust_time_constant_s)
     field = functools.partial(truth_field, config=config)
 
+    excite = command_excitation(config, jax.random.fold_in(key, 1), n)
+
     def one_sample(carry, inputs):
         state, rotor, measured, integrals, gust = carry
         k, meas_noise, gust_noise = inputs
         t_prev = (k - 1) * dt
         u, integrals = cascade.control(nominal, config, measured, cascade.reference_at(ref, t_prev, center), integrals, dt)
+        if excite is not None:
+            u = excite(u, k)
         g1, g2 = gust_step(gust, gust_noise, decay)
         args = plant_args(config, truth, u, dist.wind_mean, g2, dist.battery0, t_prev)
         state, rotor = physics.integrate_interval(field, (state, rotor), args, dt, substeps=config.substeps)
@@ -308,6 +349,9 @@ def check_config(config: SimConfig) -> None:
         raise ConfigError(f"SimConfig: need dt > 0 and seconds >= 2 dt, got dt={config.dt}, seconds={config.seconds}")
     if not isinstance(config.substeps, int) or config.substeps < 1:
         raise ConfigError(f"SimConfig.substeps must be a positive integer, got {config.substeps!r}")
+    if not 0 <= config.command_excitation < 1 or not config.command_excitation_time_s > 0:
+        raise ConfigError(f"SimConfig: need 0 <= command_excitation < 1 and command_excitation_time_s > 0, got "
+                          f"{config.command_excitation} and {config.command_excitation_time_s}")
     if config.motor_time_constant_s < 0 or not config.gust_time_constant_s > 0:
         raise ConfigError(
             f"SimConfig: need motor_time_constant_s >= 0 and gust_time_constant_s > 0, got "
@@ -369,6 +413,8 @@ def config_key(config: SimConfig) -> str:
     fields = dataclasses.asdict(config)
     if fields["vehicle"] == "pelican":  # flights made before vehicles existed keep their cache
         del fields["vehicle"]
+    if fields["command_excitation"] == 0:  # and those made before command excitation existed
+        del fields["command_excitation"], fields["command_excitation_time_s"]
     text = json.dumps(fields, sort_keys=True) + GENERATOR_VERSION
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -8,6 +8,7 @@ window; ``gather`` builds a batch by fancy indexing, so memory stays O(samples),
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from typing import Iterator, Mapping, Sequence
 
@@ -132,6 +133,30 @@ def make_windows(flights: Sequence[Flight], spec: WindowSpec, *, part: str | Non
         flight_ids=flight_ids,
         spec=spec,
         dt=dt,
+    )
+
+
+def concatenate(parts: Sequence[Windows]) -> Windows:
+    """One set of the windows of ``parts`` (same P, F and rate; the first's spec), their flights back to back."""
+    if not parts:
+        raise ConfigError("windows.concatenate: nothing to concatenate")
+    first = parts[0]
+    for w in parts[1:]:
+        if w.spec.window_steps != first.spec.window_steps or w.spec.past_steps != first.spec.past_steps \
+                or not math.isclose(w.dt, first.dt, rel_tol=1e-6):
+            raise ConfigError(f"windows.concatenate: {w.names[0]} has {_window_text(w.spec)} at dt {w.dt:g} s, "
+                              f"{first.names[0]} {_window_text(first.spec)} at {first.dt:g} s")
+    rows = np.cumsum([0] + [len(w.states) for w in parts])
+    flights = np.cumsum([0] + [len(w.names) for w in parts])
+    return Windows(
+        states=np.concatenate([w.states for w in parts]),
+        commands=np.concatenate([w.commands for w in parts]),
+        offsets=np.concatenate([parts[0].offsets[:1]] + [w.offsets[1:] + r for w, r in zip(parts, rows)]),
+        names=tuple(n for w in parts for n in w.names),
+        starts=np.concatenate([w.starts + r for w, r in zip(parts, rows)]),
+        flight_ids=np.concatenate([w.flight_ids + f for w, f in zip(parts, flights)]).astype(np.int32),
+        spec=first.spec,
+        dt=first.dt,
     )
 
 

@@ -54,7 +54,8 @@ def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig |
                        notes=tuple(result.notes), origin=dict(result.origin))
     config = sim_config or sim.SimConfig(seed=seed)
     result = sim.builtin_flights(config)
-    source = f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed})"
+    excitation = f", command_excitation={config.command_excitation}" if config.command_excitation else ""
+    source = f"builtin:sim(n_flights={config.n_flights}, seconds={config.seconds}, seed={config.seed}{excitation})"
     plant = {f.name: result.plant.flight(i) for i, f in enumerate(result.truth)}
     return Dataset(result.flights, result.truth, source, check_same_rate(result.flights), [], plant)
 

@@ -200,17 +200,28 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     out = tmp_path / "cl"
     # the smallest run that still flies every controller: K = 4, 0.2 s (10 MPPI steps), P = 4, F = 6
     assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "4",
-                             "--future", "6", "--seconds", "0.2", "--samples", "4"]) == 0
+                             "--future", "6", "--seconds", "0.2", "--samples", "4", "--aggregate", "1",
+                             "--controllers", "cascaded,physics,end2end_tcn,end2end_ensemble,end2end_ensemble_risk"]) == 0
     record = json.loads((out / "results.json").read_text())
     assert record["experiment"] == "closed_loop" and "provenance" in record and "dataset" in record
-    assert set(record["controllers"]) == {"cascaded", "mppi_physics", "mppi_end2end_tcn"}
+    assert set(record["controllers"]) == {"cascaded", "mppi_physics", "mppi_end2end_tcn", "mppi_end2end_ensemble",
+                                          "mppi_end2end_ensemble_risk"}
+    # one aggregation round: the flown training courses joined the training windows and the refit
+    # started from round 0's model; the End2End-TCN row is the refitted one's
+    rounds = record["aggregation"]
+    assert [r["round"] for r in rounds] == [0, 1] and rounds[1]["flights_added"] >= 1
+    assert rounds[1]["train_windows"] > rounds[0]["train_windows"] and rounds[1]["refit_steps"] > 0
+    assert rounds[1]["entry"] == record["controllers"]["mppi_end2end_tcn"]
+    assert (out / "models" / "end2end_tcn_round1").is_dir()
+    assert json.loads((out / "models" / "end2end_ensemble" / "model.json").read_text())["members"] == 3
     for entry in record["controllers"].values():
         assert {"position_rmse_m", "max_error_m", "saturated_fraction", "crashes", "ms_per_step"} <= set(entry)
         assert entry["max_error_m"] >= entry["position_rmse_m"] >= 0 and 0 <= entry["saturated_fraction"] <= 1
         assert entry["ms_per_step"] > 0 and entry["samples"] > 1
-    for name in ("mppi_physics", "mppi_end2end_tcn"):  # prediction error along the flown flights, per step ahead
-        mse = record["controllers"][name]["prediction_mse_velocity"]
-        assert len(mse) == record["future_steps"] and all(np.isfinite(mse)) and min(mse) >= 0
+    for name in ("mppi_physics", "mppi_end2end_tcn", "mppi_end2end_ensemble"):  # along the flown flights, per step ahead
+        for key in ("prediction_mse_velocity", "test_mse_velocity"):
+            mse = record["controllers"][name][key]
+            assert len(mse) == record["future_steps"] and all(np.isfinite(mse)) and min(mse) >= 0
     # the baseline flies its own reference closely (it generated the training flights)
     assert record["controllers"]["cascaded"]["crashes"] == 0
     assert record["controllers"]["cascaded"]["position_rmse_m"] < 0.5
@@ -218,7 +229,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     # docs/results.md's closed-loop table comes from this results.json
     assert report.main([str(out), "--out", str(tmp_path / "results.md")]) == 0
     text = (tmp_path / "results.md").read_text()
-    assert "| controller | position RMSE m" in text and "| mppi_end2end_tcn |" in text
+    assert "| controller | position RMSE (m)" in text and "| mppi_end2end_tcn |" in text and "| round |" in text
     assert record["provenance"]["command"] in text
 
 

@@ -30,7 +30,7 @@ from .. import distributed
 from .. import windows as windows_lib
 from ..errors import ConfigError, DataError, DivergenceError
 from ..fitting import FitData, FitResult, TrainConfig
-from ..models.base import Model
+from ..models.base import Model, Variables
 from . import checkpoint
 from .step import check_seeds, compiled, init_members, initial_state, keep_best, loss_weights, resolve_model, \
     state_shardings
@@ -50,6 +50,7 @@ def fit(
     data_parallel: str = "auto",
     shard: str = "batch",
     devices: Sequence[jax.Device] | None = None,
+    init_variables: Variables | None = None,
 ) -> FitResult:
     """Train K = len(seeds) members of ``model`` together and keep each one's best-on-val variables.
 
@@ -76,6 +77,10 @@ def fit(
         devices: the devices of the mesh; None = ``jax.devices()`` (every process's devices). In a
             multi-process run (``distributed.initialize_from_env_or_args``) every process calls
             ``fit`` with the same arguments and gathers only its own rows of each batch.
+        init_variables: a warm start: stacked variables of K members of this model (a previous
+            ``FitResult.variables``) to train on from instead of fresh ones; their normalisation
+            (``consts``) is kept, so ``data.norm`` only checks the windows. ConfigError if their
+            structure or shapes differ from a fresh init's.
 
     Raises DivergenceError naming the step and member when a loss is NaN or inf (the last good
     checkpoint stays on disk), ConfigError for inconsistent settings or a mismatched checkpoint.
@@ -89,6 +94,8 @@ def fit(
     train_config = train_config.periods(len(data.train))
     norm, val, example = _inputs(data, train_config)
     variables, dropout_keys = init_members(built, seeds, example, norm)
+    if init_variables is not None:
+        variables = warm_start(variables, init_variables)
     common = dict(model_name=built.name, config=built.config, train_config=train_config, norm=norm, seeds=seeds,
                   window=_window_info(data.train))
     k, n_train = len(seeds), len(data.train)
@@ -132,6 +139,17 @@ def fit(
                                _Saver(mgr, ident, stack.enter_context(checkpoint.deferred_interrupts())),
                                progress, callback)
     return _result(state, run, val is not None, placement, notes, common)
+
+
+def warm_start(fresh: Variables, given: Variables) -> Variables:
+    """``given`` as float32 arrays, checked against a fresh init's tree structure and shapes."""
+    if jax.tree.structure(fresh) != jax.tree.structure(given):
+        raise ConfigError("fit: init_variables do not have this model's structure (another model or config?)")
+    for a, b in zip(jax.tree.leaves(fresh), jax.tree.leaves(given)):
+        if np.shape(a) != np.shape(b):
+            raise ConfigError(f"fit: init_variables hold a {np.shape(b)} array where this model and member count "
+                              f"have {np.shape(a)}")
+    return jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), fresh, given)
 
 
 def _inputs(data: FitData, train_config: TrainConfig) -> tuple[dict, windows_lib.Windows | None, dict]:
