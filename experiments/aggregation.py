@@ -2,8 +2,9 @@
 
 Round r flies ``courses`` training references (never the held-out ones) with MPPI and the current
 End2End-TCN, adds the flown flights (measured states and the commands sent, ``flying.to_flight``)
-to the training windows and refits the model from its current variables (a warm start) for
-``refit_steps`` steps; then the held-out courses are flown again. The flown windows are repeated
+to the training windows and refits the model from its current variables (a warm start: another
+cosine cycle of the recipe's learning rate, ``refit_steps`` steps); then the held-out courses are
+flown again. The flown windows are repeated
 to make up ``AGGREGATE_SHARE`` of the training windows: a few seconds of flight among hours
 would otherwise barely reach a batch.
 """

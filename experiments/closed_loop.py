@@ -9,7 +9,9 @@ simulator's own controller (nominal parameters, 100 Hz), and ``mppi_<predictor>`
 (commands held two 100 Hz samples) with physics, physics_sysid, a learned model, or
 ``end2end_ensemble`` (End2End-TCN, ``ENSEMBLE_MEMBERS`` members trained together) flown without
 (``mppi_end2end_ensemble``) and with (``mppi_end2end_ensemble_risk``) the cost of the members'
-spread. Each MPPI row also gives its predictor's 0.9 s velocity error along the flights it flew
+spread; trained here, End2End-TCN is the ensemble's member 0 (members train together, each as
+alone). MPPI estimates the acceleration its model misses from the measured velocities (offset-free
+MPC, ``MPPIConfig.disturbance_gain``). Each MPPI row also gives its predictor's 0.9 s velocity error along the flights it flew
 beside its error on the test windows (the cascade's flights), and every row its compute per
 control step on this machine.
 
@@ -23,6 +25,7 @@ physics_sysid, as in Table I.
 from __future__ import annotations
 
 import dataclasses
+import time
 from pathlib import Path
 
 import jax
@@ -53,7 +56,7 @@ class LoopBudget:
     refit_steps: int  # optimiser steps of each aggregation round's refit
 
 
-LOOP_BUDGETS = {"quick": LoopBudget(2, 10.0, 128, 2, 600), "paper": LoopBudget(None, 60.0, 1024, 8, 5000),
+LOOP_BUDGETS = {"quick": LoopBudget(2, 10.0, 128, 2, 1000), "paper": LoopBudget(None, 60.0, 1024, 8, 5000),
                 "test": LoopBudget(1, 0.4, 8, 1, 4)}
 
 
@@ -62,8 +65,14 @@ def predictor_name(controller: str) -> str:
     return ENSEMBLE if controller.startswith(ENSEMBLE) else controller
 
 
-def predictor_for(setup: common.Setup, name: str, models_from: Path | None):
-    """(model, stacked variables, members) of ``name``: loaded, trained, or (physics) initialised."""
+def predictor_for(setup: common.Setup, name: str, models_from: Path | None, names=()):
+    """(model, stacked variables, members) of ``name``: loaded, trained, or (physics) initialised.
+
+    With the ensemble among ``names`` (and no ``models_from``), End2End-TCN is its member 0: the
+    members train together, each as it would alone, so one training serves both rows."""
+    if name == "end2end_tcn" and models_from is None and any(n.startswith(ENSEMBLE) for n in names):
+        model, variables, _ = predictor_for(setup, ENSEMBLE, None)
+        return model, jax.tree.map(lambda x: x[:1], variables), 1
     source = models_from if models_from is not None and (models_from / "models" / name).is_dir() else setup.out_dir
     if (source / "models" / name).is_dir():
         loaded = saving.load(source / "models" / name)
@@ -169,11 +178,12 @@ def main(argv=None) -> int:
     mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.spec.future_steps, hold=hold)
     traces, entries, rounds = {}, {}, None
     for name in names:
+        started = time.perf_counter()
         if name == "cascaded":
             flown = [flying.fly(config, c, samples, flying.cascaded_policy(config, c)) for c in loop["courses"]]
             traces[name], entries[name] = flown, flying.summarize(flown, sim.sim_vehicle(config).command_range)
             continue
-        model, variables, members = predictor_for(setup, predictor_name(name), models_from)
+        model, variables, members = predictor_for(setup, predictor_name(name), models_from, names)
         risk = mppi_config.risk_weight if name.endswith("_risk") else 0.0
         row_config = dataclasses.replace(mppi_config, risk_weight=risk)
         fly, score = flyer(setup, loop, model, members, row_config, args.seed)
@@ -184,6 +194,7 @@ def main(argv=None) -> int:
             flown = fly(variables)
             entry = score(variables, flown)
         traces[f"mppi_{name}"], entries[f"mppi_{name}"] = flown, entry
+        entry["row_seconds"] = time.perf_counter() - started  # its training (if here), flights and scoring
         print(f"mppi_{name}: position RMSE {entries[f'mppi_{name}']['position_rmse_m']:.3f} m, "
               f"{entries[f'mppi_{name}']['ms_per_step']:.1f} ms per control step")
     record = common.results_record(setup, "closed_loop", {})

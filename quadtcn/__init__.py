@@ -37,7 +37,7 @@ _EXPORTS = {
     "Vehicle": "vehicles",
 }
 # modules reachable as attributes (``quadtcn.control.make_mppi``), imported on first use
-_MODULES = ("control", "export", "ensemble", "identify", "physics", "recipes", "sim", "vehicles", "windows")
+_MODULES = ("control", "export", "ensemble", "flying", "identify", "physics", "recipes", "sim", "vehicles", "windows")
 __all__ = sorted(_EXPORTS)
 
 

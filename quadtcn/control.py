@@ -57,6 +57,9 @@ class MPPIConfig:
     attitude_weight: tuple[float, float, float] = (0.5, 0.5, 2.0)  # roll, pitch, yaw, per rad^2
     effort_weight: float = 0.1  # per (command offset from hover / range)^2
     smoothness_weight: float = 2.0  # per (command change between intervals / range)^2
+    # gain of the offset-free estimate of the acceleration the model misses, per control step
+    # (0: none); small, because one step's velocity difference is mostly recording noise
+    disturbance_gain: float = 0.05
     terminal_weight: float = 5.0  # extra multiple of the last step's position and velocity cost
     risk_weight: float = 1.0  # ensembles: cost of the member spread, times the tracking weights
 
@@ -70,6 +73,8 @@ class MPPIConfig:
             raise ConfigError(f"MPPIConfig: temperature and noise_std must be > 0, got {self.temperature}, {self.noise_std}")
         if not isinstance(self.refine_steps, int) or self.refine_steps < 0:
             raise ConfigError(f"MPPIConfig.refine_steps must be an integer >= 0, got {self.refine_steps!r}")
+        if not 0.0 <= self.disturbance_gain <= 1.0:
+            raise ConfigError(f"MPPIConfig.disturbance_gain must be in [0, 1], got {self.disturbance_gain}")
         if not 0.0 <= self.noise_correlation < 1.0:
             raise ConfigError(f"MPPIConfig.noise_correlation must be in [0, 1), got {self.noise_correlation}")
         if len(self.attitude_weight) != 3:
@@ -94,6 +99,8 @@ class MPPIState(NamedTuple):
 
     plan: jax.Array  # [H, 4] planned commands, one per control interval, the vehicle's unit
     key: jax.Array  # PRNG key of the next sampling
+    disturbance: jax.Array  # [3] estimated world acceleration the model misses, m/s^2
+    expected: jax.Array  # [3] the velocity (m/s) the plan predicted for the next step's state (NaN at first)
 
 
 class StepInfo(NamedTuple):
@@ -257,10 +264,15 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
     mix = noise_filter(config.intervals, config.noise_correlation)
 
     def init(key: jax.Array) -> MPPIState:
-        return MPPIState(jnp.full((config.intervals, 4), hover, jnp.float32), key)
+        nan3 = jnp.full(3, jnp.nan, jnp.float32)
+        return MPPIState(jnp.full((config.intervals, 4), hover, jnp.float32), key, jnp.zeros(3, jnp.float32), nan3)
 
-    def raw_costs(variables, plans, past_states, past_commands, reference):
+    ramp = dt * jnp.arange(1, config.horizon + 1, dtype=jnp.float32)[:, None]  # [F, 1] s
+    next_step = min(config.hold, config.horizon) - 1  # index of the state the next control step starts from
+
+    def raw_costs(variables, plans, past_states, past_commands, reference, disturbance):
         mean, spread = predict(variables, past_states, past_commands, expand(plans, config.hold, config.horizon))
+        mean = mean.at[..., 3:6].add(ramp * disturbance)  # the missed acceleration, integrated
         cost = tracking_cost(config, mean, past_states[-1], reference, dt)
         if spread is not None:
             cost = cost + spread_cost(config, spread)
@@ -272,44 +284,53 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
 
     sizes = jnp.concatenate([jnp.zeros(1), jnp.logspace(-4.0, -1.0, config.refine_sizes - 1)]) * (hi - lo)
 
-    def refine(plan, variables, past_states, past_commands, reference):
+    def refine(plan, expected, variables, *inputs):
         # a steepest-descent step on the plan, its length chosen by one batched prediction over
         # refine_sizes lengths (0 among them: a refinement never raises the predicted cost)
-        grad = jax.grad(lambda p: raw_costs(variables, p[None], past_states, past_commands, reference)[0][0])(plan)
+        grad = jax.grad(lambda p: raw_costs(variables, p[None], *inputs)[0][0])(plan)
         grad = jnp.nan_to_num(grad)
         direction = grad / (jnp.max(jnp.abs(grad)) + 1e-12)
         plans = jnp.clip(plan[None] - sizes[:, None, None] * direction[None], lo, hi)
-        cost, _ = costs(variables, plans, past_states, past_commands, reference)
-        return plans[jnp.argmin(cost)]
+        cost, mean = costs(variables, plans, *inputs)
+        best = jnp.argmin(cost)
+        return plans[best], mean[best, next_step, 3:6]
 
-    def update(carry, key, variables, past_states, past_commands, reference):
-        plan = carry
+    def update(plan, key, variables, *inputs):
         noise = sigma * jnp.einsum("ij,kjc->kic", mix, jax.random.normal(key, (config.samples,) + plan.shape))
         noise = noise.at[0].set(0.0)  # candidate 0 is the plan itself
         plans = jnp.clip(plan + noise, lo, hi)
-        cost, mean = costs(variables, plans, past_states, past_commands, reference)
+        cost, mean = costs(variables, plans, *inputs)
         best = jnp.min(cost)
         gap = jnp.nanmedian(jnp.where(jnp.isfinite(cost), cost, jnp.nan)) - best  # diverged candidates left out
         weights = jax.nn.softmax(-(cost - best) / (config.temperature * gap + 1e-12))
         new_plan = jnp.einsum("k,khc->hc", weights, plans)
-        info = (best, cost[0], 1.0 / jnp.sum(weights**2), mean[0])
+        # the new plan's next velocity: the weighted candidates' (exact to first order in the small noise)
+        ahead = jnp.where(jnp.isfinite(cost)[:, None], mean[:, next_step, 3:6], 0.0)
+        info = (best, cost[0], 1.0 / jnp.sum(weights**2), mean[0], jnp.einsum("k,kc->c", weights, ahead))
         return new_plan, info
 
     @jax.jit
     def step(variables, state: MPPIState, past_states, past_commands, reference: Reference):
         key, *keys = jax.random.split(state.key, config.iterations + 1)
+        # offset-free MPC: the velocity the last plan expected here against the one measured, as an
+        # acceleration the model misses (wind, battery, its own bias), integrated with a small gain
+        residual = (past_states[-1, 9:12] - state.expected) / (config.hold * dt)
+        disturbance = jnp.where(jnp.all(jnp.isfinite(residual)),
+                                state.disturbance + config.disturbance_gain * residual, state.disturbance)
+        inputs = (past_states, past_commands, reference, disturbance)
         plan, infos = state.plan, []
         for k in keys:
-            plan, info = update(plan, k, variables, past_states, past_commands, reference)
+            plan, info = update(plan, k, variables, *inputs)
             infos.append(info)
+        expected = infos[-1][4]
         for _ in range(config.refine_steps):
-            plan = refine(plan, variables, past_states, past_commands, reference)
+            plan, expected = refine(plan, expected, variables, *inputs)
         command = jnp.clip(plan[0], lo, hi)
         shifted = jnp.concatenate([plan[1:], plan[-1:]], axis=0)
-        _, plan_cost, _, predicted = infos[0]
+        _, plan_cost, _, predicted, _ = infos[0]
         saturated = (command <= lo + 1e-6 * (hi - lo)) | (command >= hi - 1e-6 * (hi - lo))
         info = StepInfo(infos[-1][0], plan_cost, infos[-1][2], saturated, predicted)
-        return command, MPPIState(shifted, key), info
+        return command, MPPIState(shifted, key, disturbance, expected), info
 
     return MPPI(config, init, step)
 

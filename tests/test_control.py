@@ -46,6 +46,9 @@ def climb_reference(speed):
     return control.reference_window(pos, vel, jnp.zeros(F))
 
 
+OPEN_LOOP = dict(disturbance_gain=0.0)  # the tests' past never changes: nothing for the estimate to read
+
+
 def run_steps(mppi, variables, reference, steps):
     state = mppi.init(jax.random.PRNGKey(0))
     past_s, past_u = hover_past()
@@ -55,7 +58,7 @@ def run_steps(mppi, variables, reference, steps):
 
 
 def test_mppi_finds_the_command_that_tracks_a_climb():
-    config = control.MPPIConfig(samples=128, horizon=F, hold=2, effort_weight=0.0, smoothness_weight=0.0)
+    config = control.MPPIConfig(samples=128, horizon=F, hold=2, effort_weight=0.0, smoothness_weight=0.0, **OPEN_LOOP)
     model = toy_model()
     mppi = control.make_mppi(control.broadcast_past(model), config, VEHICLE, DT)
     variables = model.init(None, None)
@@ -70,7 +73,8 @@ def test_mppi_finds_the_command_that_tracks_a_climb():
 
 
 def test_commands_stay_in_the_vehicle_range():
-    config = control.MPPIConfig(samples=64, horizon=F, noise_std=0.3, effort_weight=0.0, smoothness_weight=0.0)
+    config = control.MPPIConfig(samples=64, horizon=F, noise_std=0.3, effort_weight=0.0, smoothness_weight=0.0,
+                                **OPEN_LOOP)
     model = toy_model()
     mppi = control.make_mppi(control.broadcast_past(model), config, VEHICLE, DT)
     u, state, info = run_steps(mppi, model.init(None, None), climb_reference(50.0), 30)  # beyond any command
@@ -88,7 +92,7 @@ def test_risk_aware_cost_avoids_where_the_ensemble_disagrees():
     commands = {}
     for risk in (0.0, 20.0):
         config = control.MPPIConfig(samples=128, horizon=F, effort_weight=0.0, smoothness_weight=0.0,
-                                    risk_weight=risk)
+                                    risk_weight=risk, **OPEN_LOOP)
         mppi = control.make_mppi(control.predictor_fn(model, 2), config, VEHICLE, DT)
         commands[risk] = run_steps(mppi, stacked, climb_reference(0.5), 25)[0].mean()
     assert HOVER < commands[20.0] < commands[0.0] - 0.1 * (commands[0.0] - HOVER)
@@ -225,12 +229,19 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     # the baseline flies its own reference closely (it generated the training flights)
     assert record["controllers"]["cascaded"]["crashes"] == 0
     assert record["controllers"]["cascaded"]["position_rmse_m"] < 0.5
-    assert (out / "closed_loop.png").stat().st_size > 0 and (out / "models" / "end2end_tcn").is_dir()
+    assert (out / "closed_loop.png").stat().st_size > 0 and (out / "models" / "end2end_ensemble").is_dir()
     # docs/results.md's closed-loop table comes from this results.json
     assert report.main([str(out), "--out", str(tmp_path / "results.md")]) == 0
     text = (tmp_path / "results.md").read_text()
     assert "| controller | position RMSE (m)" in text and "| mppi_end2end_tcn |" in text and "| round |" in text
     assert record["provenance"]["command"] in text
+    # the README's closed-loop block is generated from the run, between its markers
+    readme = tmp_path / "README.md"
+    readme.write_text(f"intro\n{report.LOOP_BEGIN}\nold\n{report.LOOP_END}\nafter\n")
+    assert report.main([str(out), "--readme", str(readme)]) == 0
+    text = readme.read_text()
+    assert "old" not in text and text.startswith("intro\n") and text.endswith("after\n")
+    assert "| mppi_end2end_ensemble_risk |" in text and "| round |" in text and "Compute per control step" in text
 
 
 def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_path):
@@ -249,3 +260,89 @@ def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_pat
     assert (mppi.config.horizon, mppi.config.samples) == (F, 8)
     u, state, info = run_steps(mppi, variables, climb_reference(0.0), 2)
     assert u.shape == (4,) and np.isfinite(u).all() and info.predicted.shape == (F, 6)
+
+
+def test_gradient_refinement_finds_what_two_samples_cannot():
+    # two candidates (the plan and one draw) barely move the plan; jax.grad through the predictor does
+    config = control.MPPIConfig(samples=2, horizon=F, hold=2, effort_weight=0.0, smoothness_weight=0.0, **OPEN_LOOP)
+    model = toy_model()
+    variables = model.init(None, None)
+    optimum = HOVER + 0.5 / GAIN
+    sampled, _, _ = run_steps(control.make_mppi(control.broadcast_past(model), config, VEHICLE, DT), variables,
+                              climb_reference(0.5), 5)
+    refined_mppi = control.make_mppi(control.broadcast_past(model), dataclasses.replace(config, refine_steps=4),
+                                     VEHICLE, DT)
+    refined, _, _ = run_steps(refined_mppi, variables, climb_reference(0.5), 5)
+    assert abs(refined.mean() - optimum) < 0.25 * abs(optimum - HOVER) < abs(sampled.mean() - optimum)
+    with pytest.raises(Exception, match="refine_steps"):
+        control.MPPIConfig(refine_steps=-1)
+
+
+def test_reference_tilt_points_the_thrust_along_the_reference_acceleration():
+    g, a = 9.81, 2.0
+    acc = np.array([[0.0, 0.0, 0.0], [a, 0.0, 0.0], [0.0, a, 0.0], [a, 0.0, 0.0]])
+    yaw = np.array([0.0, 0.0, 0.0, np.pi / 2])  # last: heading +y, so forward acceleration x is to its right
+    ref = control.reference_window(np.zeros((4, 3)), np.zeros((4, 3)), yaw, acc)
+    expected = np.array([[0, 0], [0, np.arctan(a / g)], [-np.arctan(a / g), 0], [np.arctan(a / g), 0]])
+    np.testing.assert_allclose(np.asarray(ref.euler)[:, :2], expected, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(ref.euler)[:, 2], yaw, atol=1e-7)
+    flat = control.reference_window(np.zeros((4, 3)), np.zeros((4, 3)), yaw)
+    assert not np.asarray(flat.euler)[:, :2].any()
+
+
+def test_a_flown_course_becomes_a_flight_to_train_on():
+    from quadtcn import flying, sim
+
+    config = sim.SimConfig(n_flights=2, seconds=2.0)
+    course = flying.course(config, 1, 60, 10)
+    trace = flying.fly(config, course, 60, flying.cascaded_policy(config, course))
+    assert not trace["crashed"] and trace["truth"].shape == (61, 12) and trace["commands"].shape == (61, 4)
+    flight = flying.to_flight(trace, "flown", config.dt)
+    np.testing.assert_array_equal(flight.states, trace["measured"])
+    np.testing.assert_array_equal(flight.u, trace["commands"])
+    assert len(flight) == 61 and flight.dt == config.dt
+    # the same course under the cascade again: the same flight (disturbances are the course's)
+    again = flying.fly(config, course, 60, flying.cascaded_policy(config, course))
+    np.testing.assert_array_equal(again["measured"], trace["measured"])
+
+
+def integrator_model(accel_gain) -> Model:
+    """Toy: vertical acceleration accel_gain * (mean command - hover), integrated from the last velocity."""
+
+    def init(key, batch, *, norm=None):
+        return {"params": {}, "batch_stats": {}, "consts": {}}
+
+    def apply(variables, batch, *, train=False, rng=None):
+        accel = accel_gain * (jnp.mean(batch["future_commands"], axis=-1) - HOVER)
+        vz = batch["last_state"][:, 11:12] + DT * jnp.cumsum(accel, axis=-1)
+        zeros = jnp.zeros_like(vz)
+        return jnp.stack([zeros, zeros, zeros, zeros, zeros, vz], axis=-1), {}
+
+    return Model("integrator", None, init, apply)
+
+
+def test_offset_free_estimate_removes_what_the_model_misses():
+    # the plant adds an acceleration the model does not know; with the disturbance estimate MPPI
+    # learns it from the measured velocities and holds the asked speed, without it drifts off
+    accel_gain, bias, speed, hold = 0.5, 2.0, 0.5, 2
+    config = control.MPPIConfig(samples=64, horizon=F, hold=hold, effort_weight=0.0, smoothness_weight=0.0,
+                                position_weight=0.0, terminal_weight=0.0)
+    model = integrator_model(accel_gain)
+
+    def fly(gain):
+        mppi = control.make_mppi(control.broadcast_past(model), dataclasses.replace(config, disturbance_gain=gain),
+                                 VEHICLE, DT)
+        state, (past_s, past_u) = mppi.init(jax.random.PRNGKey(0)), hover_past()
+        velocity = speed
+        for _ in range(150):
+            past_s = past_s.at[-1, 11].set(velocity)
+            u, state, _ = mppi.step({}, state, past_s, past_u, climb_reference(speed))
+            velocity += hold * DT * (accel_gain * (float(np.mean(u)) - HOVER) + bias)
+        return velocity, state
+
+    velocity, state = fly(0.3)
+    assert abs(velocity - speed) < 0.02 and float(state.disturbance[2]) == pytest.approx(bias, rel=0.1)
+    unaware, _ = fly(0.0)
+    assert abs(unaware - speed) > 3 * abs(velocity - speed)
+    with pytest.raises(Exception, match="disturbance_gain"):
+        control.MPPIConfig(disturbance_gain=1.5)

@@ -73,7 +73,7 @@ def test_readme_block_is_replaced_between_its_markers(tmp_path):
     assert text.startswith("intro\n") and text.endswith("outro\n") and "stale" not in text
     assert "`t1 --seeds 2`" in text and "| motor_hybrid | 2 |" in text
     readme.write_text("no markers")
-    with pytest.raises(DataError, match="no generated Table I block"):
+    with pytest.raises(DataError, match="no generated block"):
         report.main([str(run), "--readme", str(readme)])
 
 

@@ -178,3 +178,23 @@ def test_predictability_floor_grows_with_the_unknown_gusts(small):
     with pytest.raises(ConfigError, match="window starts"):
         sim.predictability_floor(SMALL, small.truth[0].states, small.truth[0].u,
                                  small.plant.flight(0), np.array([790]), 60)
+
+
+def test_command_excitation_perturbs_only_the_commands_it_is_asked_to(small):
+    # off (the default) keeps the flights and their cache identity; on, the commands move by about the
+    # asked std, stay on the vehicle's grid and range, and the references (drawn apart) stay the same
+    assert sim.config_key(SMALL) == sim.config_key(dataclasses.replace(SMALL, command_excitation=0.0))
+    excited_config = dataclasses.replace(SMALL, command_excitation=0.05)
+    assert sim.config_key(excited_config) != sim.config_key(SMALL)
+    excited = sim.simulate_flights(excited_config)
+    vehicle = sim.sim_vehicle(SMALL)
+    lo, hi = vehicle.command_range
+    u, u0 = stacked(excited.flights, "u"), stacked(small.flights, "u")
+    assert (u >= lo).all() and (u <= hi).all() and np.allclose(u, np.round(u))
+    offsets = u - u0
+    assert 0.3 * 0.05 * (hi - lo) < offsets[:, 1:].std() < 3 * 0.05 * (hi - lo)
+    # the four motors get their own offsets, not one common one
+    assert np.std(offsets[..., 0] - offsets[..., 1]) > 0.3 * offsets[:, 1:].std()
+    np.testing.assert_allclose(excited.flights[0].states[0], small.flights[0].states[0], rtol=1e-5)  # one program apart
+    with pytest.raises(ConfigError, match="command_excitation"):
+        sim.simulate_flights(dataclasses.replace(SMALL, command_excitation=-0.1))

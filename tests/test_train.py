@@ -101,7 +101,7 @@ FAST = dict(batch_size=16, learning_rate=1e-2, weight_decay=1e-4, schedule="cons
 
 def run(data, seeds=(0,), **overrides):
     options = dict(FAST, epochs=2)
-    fit_kwargs = {k: overrides.pop(k) for k in ("out_dir", "resume", "callback") if k in overrides}
+    fit_kwargs = {k: overrides.pop(k) for k in ("out_dir", "resume", "callback", "init_variables") if k in overrides}
     options.update(overrides)
     return train.fit(TINY, None, data, train.TrainConfig(**options), seeds, progress=False, **fit_kwargs)
 
@@ -474,3 +474,17 @@ def test_one_cache_serves_named_and_built_models():
     assert step.compiled(TINY, None, base, 12).model is TINY
     with pytest.raises(ConfigError, match="already built; pass config=None"):
         step.compiled(TINY, TinyConfig(width=8), base, 12)
+
+
+def test_warm_start_continues_from_the_given_variables(data):
+    first = run(data, epochs=2)
+    # a learning rate that moves nothing: the result is the warm start itself, not a fresh init
+    kept = run(data, seeds=(5,), epochs=1, learning_rate=1e-12, init_variables=first.variables)
+    assert_trees_close(kept.variables["params"], first.variables["params"])
+    fresh = run(data, seeds=(5,), epochs=1, learning_rate=1e-12)
+    assert not np.allclose(fresh.variables["params"]["Dense_0"]["kernel"], first.variables["params"]["Dense_0"]["kernel"])
+    # training on from it starts where it ended: its first validation is the warm start's last best
+    warm = run(data, epochs=1, init_variables=first.variables)
+    assert warm.initial_val_loss[0] == pytest.approx(min(h["val_loss"] for h in first.history), rel=1e-4)
+    with pytest.raises(ConfigError, match="init_variables hold"):
+        run(data, seeds=(0, 1), epochs=1, init_variables=first.variables)  # one member given for two

@@ -280,3 +280,18 @@ def test_fit_normalization(flights, make_flight):
     np.testing.assert_allclose(constant_stats["state_mean"][3:6], 2.0)
     with pytest.raises(DataError, match="no flights"):
         fit_normalization([])
+
+
+def test_concatenate_keeps_every_window_and_its_flight(flights):
+    from quadtcn import windows as windows_lib
+
+    spec = WindowSpec(8, 5)
+    a, b = make_windows(flights[:1], spec), make_windows(flights[1:], spec)
+    both = windows_lib.concatenate([a, b, b])
+    assert len(both) == len(a) + 2 * len(b) and both.names == a.names + b.names + b.names
+    idx = np.arange(len(both))
+    joined = gather(both, idx)
+    for key, value in gather(make_windows(list(flights) + list(flights[1:]), spec), idx).items():
+        np.testing.assert_array_equal(joined[key], value)
+    with pytest.raises(ConfigError, match="concatenate"):
+        windows_lib.concatenate([a, make_windows(flights[:1], WindowSpec(9, 4))])
