@@ -51,7 +51,8 @@ def with_flown(setup: common.Setup, flights) -> tuple[windows.Windows, int]:
 def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int, fly, score) -> tuple[dict, list[dict]]:
     """(refitted variables, one record per round, round 0 = before aggregation).
 
-    fly(variables, courses, samples) -> traces flies MPPI with the model (courses None: the held-out ones); score(variables, traces) -> the
+    fly(variables, courses, samples) -> traces flies MPPI with the model (courses None: the held-out
+    ones); score(variables, traces, test_mse=None) -> the
     results entry over the held-out courses. A round's record: its entry, the held-out traces
     (key "traces"), flights added so far, training windows, refit steps and seconds.
     """
@@ -71,7 +72,8 @@ def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int
         variables = outcome.variables
         seconds = time.perf_counter() - start
         traces = fly(variables, None)
-        history.append({"round": r, "entry": score(variables, traces), "traces": traces, "flights_added": len(flights),
+        entry = score(variables, traces, outcome.entry["mse_velocity"])  # run_model scored the test windows
+        history.append({"round": r, "entry": entry, "traces": traces, "flights_added": len(flights),
                         "repeat": repeat, "train_windows": len(train), "refit_steps": budget.refit_steps,
                         "refit_seconds": seconds})
     return variables, history

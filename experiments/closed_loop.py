@@ -69,9 +69,13 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
     """(model, stacked variables, members) of ``name``: loaded, trained, or (physics) initialised.
 
     With the ensemble among ``names`` (and no ``models_from``), End2End-TCN is its member 0: the
-    members train together, each as it would alone, so one training serves both rows."""
-    if name == "end2end_tcn" and models_from is None and any(n.startswith(ENSEMBLE) for n in names):
-        model, variables, _ = predictor_for(setup, ENSEMBLE, None)
+    members train together, each as it would alone, so one training serves both rows; so too from a
+    ``models_from`` closed-loop run that saved the ensemble and no End2End-TCN of its own."""
+    saved = models_from if models_from is not None else setup.out_dir
+    member0 = (any(n.startswith(ENSEMBLE) for n in names) if models_from is None else
+               not (saved / "models" / name).is_dir() and (saved / "models" / ENSEMBLE).is_dir())
+    if name == "end2end_tcn" and member0:
+        model, variables, _ = predictor_for(setup, ENSEMBLE, models_from)
         return model, jax.tree.map(lambda x: x[:1], variables), 1
     source = models_from if models_from is not None and (models_from / "models" / name).is_dir() else setup.out_dir
     if (source / "models" / name).is_dir():
@@ -101,7 +105,7 @@ def with_prior(setup: common.Setup, names, models_from: Path | None) -> common.S
 
 def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, seed: int):
     """(fly(variables, courses=None: the held-out ones, samples=None: the loop's) -> traces,
-    score(variables, traces) -> entry)
+    score(variables, traces, test_mse=None: computed) -> entry)
     of MPPI with one predictor."""
     vehicle = sim.sim_vehicle(setup.sim_config)
     mppi = control.make_mppi(control.predictor_fn(model, members), mppi_config, vehicle, setup.dt)
@@ -114,10 +118,10 @@ def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, see
                            flying.mppi_policy(mppi, variables, c, past, hover, jax.random.PRNGKey(seed + i)))
                 for i, c in enumerate(courses)]
 
-    def score(variables, traces):
+    def score(variables, traces, test_mse=None):
         entry = flying.summarize(traces, vehicle.command_range)
         entry.update(flying.prediction_error(model, variables, traces, past, future, hover) or {})
-        entry["test_mse_velocity"] = aggregation.test_mse(setup, model, variables)
+        entry["test_mse_velocity"] = test_mse or aggregation.test_mse(setup, model, variables)
         return entry
 
     return fly, score
@@ -132,6 +136,22 @@ def table(entries: dict, dt: float, future: int) -> str:
         lines.append(f"| {name} | {e['position_rmse_m']:.3f} | {e['max_error_m']:.3f} | {e['saturated_fraction']:.3f} | "
                      f"{e['crashes']} | {e['ms_per_step']:.2f} | {aggregation.error_cells(e)} |")
     return "\n".join(lines)
+
+
+def mppi_overrides(items: list[str]) -> dict:
+    """{field: value} from --mppi FIELD=VALUE flags, each value parsed as its field's default is typed."""
+    defaults, out = control.MPPIConfig(), {}
+    for item in items:
+        field, sep, text = item.partition("=")
+        if not sep or not hasattr(defaults, field) or field in ("samples", "horizon", "hold"):
+            raise ConfigError(f"closed_loop: --mppi {item!r}: expected FIELD=VALUE with an MPPIConfig field other than "
+                              "samples, horizon and hold (--samples sets K)")
+        default = getattr(defaults, field)
+        try:
+            out[field] = tuple(float(v) for v in text.split(",")) if isinstance(default, tuple) else type(default)(text)
+        except ValueError:
+            raise ConfigError(f"closed_loop: --mppi {item!r}: {text!r} is not a {type(default).__name__}") from None
+    return out
 
 
 def tables(record: dict) -> str:
@@ -156,12 +176,16 @@ def main(argv=None) -> int:
     p.add_argument("--samples", type=int, help="MPPI candidates K (default by budget: quick 128, paper 1024, test 8)")
     p.add_argument("--seconds", type=float, help="simulated seconds per flight (default by budget: quick 10, paper 60)")
     p.add_argument("--flights", type=int, help="held-out flights flown (default by budget: quick 2, paper all)")
+    p.add_argument("--mppi", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override an MPPIConfig field for every MPPI row (repeatable), e.g. noise_std=0.05, "
+                        "disturbance_gain=0, refine_steps=2")
     args = p.parse_args(argv)
     if args.data:
         raise ConfigError("closed_loop: the truth plant is the built-in simulator; train on it (drop --data)")
     if args.aggregate < 0:
         raise ConfigError(f"closed_loop: --aggregate must be >= 0, got {args.aggregate}")
     names = common.parse_models(args.controllers, CONTROLLERS) if args.controllers else DEFAULT
+    overrides = mppi_overrides(args.mppi)  # a bad flag fails before any work
     if args.aggregate and "end2end_tcn" not in names:
         raise ConfigError("closed_loop: --aggregate refits End2End-TCN; add end2end_tcn to --controllers")
     budget = LOOP_BUDGETS[args.budget]
@@ -175,8 +199,9 @@ def main(argv=None) -> int:
     test = [int(n.split("_")[1]) for n in setup.split.test][: budget.flights]
     loop = {"samples": samples, "courses": [flying.course(config, i, samples, setup.spec.future_steps) for i in test]}
     hold = max(1, int(round(0.02 / setup.dt)))
-    mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.spec.future_steps, hold=hold)
-    traces, entries, rounds = {}, {}, None
+    mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.spec.future_steps, hold=hold,
+                                     **overrides)
+    traces, entries, rounds, test_errors = {}, {}, None, {}
     for name in names:
         started = time.perf_counter()
         if name == "cascaded":
@@ -192,7 +217,9 @@ def main(argv=None) -> int:
             flown, entry = rounds[-1]["traces"], rounds[-1]["entry"]
         else:
             flown = fly(variables)
-            entry = score(variables, flown)
+            key = predictor_name(name)  # both ensemble rows: one ensemble, one test-window error
+            entry = score(variables, flown, test_errors.get(key))
+            test_errors[key] = entry["test_mse_velocity"]
         traces[f"mppi_{name}"], entries[f"mppi_{name}"] = flown, entry
         entry["row_seconds"] = time.perf_counter() - started  # its training (if here), flights and scoring
         print(f"mppi_{name}: position RMSE {entries[f'mppi_{name}']['position_rmse_m']:.3f} m, "

@@ -218,6 +218,17 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     assert rounds[1]["entry"] == record["controllers"]["mppi_end2end_tcn"]
     assert (out / "models" / "end2end_tcn_round1").is_dir()
     assert json.loads((out / "models" / "end2end_ensemble" / "model.json").read_text())["members"] == 3
+    # End2End-TCN is the ensemble's member 0 (one training for both); flown again from the saved run
+    # with an MPPI setting overridden, it takes member 0 again and the setting reaches the record
+    again = tmp_path / "again"
+    assert closed_loop.main(["--budget", "test", "--out", str(again), "--no-progress", "--past", "4", "--future", "6",
+                             "--seconds", "0.2", "--samples", "4", "--controllers", "end2end_tcn",
+                             "--models-from", str(out), "--mppi", "noise_std=0.05", "--mppi", "disturbance_gain=0"]) == 0
+    second = json.loads((again / "results.json").read_text())
+    assert second["closed_loop"]["mppi"]["noise_std"] == 0.05 and second["closed_loop"]["mppi"]["disturbance_gain"] == 0
+    assert second["controllers"]["mppi_end2end_tcn"]["test_mse_velocity"] == rounds[0]["entry"]["test_mse_velocity"]
+    with pytest.raises(Exception, match="--mppi"):
+        closed_loop.main(["--budget", "test", "--out", str(tmp_path / "bad"), "--mppi", "samples=3"])
     for entry in record["controllers"].values():
         assert {"position_rmse_m", "max_error_m", "saturated_fraction", "crashes", "ms_per_step"} <= set(entry)
         assert entry["max_error_m"] >= entry["position_rmse_m"] >= 0 and 0 <= entry["saturated_fraction"] <= 1
