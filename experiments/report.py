@@ -136,10 +136,13 @@ def headline(run_dir) -> str:
     record = load_run(run_dir)
     prov = record.get("provenance") or {}
     minutes = (prov.get("wall_seconds") or 0) / 60
-    if "controllers" in record:
+    if "controllers" in record:  # the controllers' table; the rounds of aggregation stay in docs/results.md
+        from . import closed_loop
+
+        table = closed_loop.table(record["controllers"], record["dataset"]["dt"], record["future_steps"])
         return "\n".join([LOOP_BEGIN, "", f"`{prov.get('command')}` ({minutes:.0f} min, {prov.get('cores')} cores, "
-                          f"commit {str(prov.get('git_commit'))[:10]}; `{run_dir}`):", "", *controller_table(record),
-                          "", LOOP_END])
+                          f"commit {str(prov.get('git_commit'))[:10]}; `{run_dir}`; compute per control step on "
+                          f"{record['closed_loop']['machine']}):", "", table, "", LOOP_END])
     table = seeds.seed_table(record) if seeds.has_members(record) else [
         metrics.markdown_table(record["models"], dt=record["dataset"]["dt"], extra_columns=("train_steps",))]
     lines = [README_BEGIN, "", f"`{prov.get('command')}` ({minutes:.0f} min, {prov.get('cores')} cores, commit "

@@ -252,7 +252,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     assert report.main([str(out), "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert "old" not in text and text.startswith("intro\n") and text.endswith("after\n")
-    assert "| mppi_end2end_ensemble_risk |" in text and "| round |" in text and "Compute per control step" in text
+    assert "| mppi_end2end_ensemble_risk |" in text and "compute per control step on" in text
 
 
 def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_path):
