@@ -178,7 +178,7 @@ def main(argv=None) -> int:
     p.add_argument("--flights", type=int, help="held-out flights flown (default by budget: quick 2, paper all)")
     p.add_argument("--mppi", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an MPPIConfig field for every MPPI row (repeatable), e.g. noise_std=0.05, "
-                        "disturbance_gain=0, refine_steps=2")
+                        "disturbance_gain=0")
     args = p.parse_args(argv)
     if args.data:
         raise ConfigError("closed_loop: the truth plant is the built-in simulator; train on it (drop --data)")

@@ -49,30 +49,25 @@ class MPPIConfig:
     # perturbations explore the long horizon with far fewer candidates than independent ones
     noise_correlation: float = 0.97
     iterations: int = 1  # MPPI updates per control step (each re-samples around the new plan)
-    # gradient steps on the sampled plan per control step (jax.grad of the cost through the predictor)
-    refine_steps: int = 0
-    refine_sizes: int = 8  # step lengths tried per gradient step (one batched prediction)
     position_weight: float = 10.0  # per m^2
     velocity_weight: float = 1.0  # per (m/s)^2
     attitude_weight: tuple[float, float, float] = (0.5, 0.5, 2.0)  # roll, pitch, yaw, per rad^2
     effort_weight: float = 0.1  # per (command offset from hover / range)^2
     smoothness_weight: float = 2.0  # per (command change between intervals / range)^2
     # gain of the offset-free estimate of the acceleration the model misses, per control step
-    # (0: none); small, because one step's velocity difference is mostly recording noise
+    # (0: none); small, because one step's velocity difference is mostly recording noise. It reads
+    # the last past state given to ``step`` as measured: a caller with a fixed past sets it to 0
     disturbance_gain: float = 0.05
     terminal_weight: float = 5.0  # extra multiple of the last step's position and velocity cost
     risk_weight: float = 1.0  # ensembles: cost of the member spread, times the tracking weights
 
     def __post_init__(self):
-        ints = {"samples": self.samples, "horizon": self.horizon, "hold": self.hold, "iterations": self.iterations,
-                "refine_sizes": self.refine_sizes}
+        ints = {"samples": self.samples, "horizon": self.horizon, "hold": self.hold, "iterations": self.iterations}
         for name, value in ints.items():
             if not isinstance(value, int) or value < 1:
                 raise ConfigError(f"MPPIConfig.{name} must be a positive integer, got {value!r}")
         if not self.temperature > 0 or not self.noise_std > 0:
             raise ConfigError(f"MPPIConfig: temperature and noise_std must be > 0, got {self.temperature}, {self.noise_std}")
-        if not isinstance(self.refine_steps, int) or self.refine_steps < 0:
-            raise ConfigError(f"MPPIConfig.refine_steps must be an integer >= 0, got {self.refine_steps!r}")
         if not 0.0 <= self.disturbance_gain <= 1.0:
             raise ConfigError(f"MPPIConfig.disturbance_gain must be in [0, 1], got {self.disturbance_gain}")
         if not 0.0 <= self.noise_correlation < 1.0:
@@ -270,30 +265,14 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
     ramp = dt * jnp.arange(1, config.horizon + 1, dtype=jnp.float32)[:, None]  # [F, 1] s
     next_step = min(config.hold, config.horizon) - 1  # index of the state the next control step starts from
 
-    def raw_costs(variables, plans, past_states, past_commands, reference, disturbance):
+    def costs(variables, plans, past_states, past_commands, reference, disturbance):
         mean, spread = predict(variables, past_states, past_commands, expand(plans, config.hold, config.horizon))
         mean = mean.at[..., 3:6].add(ramp * disturbance)  # the missed acceleration, integrated
         cost = tracking_cost(config, mean, past_states[-1], reference, dt)
         if spread is not None:
             cost = cost + spread_cost(config, spread)
-        return cost + command_cost(config, plans, past_commands[-1], bounds), mean
-
-    def costs(*args):
-        cost, mean = raw_costs(*args)
+        cost = cost + command_cost(config, plans, past_commands[-1], bounds)
         return jnp.where(jnp.isfinite(cost), cost, jnp.inf), mean
-
-    sizes = jnp.concatenate([jnp.zeros(1), jnp.logspace(-4.0, -1.0, config.refine_sizes - 1)]) * (hi - lo)
-
-    def refine(plan, expected, variables, *inputs):
-        # a steepest-descent step on the plan, its length chosen by one batched prediction over
-        # refine_sizes lengths (0 among them: a refinement never raises the predicted cost)
-        grad = jax.grad(lambda p: raw_costs(variables, p[None], *inputs)[0][0])(plan)
-        grad = jnp.nan_to_num(grad)
-        direction = grad / (jnp.max(jnp.abs(grad)) + 1e-12)
-        plans = jnp.clip(plan[None] - sizes[:, None, None] * direction[None], lo, hi)
-        cost, mean = costs(variables, plans, *inputs)
-        best = jnp.argmin(cost)
-        return plans[best], mean[best, next_step, 3:6]
 
     def update(plan, key, variables, *inputs):
         noise = sigma * jnp.einsum("ij,kjc->kic", mix, jax.random.normal(key, (config.samples,) + plan.shape))
@@ -323,8 +302,6 @@ def make_mppi(predict: PredictFn, config: MPPIConfig, vehicle: vehicles.Vehicle,
             plan, info = update(plan, k, variables, *inputs)
             infos.append(info)
         expected = infos[-1][4]
-        for _ in range(config.refine_steps):
-            plan, expected = refine(plan, expected, variables, *inputs)
         command = jnp.clip(plan[0], lo, hi)
         shifted = jnp.concatenate([plan[1:], plan[-1:]], axis=0)
         _, plan_cost, _, predicted, _ = infos[0]

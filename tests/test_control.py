@@ -273,22 +273,6 @@ def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_pat
     assert u.shape == (4,) and np.isfinite(u).all() and info.predicted.shape == (F, 6)
 
 
-def test_gradient_refinement_finds_what_two_samples_cannot():
-    # two candidates (the plan and one draw) barely move the plan; jax.grad through the predictor does
-    config = control.MPPIConfig(samples=2, horizon=F, hold=2, effort_weight=0.0, smoothness_weight=0.0, **OPEN_LOOP)
-    model = toy_model()
-    variables = model.init(None, None)
-    optimum = HOVER + 0.5 / GAIN
-    sampled, _, _ = run_steps(control.make_mppi(control.broadcast_past(model), config, VEHICLE, DT), variables,
-                              climb_reference(0.5), 5)
-    refined_mppi = control.make_mppi(control.broadcast_past(model), dataclasses.replace(config, refine_steps=4),
-                                     VEHICLE, DT)
-    refined, _, _ = run_steps(refined_mppi, variables, climb_reference(0.5), 5)
-    assert abs(refined.mean() - optimum) < 0.25 * abs(optimum - HOVER) < abs(sampled.mean() - optimum)
-    with pytest.raises(Exception, match="refine_steps"):
-        control.MPPIConfig(refine_steps=-1)
-
-
 def test_reference_tilt_points_the_thrust_along_the_reference_acceleration():
     g, a = 9.81, 2.0
     acc = np.array([[0.0, 0.0, 0.0], [a, 0.0, 0.0], [0.0, a, 0.0], [a, 0.0, 0.0]])
