@@ -4,16 +4,14 @@ Round r flies ``courses`` training references (never the held-out ones) with MPP
 End2End-TCN, adds the flown flights (measured states and the commands sent, ``flying.to_flight``)
 to the training windows and refits the model from its current variables (a warm start: another
 cosine cycle of the recipe's learning rate, ``refit_steps`` steps); then the held-out courses are
-flown again. The flown windows are repeated
-to make up ``AGGREGATE_SHARE`` of the training windows: a few seconds of flight among hours
-would otherwise barely reach a batch.
+flown again. The flown windows are repeated to make up ``AGGREGATE_SHARE`` of the training
+windows: a few seconds of flight among hours would otherwise barely reach a batch.
 """
 
 from __future__ import annotations
 
 import functools
 import time
-
 
 from quadtcn import ensemble, flying, metrics, windows
 from quadtcn.evaluate import predict_windows
@@ -32,9 +30,14 @@ def test_mse(setup: common.Setup, model, variables) -> list[float]:
     return metrics.mse_per_step(pred, target)["velocity"].tolist()
 
 
+def flight_indices(names) -> list[int]:
+    """The built-in flights' indices (``sim_07`` -> 7), what ``flying.course`` takes."""
+    return [int(n.split("_")[1]) for n in names]
+
+
 def training_courses(setup: common.Setup, count: int, round_: int, samples: int) -> list[flying.Course]:
     """Round ``round_``'s (1, 2, ...) ``count`` training references, new ones each round."""
-    train = sorted(int(n.split("_")[1]) for n in setup.split.train)
+    train = sorted(flight_indices(setup.split.train))
     pick = [train[((round_ - 1) * count + i) % len(train)] for i in range(count)]
     return [flying.course(setup.sim_config, i, samples, setup.spec.future_steps) for i in pick]
 
@@ -52,8 +55,8 @@ def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int
     """(refitted variables, one record per round, round 0 = before aggregation).
 
     fly(variables, courses, samples) -> traces flies MPPI with the model (courses None: the held-out
-    ones); score(variables, traces, test_mse=None) -> the
-    results entry over the held-out courses. A round's record: its entry, the held-out traces
+    ones); score(variables, traces, test_mse=None) -> the results entry over the held-out courses.
+    A round's record: its entry, the held-out traces
     (key "traces"), flights added so far, training windows, refit steps and seconds.
     """
     traces = fly(variables, None)

@@ -11,9 +11,9 @@ simulator's own controller (nominal parameters, 100 Hz), and ``mppi_<predictor>`
 (``mppi_end2end_ensemble``) and with (``mppi_end2end_ensemble_risk``) the cost of the members'
 spread; trained here, End2End-TCN is the ensemble's member 0 (members train together, each as
 alone). MPPI estimates the acceleration its model misses from the measured velocities (offset-free
-MPC, ``MPPIConfig.disturbance_gain``). Each MPPI row also gives its predictor's 0.9 s velocity error along the flights it flew
-beside its error on the test windows (the cascade's flights), and every row its compute per
-control step on this machine.
+MPC, ``MPPIConfig.disturbance_gain``). Each MPPI row also gives its predictor's 0.9 s velocity
+error along the flights it flew beside its error on the test windows (the cascade's flights), and
+every row its compute per control step on this machine.
 
 ``--aggregate N`` (``experiments.aggregation``): N rounds of flying training references with MPPI
 and End2End-TCN, adding the flown flights to its training set and refitting from where it was;
@@ -65,17 +65,18 @@ def predictor_name(controller: str) -> str:
     return ENSEMBLE if controller.startswith(ENSEMBLE) else controller
 
 
-def predictor_for(setup: common.Setup, name: str, models_from: Path | None, names=()):
+def predictor_for(setup: common.Setup, name: str, models_from: Path | None, names=(), test_errors=None):
     """(model, stacked variables, members) of ``name``: loaded, trained, or (physics) initialised.
 
     With the ensemble among ``names`` (and no ``models_from``), End2End-TCN is its member 0: the
     members train together, each as it would alone, so one training serves both rows; so too from a
-    ``models_from`` closed-loop run that saved the ensemble and no End2End-TCN of its own."""
-    saved = models_from if models_from is not None else setup.out_dir
+    ``models_from`` closed-loop run that saved the ensemble and no End2End-TCN of its own. A model
+    trained here leaves its test-window velocity error in ``test_errors[name]`` (run_model scored it).
+    """
     member0 = (any(n.startswith(ENSEMBLE) for n in names) if models_from is None else
-               not (saved / "models" / name).is_dir() and (saved / "models" / ENSEMBLE).is_dir())
+               not (models_from / "models" / name).is_dir() and (models_from / "models" / ENSEMBLE).is_dir())
     if name == "end2end_tcn" and member0:
-        model, variables, _ = predictor_for(setup, ENSEMBLE, models_from)
+        model, variables, _ = predictor_for(setup, ENSEMBLE, models_from, test_errors=test_errors)
         return model, jax.tree.map(lambda x: x[:1], variables), 1
     source = models_from if models_from is not None and (models_from / "models" / name).is_dir() else setup.out_dir
     if (source / "models" / name).is_dir():
@@ -92,21 +93,22 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
     config, train_config = configs.for_model(model_name, setup)
     outcome = run_model(setup, model_name, config, train_config, tag=name,
                         members=ENSEMBLE_MEMBERS if name == ENSEMBLE else None)
+    if test_errors is not None:
+        test_errors[name] = outcome.entry["mse_velocity"]
     return models.build(model_name, config), outcome.variables, ENSEMBLE_MEMBERS if name == ENSEMBLE else 1
 
 
-def with_prior(setup: common.Setup, names, models_from: Path | None) -> common.Setup:
+def with_prior(setup: common.Setup, names, models_from: Path | None, test_errors: dict) -> common.Setup:
     """The setup whose hybrids correct the run's physics_sysid (trained first), as Table I's do."""
     if models_from is not None or not set(names) & set(workflows.HYBRIDS):
         return setup
-    model, variables, _ = predictor_for(setup, "physics_sysid", None)
+    model, variables, _ = predictor_for(setup, "physics_sysid", None, test_errors=test_errors)
     return setup._replace(prior=identify.vehicle_from_variables(model.config.vehicle, variables, member=0))
 
 
 def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, seed: int):
-    """(fly(variables, courses=None: the held-out ones, samples=None: the loop's) -> traces,
-    score(variables, traces, test_mse=None: computed) -> entry)
-    of MPPI with one predictor."""
+    """MPPI with one predictor as (fly(variables, courses=None: the held-out ones, samples=None:
+    the loop's) -> traces, score(variables, traces, test_mse=None: computed here) -> entry)."""
     vehicle = sim.sim_vehicle(setup.sim_config)
     mppi = control.make_mppi(control.predictor_fn(model, members), mppi_config, vehicle, setup.dt)
     hover = np.full(4, control.command_bounds(vehicle)[2], np.float32)
@@ -193,22 +195,23 @@ def main(argv=None) -> int:
                                                               ("flights", args.flights)) if v is not None})
     models_from = Path(args.models_from) if args.models_from else None
     setup = common.prepare(args, "closed_loop", fit_vehicle=models_from is None and set(names) != {"cascaded", "physics"})
-    setup = with_prior(setup, names, models_from)
+    test_errors = {}  # predictor -> its test-window velocity MSE, computed once (both ensemble rows share one)
+    setup = with_prior(setup, names, models_from, test_errors)
     config = setup.sim_config
     samples = min(int(round(budget.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
-    test = [int(n.split("_")[1]) for n in setup.split.test][: budget.flights]
+    test = aggregation.flight_indices(setup.split.test)[: budget.flights]
     loop = {"samples": samples, "courses": [flying.course(config, i, samples, setup.spec.future_steps) for i in test]}
     hold = max(1, int(round(0.02 / setup.dt)))
     mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.spec.future_steps, hold=hold,
                                      **overrides)
-    traces, entries, rounds, test_errors = {}, {}, None, {}
+    traces, entries, rounds = {}, {}, None
     for name in names:
         started = time.perf_counter()
         if name == "cascaded":
             flown = [flying.fly(config, c, samples, flying.cascaded_policy(config, c)) for c in loop["courses"]]
             traces[name], entries[name] = flown, flying.summarize(flown, sim.sim_vehicle(config).command_range)
             continue
-        model, variables, members = predictor_for(setup, predictor_name(name), models_from, names)
+        model, variables, members = predictor_for(setup, predictor_name(name), models_from, names, test_errors)
         risk = mppi_config.risk_weight if name.endswith("_risk") else 0.0
         row_config = dataclasses.replace(mppi_config, risk_weight=risk)
         fly, score = flyer(setup, loop, model, members, row_config, args.seed)
@@ -217,7 +220,7 @@ def main(argv=None) -> int:
             flown, entry = rounds[-1]["traces"], rounds[-1]["entry"]
         else:
             flown = fly(variables)
-            key = predictor_name(name)  # both ensemble rows: one ensemble, one test-window error
+            key = predictor_name(name)
             entry = score(variables, flown, test_errors.get(key))
             test_errors[key] = entry["test_mse_velocity"]
         traces[f"mppi_{name}"], entries[f"mppi_{name}"] = flown, entry

@@ -106,10 +106,7 @@ def position_loop(params, config, measured, ref_t, z_int, dt):
 def attitude_loop(config, euler, force, ref_t):
     """[3] body-rate setpoint tilting the thrust along force [3], yaw to the reference, plus excitation."""
     ref_yaw, ref_yaw_rate, excitation = ref_t[3:6]
-    cy, sy = jnp.cos(ref_yaw), jnp.sin(ref_yaw)
-    fx, fy = cy * force[0] + sy * force[1], -sy * force[0] + cy * force[1]
-    roll_d = jnp.arcsin(jnp.clip(-fy / jnp.linalg.norm(force), -1.0, 1.0))
-    pitch_d = jnp.arctan2(fx, force[2])
+    roll_d, pitch_d = physics.thrust_tilt(force, ref_yaw)
     tilt_d = jnp.clip(jnp.stack([roll_d, pitch_d]) + excitation, -config.max_tilt_rad, config.max_tilt_rad)
     angle_err = jnp.concatenate([tilt_d - euler[0:2], wrap_angle(ref_yaw - euler[2])[None]])
     euler_rate_d = jnp.asarray(config.attitude_gain) * angle_err + jnp.array([0.0, 0.0, 1.0]) * ref_yaw_rate

@@ -321,11 +321,7 @@ def reference_window(pos: jax.Array, vel: jax.Array, yaw: jax.Array, acc: jax.Ar
     if acc is None:
         roll = pitch = jnp.zeros_like(yaw)
     else:
-        force = jnp.asarray(acc, jnp.float32) + jnp.array([0.0, 0.0, g], jnp.float32)
-        cy, sy = jnp.cos(yaw), jnp.sin(yaw)
-        fx, fy = cy * force[:, 0] + sy * force[:, 1], -sy * force[:, 0] + cy * force[:, 1]
-        roll = jnp.arcsin(jnp.clip(-fy / jnp.linalg.norm(force, axis=-1), -1.0, 1.0))
-        pitch = jnp.arctan2(fx, force[:, 2])
+        roll, pitch = physics.thrust_tilt(jnp.asarray(acc, jnp.float32) + jnp.array([0.0, 0.0, g], jnp.float32), yaw)
     euler = jnp.stack([roll, pitch, yaw], axis=-1)
     return Reference(jnp.asarray(pos, jnp.float32), jnp.asarray(vel, jnp.float32), euler)
 

@@ -58,6 +58,15 @@ def body_rates(euler: jax.Array, euler_rate: jax.Array) -> jax.Array:
     return jnp.stack([d_roll - sp * d_yaw, cr * d_pitch + sr * cp * d_yaw, -sr * d_pitch + cr * cp * d_yaw], axis=-1)
 
 
+def thrust_tilt(force: jax.Array, yaw: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(roll, pitch) [...], rad, that point the body z axis along the world force [..., 3] at
+    heading yaw [...] (rad): the tilt a rigid body needs for that specific force (its flatness)."""
+    cy, sy = jnp.cos(yaw), jnp.sin(yaw)
+    fx, fy = cy * force[..., 0] + sy * force[..., 1], -sy * force[..., 0] + cy * force[..., 1]
+    roll = jnp.arcsin(jnp.clip(-fy / jnp.linalg.norm(force, axis=-1), -1.0, 1.0))
+    return roll, jnp.arctan2(fx, force[..., 2])
+
+
 # ----------------------------------------------------------------------------- actuation
 def vehicle_params(vehicle: Vehicle, dtype=jnp.float32) -> Params:
     """The parameter pytree the physics model and hybrids consume, from a ``Vehicle``.
