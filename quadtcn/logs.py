@@ -109,13 +109,24 @@ class LogReader:
         return read.items
 
 
-def cut_log(table: np.ndarray, column_map, path: Path, lines: list[int], *,
-            min_samples: int = 0) -> tuple[list[Flight], list[Note]]:
+class CutRules(NamedTuple):
+    """How ``cut_log`` trims and splits a log (a ``ColumnMap`` has the same fields)."""
+
+    command_range: tuple[float, float]  # rows with a command outside are cut out
+    trim_idle: bool  # drop leading / trailing rows whose commands are all <= command_range[0]
+    gap_tolerance: float  # a step more than this fraction off the median dt is a gap
+
+
+def cut_log(table: np.ndarray, rules, path: Path, lines: list, *, min_samples: int = 0,
+            stem: str | None = None, rows: tuple[str, str] = ("line", "lines")) -> tuple[list[Flight], list[Note]]:
     """Trim, cut and split an [N, 17] ``COLUMNS`` table (SI units) into uniformly sampled flights.
 
-    ``lines`` are the file lines of the N rows (messages name them). Returns the segments and notes.
+    ``rules``: a ``CutRules`` or ``ColumnMap``. ``lines`` name the N rows in messages (file lines,
+    or times of a resampled log with ``rows=("t =", "t =")``). ``stem`` names the flights
+    (default: the file stem). Returns the segments and notes.
     """
-    m, where, stem = column_map, str(path), path.stem
+    m, where, stem = rules, str(path), stem or path.stem
+    one, many = rows
     t, u = table[:, 0], table[:, 13:17]
     lo, hi = m.command_range
     keep = np.ones(len(t), dtype=bool)
@@ -130,7 +141,7 @@ def cut_log(table: np.ndarray, column_map, path: Path, lines: list[int], *,
     out = keep & ((u < lo) | (u > hi)).any(axis=1)
     if out.any():
         notes.append(Note(f"{where}: cut {int(out.sum())} rows with a command outside [{lo:g}, {hi:g}] "
-                          f"(min {u[out].min():.4g}, max {u[out].max():.4g}): {_line_ranges(out, lines)}"))
+                          f"(min {u[out].min():.4g}, max {u[out].max():.4g}): {_line_ranges(out, lines, many)}"))
         keep &= ~out
     steps = np.diff(t)
     inside = keep[:-1] & keep[1:]
@@ -138,20 +149,20 @@ def cut_log(table: np.ndarray, column_map, path: Path, lines: list[int], *,
     gap = (np.abs(steps - dt) > m.gap_tolerance * dt) | (steps <= 0)
     if (gap & inside).any():
         at = np.flatnonzero(gap & inside)
-        shown = ", ".join(f"line {lines[i + 1]} ({steps[i]:.4g} s)" for i in at[:5]) + (" ..." if at.size > 5 else "")
+        shown = ", ".join(f"{one} {lines[i + 1]} ({steps[i]:.4g} s)" for i in at[:5]) + (" ..." if at.size > 5 else "")
         notes.append(Note(f"{where}: {at.size} time gap(s) off the median step {dt:.4g} s by more than "
                           f"{m.gap_tolerance:.0%}: {shown}"))
     runs = _runs(keep, gap)
     need = max(min_samples, 2)
     short = [(a, b) for a, b in runs if b - a < need]
     for a, b in short:
-        notes.append(Note(f"{where}: lines {lines[a]}-{lines[b - 1]} ({b - a} samples) dropped: shorter than "
+        notes.append(Note(f"{where}: {many} {lines[a]}-{lines[b - 1]} ({b - a} samples) dropped: shorter than "
                           f"{need} samples (one window)"))
     runs = [r for r in runs if r not in short]
     names = [stem] if len(runs) == 1 else [f"{stem}_seg{k + 1}" for k in range(len(runs))]
     if len(runs) > 1:
         notes.append(Note(f"{where}: split into {len(runs)} segments " + ", ".join(
-            f"{n} (lines {lines[a]}-{lines[b - 1]})" for n, (a, b) in zip(names, runs))))
+            f"{n} ({many} {lines[a]}-{lines[b - 1]})" for n, (a, b) in zip(names, runs))))
     return [_segment(name, table[a:b]) for name, (a, b) in zip(names, runs)], notes
 
 
@@ -314,12 +325,12 @@ def _segment(name: str, table: np.ndarray) -> Flight:
                   vel=table[:, 10:13], u=table[:, 13:17], dt=float(np.median(np.diff(table[:, 0]))))
 
 
-def _line_ranges(mask: np.ndarray, lines: list[int], limit: int = 6) -> str:
+def _line_ranges(mask: np.ndarray, lines: list, word: str = "lines", limit: int = 6) -> str:
     """'lines 12-40, 95-95, ...' for the True runs of ``mask``."""
     edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
     pairs = list(zip(edges[::2], edges[1::2]))
     text = ", ".join(f"{lines[a]}-{lines[b - 1]}" for a, b in pairs[:limit])
-    return f"lines {text}" + (f" and {len(pairs) - limit} more ranges" if len(pairs) > limit else "")
+    return f"{word} {text}" + (f" and {len(pairs) - limit} more ranges" if len(pairs) > limit else "")
 
 
 def _digest(array: np.ndarray) -> str:
