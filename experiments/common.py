@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Callable, NamedTuple
 
 from quadtcn import identify, io, recipes, sim, vehicles, windows, workflows
-from quadtcn.cli import run_main  # noqa: F401  every experiment's __main__ runs through it
+from quadtcn.cli import read_flags, read_options, run_main  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
 
 BUDGETS = recipes.NAMES  # --budget NAME picks one of quadtcn.recipes.RECIPES
@@ -78,7 +78,7 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
                    "its whole group; default: ~10%% of the groups by seed)")
     p.add_argument("--split-by", metavar="REGEX", help="group flights equal once the first match is removed "
                    "('_rep[0-9]+': the repetitions of a trajectory); segments of one log are always one group")
-    p.add_argument("--column-map", help="TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)")
+    read_flags(p)
     p.add_argument("--vehicle", help="a preset (pelican, crazyflie, generic) or a vehicle TOML file: nominal physics "
                    "integrates it, physics_sysid and the hybrids start from its least-squares fit on the training "
                    "flights (default: pelican for the built-in flights, generic with --data)")
@@ -103,7 +103,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         log(f"data: built-in synthetic flights ({sim_config.n_flights} x {sim_config.seconds:.0f} s, "
             f"seed {sim_config.seed}; cached after the first run)")
     dataset = workflows.load_dataset(args.data, seed=args.split_seed, sim_config=sim_config, skip_bad=args.skip_bad,
-                                     column_map=args.column_map)
+                                     read=read_options(args))
     for name, reason in dataset.skipped:
         log(f"skipped {name}: {reason}")
     for note in dataset.notes:

@@ -24,6 +24,11 @@ from .errors import QuadtcnError
 
 VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
 COLUMN_MAP_HELP = "TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)"
+RATE_HELP = ("resample every flight to this rate, Hz: attitude by slerp, commands held, the rest linear (default: "
+             "a log's motor-command rate, or its slowest stream's; CSV and npz flights as they are unless their "
+             "time steps jitter)")
+TOPICS_HELP = ("TOML stream map for logs of streams (ROS bags and MCAP need one; ULog, DataFlash and Crazyflie "
+               "logs have defaults it overrides): which topic or message becomes which channel")
 EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report", "closed_loop")
 
 
@@ -82,8 +87,10 @@ def _parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_simulate)
 
     i = sub.add_parser("inspect", help="summarise a dataset and report every problem found")
-    i.add_argument("path", help="CSV folder, .npz file or folder, or the Pelican .mat")
-    i.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    i.add_argument("path", help="CSV folder, .npz file or folder, the Pelican .mat, or a log (.ulg, DataFlash .bin, "
+                   "ROS bag folder, .bag, .mcap, .db3, Crazyflie micro-SD log) or a folder of them")
+    read_flags(i)
+    i.add_argument("--skip-bad", action="store_true", help="read a truncated or corrupted log up to where it stops")
     _no_progress(i, "inspect shows none")
     i.set_defaults(func=_inspect)
 
@@ -110,7 +117,7 @@ def _parser() -> argparse.ArgumentParser:
                    f"(default: the recipe's: {_by_recipe('learning_rate')})")
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     t.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
-    t.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    read_flags(t)
     t.add_argument("--split-by", metavar="REGEX", help="hold out whole groups: flights equal once the first match "
                    "is removed ('_rep[0-9]+': the repetitions of a trajectory) are one group")
     t.add_argument("--vehicle", help=VEHICLE_HELP)
@@ -152,7 +159,7 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"horizon of the stage-2 loss and the report: steps or seconds (default {recipes.FUTURE})")
     d.add_argument("--seed", type=int, default=0, help="seed of the split")
     d.add_argument("--split-by", metavar="REGEX", help="hold out whole groups (see train)")
-    d.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    read_flags(d)
     _no_progress(d, "the bar of the stage-2 gradient fit")
     d.set_defaults(func=_identify)
 
@@ -167,9 +174,24 @@ def _saved_model_flags(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("model_dir", help="directory written by quadtcn train or an experiment")
     parser.add_argument("--data", help="dataset path (default: built-in synthetic flights)")
     parser.add_argument("--test-only", action="store_true", help="only the flights the model recorded as test")
-    parser.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    read_flags(parser, rate="resample the data to this rate, Hz (default: the model's)")
     stride = recipes.DEFAULT.test_stride
     parser.add_argument("--stride", type=int, default=stride, help=f"steps between windows (default {stride})")
+
+
+def read_flags(parser: argparse.ArgumentParser, rate: str = RATE_HELP) -> None:
+    """The flags that say how files become flights (``readers.ReadOptions``)."""
+    parser.add_argument("--column-map", help=COLUMN_MAP_HELP)
+    parser.add_argument("--rate", type=float, metavar="HZ", help=rate)
+    parser.add_argument("--topics", metavar="FILE", help=TOPICS_HELP)
+
+
+def read_options(args):
+    """``readers.ReadOptions`` from the flags of ``_read_flags``."""
+    from .readers import ReadOptions
+
+    return ReadOptions(column_map=args.column_map, rate_hz=args.rate, topics=args.topics,
+                       partial=getattr(args, "skip_bad", None))
 
 
 def _experiment(argv: list[str]) -> int:
@@ -207,9 +229,13 @@ def _simulate(args) -> int:
 
 
 def _inspect(args) -> int:
-    from . import logs, readers
+    from . import formats, logs, readers
 
-    result = readers.load_flights(args.path, skip_bad=True, column_map=args.column_map)
+    options = read_options(args)
+    result = readers.load_flights(args.path, skip_bad=True, column_map=options.column_map, rate_hz=options.rate_hz,
+                                  topics=options.topics, partial=args.skip_bad)
+    for line in formats.report(args.path, stream_map=options.topics, skip_bad=args.skip_bad):
+        print(line)
     logs_read = len(set(result.origin.values()))
     print(f"{result.source}: {len(result.flights)} flights at {1 / result.dt:.4g} Hz (dt {result.dt:.6g} s) "
           f"from {logs_read} logs")
@@ -234,7 +260,7 @@ def _identify(args) -> int:
     from .workflows import identify_run
 
     report = identify_run(args.out, data=args.data, vehicle=args.vehicle, steps=args.steps, past=args.past,
-                          future=args.future, seed=args.seed, split_by=args.split_by, column_map=args.column_map,
+                          future=args.future, seed=args.seed, split_by=args.split_by, read=read_options(args),
                           progress=not args.no_progress)
     _notes(report.notes)
     fit = report.fit
@@ -267,7 +293,7 @@ def _train(args) -> int:
         args.model, data=args.data, past=args.past, future=args.future, size=args.size, train_stride=stride,
         eval_stride=max(stride, recipe.test_stride), max_train_windows=recipe.max_train_windows,
         max_val_windows=recipe.max_val_windows, seed=args.seed, split_seed=args.split_seed, skip_bad=args.skip_bad,
-        column_map=args.column_map, split_by=args.split_by, vehicle=args.vehicle,
+        read=read_options(args), split_by=args.split_by, vehicle=args.vehicle,
         prior_steps=train_config.steps or recipe.steps or 1000, progress=lead and not args.no_progress)
     if lead:
         _notes(plan.notes, plan.skipped)
@@ -286,7 +312,7 @@ def _train(args) -> int:
 def _evaluate(args) -> int:
     from .workflows import evaluate_model
 
-    result = evaluate_model(args.model_dir, data=args.data, test_only=args.test_only, column_map=args.column_map,
+    result = evaluate_model(args.model_dir, data=args.data, test_only=args.test_only, read=read_options(args),
                             stride=args.stride, vehicle=args.vehicle, json_path=args.json,
                             progress=not args.no_progress)
     _notes(result.notes)
@@ -301,7 +327,7 @@ def _predict(args) -> int:
     from .workflows import write_predictions
 
     result = write_predictions(args.model_dir, args.out, data=args.data, test_only=args.test_only,
-                               column_map=args.column_map, stride=args.stride, progress=not args.no_progress)
+                               read=read_options(args), stride=args.stride, progress=not args.no_progress)
     _notes(result.notes)
     print(f"wrote {result.n_windows} windows x {result.future_steps} steps from {result.n_flights} flights of "
           f"{result.source} to {result.path}")

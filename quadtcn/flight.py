@@ -119,10 +119,8 @@ def check_uniform_time(t: np.ndarray, where: str, lines: Sequence[int] | None = 
     """Return the sample interval; raise DataError if t is not increasing or not uniform (1 %)."""
     if t.shape[0] < 2:
         raise DataError(f"{where}: a flight needs at least 2 samples, got {t.shape[0]}")
+    check_increasing(t, where, lines)
     steps = np.diff(t)
-    if (steps <= 0).any():
-        row = int(np.argmax(steps <= 0)) + 1
-        raise DataError(f"{where}: {row_label(row, lines)}: time stamps not increasing (t={t[row]} after {t[row - 1]})")
     dt = float(np.median(steps))
     off = np.abs(steps - dt) > DT_TOLERANCE * dt
     if off.any():
@@ -132,6 +130,21 @@ def check_uniform_time(t: np.ndarray, where: str, lines: Sequence[int] | None = 
             f"by more than {DT_TOLERANCE:.0%} (sampling not uniform)"
         )
     return dt
+
+
+def check_increasing(t: np.ndarray, where: str, lines: Sequence[int] | None = None) -> None:
+    """Raise DataError naming the first row whose time stamp does not follow its predecessor's."""
+    steps = np.diff(t)
+    if (steps <= 0).any():
+        row = int(np.argmax(steps <= 0)) + 1
+        raise DataError(f"{where}: {row_label(row, lines)}: time stamps not increasing (t={t[row]} after {t[row - 1]})")
+
+
+def is_uniform(t: np.ndarray) -> bool:
+    """Whether every step of ``t`` is within ``DT_TOLERANCE`` of the median step."""
+    steps = np.diff(t)
+    dt = float(np.median(steps)) if steps.size else 0.0
+    return bool(steps.size) and bool((np.abs(steps - dt) <= DT_TOLERANCE * dt).all())
 
 
 def check_same_rate(flights: list[Flight]) -> float:

@@ -14,22 +14,26 @@ from __future__ import annotations
 import csv
 import hashlib
 from pathlib import Path
-from typing import Mapping, NamedTuple
+from typing import Callable, Mapping, NamedTuple
 
 import numpy as np
 
-from . import columns as cmaps
+from . import columns as cmaps, streams
 from .errors import DataError
-from .flight import COLUMNS, Flight, check_finite, from_table
-
-
-class Note(str):
-    """A message about data left out or changed on the way in; not an error."""
-
+from .flight import COLUMNS, Flight, check_finite, check_increasing, from_table, is_uniform
+from .segments import CutRules, Note, cut_log
 
 # One reader result: a label (file or flight), a flight, an error or a note, and the flight
 # (file stem) it came from (None: the flight's own name).
 Item = tuple[str, "Flight | DataError | Note", "str | None"]
+
+
+def attempt(label: str, build: Callable[[], Flight]) -> Item:
+    """Run one flight's reader, turning its DataError into the item's value."""
+    try:
+        return label, build(), None
+    except DataError as error:
+        return label, error, None
 
 
 class CsvRead(NamedTuple):
@@ -39,13 +43,15 @@ class CsvRead(NamedTuple):
     content_key: str
 
 
-def read_csv(path: Path, *, column_map=None, min_samples: int = 0) -> CsvRead:
+def read_csv(path: Path, *, column_map=None, min_samples: int = 0, rate_hz: float | None = None) -> CsvRead:
     """Read one CSV flight log.
 
     Args:
         column_map: a ``ColumnMap`` or a map file; None picks quadtcn's own layout (a header with
             ``flight.COLUMNS``) or a built-in map whose columns the header holds (``columns.recognise``).
         min_samples: mapped logs drop shorter segments (with a note); own-layout flights are checked later.
+        rate_hz: resample every flight to this rate (``streams.regular``); None keeps uniformly
+            sampled flights as they are and resamples those whose steps jitter to their median rate.
     Raises:
         DataError / ConfigError: one line naming the file (and line, column or map field).
     """
@@ -67,7 +73,8 @@ def read_csv(path: Path, *, column_map=None, min_samples: int = 0) -> CsvRead:
         positions = _column_positions(header, path)
         table = np.stack([parse_numbers([r[p] for r in body], path, c, lines) for c, p in zip(COLUMNS, positions)], 1) \
             if body else np.empty((0, len(COLUMNS)))
-        return CsvRead([(str(path), from_table(path.stem, table, source=str(path), lines=lines), None)], _digest(table))
+        flights, notes = _own_layout(table, path, lines, rate_hz)
+        return CsvRead(_items(path, flights, notes, None), _digest(table))
     mapping.check_header(header, str(path))
     needed = mapping.required_columns()
     at = {c: header.index(c) for c in needed}
@@ -78,17 +85,33 @@ def read_csv(path: Path, *, column_map=None, min_samples: int = 0) -> CsvRead:
     table = cmaps.convert(mapping, values, str(path))
     check_finite(table, COLUMNS, str(path), lines)
     flights, notes = cut_log(table, mapping, path, lines, min_samples=min_samples)
-    items: list[Item] = [(str(path), note, None) for note in notes]
-    items += [(str(path), flight, path.stem) for flight in flights]
-    return CsvRead(items, key)
+    flights, resampled = streams.regular(flights, rate_hz, str(path))
+    return CsvRead(_items(path, flights, notes + resampled, path.stem), key)
+
+
+def _own_layout(table: np.ndarray, path: Path, lines: list[int], rate_hz: float | None):
+    """Flights of a table in quadtcn's layout: as it is when uniformly sampled (and no rate is asked),
+    else split at gaps (steps over ``streams.GAP_FACTOR`` times the median) and resampled."""
+    if rate_hz is None and (len(table) < 2 or is_uniform(table[:, 0])):
+        return [from_table(path.stem, table, source=str(path), lines=lines)], []
+    check_finite(table, COLUMNS, str(path), lines)
+    check_increasing(table[:, 0], str(path), lines)
+    rules = CutRules((-np.inf, np.inf), trim_idle=False, gap_tolerance=streams.GAP_FACTOR - 1)
+    segments, notes = cut_log(table, rules, path, lines)
+    flights, resampled = streams.regular(segments, rate_hz, str(path))
+    return flights, notes + resampled
+
+
+def _items(path: Path, flights, notes, came_from) -> list[Item]:
+    return [(str(path), note, None) for note in notes] + [(str(path), flight, came_from) for flight in flights]
 
 
 class LogReader:
     """``read_csv`` for one dataset: its column map and ``min_samples``, and the copies seen so far
     (a later byte- or content-identical file is dropped with a note naming both)."""
 
-    def __init__(self, column_map=None, min_samples: int = 0):
-        self.column_map, self.min_samples = column_map, min_samples
+    def __init__(self, column_map=None, min_samples: int = 0, rate_hz: float | None = None):
+        self.column_map, self.min_samples, self.rate_hz = column_map, min_samples, rate_hz
         self._bytes: dict[str, Path] = {}
         self._content: dict[str, Path] = {}
 
@@ -100,70 +123,13 @@ class LogReader:
     def csv(self, file: Path) -> list[Item]:
         """The items of one CSV log: its flights and notes, its error, or a note that it is a copy."""
         try:
-            read = read_csv(file, column_map=self.column_map, min_samples=self.min_samples)
+            read = read_csv(file, column_map=self.column_map, min_samples=self.min_samples, rate_hz=self.rate_hz)
         except DataError as error:
             return [(str(file), error, None)]
         first = self._content.setdefault(read.content_key, file)
         if first != file:
             return [(str(file), Note(f"{file}: same numbers as {first.name} (a copy); dropped"), None)]
         return read.items
-
-
-class CutRules(NamedTuple):
-    """How ``cut_log`` trims and splits a log (a ``ColumnMap`` has the same fields)."""
-
-    command_range: tuple[float, float]  # rows with a command outside are cut out
-    trim_idle: bool  # drop leading / trailing rows whose commands are all <= command_range[0]
-    gap_tolerance: float  # a step more than this fraction off the median dt is a gap
-
-
-def cut_log(table: np.ndarray, rules, path: Path, lines: list, *, min_samples: int = 0,
-            stem: str | None = None, rows: tuple[str, str] = ("line", "lines")) -> tuple[list[Flight], list[Note]]:
-    """Trim, cut and split an [N, 17] ``COLUMNS`` table (SI units) into uniformly sampled flights.
-
-    ``rules``: a ``CutRules`` or ``ColumnMap``. ``lines`` name the N rows in messages (file lines,
-    or times of a resampled log with ``rows=("t =", "t =")``). ``stem`` names the flights
-    (default: the file stem). Returns the segments and notes.
-    """
-    m, where, stem = rules, str(path), stem or path.stem
-    one, many = rows
-    t, u = table[:, 0], table[:, 13:17]
-    lo, hi = m.command_range
-    keep = np.ones(len(t), dtype=bool)
-    notes: list[Note] = []
-    if m.trim_idle:
-        active = np.flatnonzero(~(u <= lo).all(axis=1))
-        if not active.size:
-            return [], [Note(f"{where}: no flight: all {len(t)} rows have every command <= {lo:g} (idle)")]
-        keep[:active[0]] = keep[active[-1] + 1:] = False
-        notes.append(Note(f"{where}: trimmed idle rows (every command <= {lo:g}): {active[0]} at the start, "
-                          f"{len(t) - 1 - active[-1]} at the end"))
-    out = keep & ((u < lo) | (u > hi)).any(axis=1)
-    if out.any():
-        notes.append(Note(f"{where}: cut {int(out.sum())} rows with a command outside [{lo:g}, {hi:g}] "
-                          f"(min {u[out].min():.4g}, max {u[out].max():.4g}): {_line_ranges(out, lines, many)}"))
-        keep &= ~out
-    steps = np.diff(t)
-    inside = keep[:-1] & keep[1:]
-    dt = float(np.median(steps[inside] if inside.any() else steps))
-    gap = (np.abs(steps - dt) > m.gap_tolerance * dt) | (steps <= 0)
-    if (gap & inside).any():
-        at = np.flatnonzero(gap & inside)
-        shown = ", ".join(f"{one} {lines[i + 1]} ({steps[i]:.4g} s)" for i in at[:5]) + (" ..." if at.size > 5 else "")
-        notes.append(Note(f"{where}: {at.size} time gap(s) off the median step {dt:.4g} s by more than "
-                          f"{m.gap_tolerance:.0%}: {shown}"))
-    runs = _runs(keep, gap)
-    need = max(min_samples, 2)
-    short = [(a, b) for a, b in runs if b - a < need]
-    for a, b in short:
-        notes.append(Note(f"{where}: {many} {lines[a]}-{lines[b - 1]} ({b - a} samples) dropped: shorter than "
-                          f"{need} samples (one window)"))
-    runs = [r for r in runs if r not in short]
-    names = [stem] if len(runs) == 1 else [f"{stem}_seg{k + 1}" for k in range(len(runs))]
-    if len(runs) > 1:
-        notes.append(Note(f"{where}: split into {len(runs)} segments " + ", ".join(
-            f"{n} ({many} {lines[a]}-{lines[b - 1]})" for n, (a, b) in zip(names, runs))))
-    return [_segment(name, table[a:b]) for name, (a, b) in zip(names, runs)], notes
 
 
 def body_rate_agreement(quat: np.ndarray, dt: float, candidates: Mapping[str, np.ndarray], *,
@@ -302,35 +268,6 @@ def _column_positions(header: list[str], path: Path) -> list[int]:
             f"needs {','.join(COLUMNS)}, or a column map: --column-map FILE)"
         )
     return [header.index(c) for c in COLUMNS]
-
-
-def _runs(keep: np.ndarray, gap: np.ndarray) -> list[tuple[int, int]]:
-    """[start, stop) row ranges of kept rows with no gap between consecutive rows."""
-    breaks = ~keep[:-1] | ~keep[1:] | gap  # no continuity between row i and i+1
-    runs, start = [], None
-    for i, kept in enumerate(keep):
-        if kept and start is None:
-            start = i
-        if start is not None and (i == len(keep) - 1 or breaks[i]):
-            if kept:
-                runs.append((start, i + 1))
-            start = None
-    return runs
-
-
-def _segment(name: str, table: np.ndarray) -> Flight:
-    """A flight from a gap-free [n, 17] table; dt is the median step (steps within the map's gap
-    tolerance, which may be looser than ``from_table``'s 1 %)."""
-    return Flight(name=name, t=table[:, 0], euler=table[:, 1:4], pos=table[:, 4:7], body_rate=table[:, 7:10],
-                  vel=table[:, 10:13], u=table[:, 13:17], dt=float(np.median(np.diff(table[:, 0]))))
-
-
-def _line_ranges(mask: np.ndarray, lines: list, word: str = "lines", limit: int = 6) -> str:
-    """'lines 12-40, 95-95, ...' for the True runs of ``mask``."""
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], mask.astype(np.int8), [0]])))
-    pairs = list(zip(edges[::2], edges[1::2]))
-    text = ", ".join(f"{lines[a]}-{lines[b - 1]}" for a, b in pairs[:limit])
-    return f"{word} {text}" + (f" and {len(pairs) - limit} more ranges" if len(pairs) > limit else "")
 
 
 def _digest(array: np.ndarray) -> str:

@@ -1,14 +1,19 @@
 """Reading and writing flight datasets.
 
 ``load_flights(path)`` picks the reader from what ``path`` is:
-    folder      every ``*.csv`` (one flight per file) and ``*.npz`` file in it, sorted by file name;
+    folder      every ``*.csv`` (one flight per file), ``*.npz`` file and log in it, sorted by name;
                 a byte- or content-identical copy of an earlier file is dropped (with a note)
     ``.csv``    quadtcn's own layout (header ``flight.COLUMNS``) or a log a column map describes:
                 given (``column_map=``) or recognised from its header (``columns.recognise``:
                 NanoBench); mapped logs are trimmed, cut and split into segments (``quadtcn.logs``)
     ``.npz``    one flight (keys = ``flight.COLUMNS``) or many flights written by ``write_npz``
                 (keys ``"<name>/<column>"`` plus ``"__flights__"``, the names in order)
-    ``.mat``    the WAVE Lab AscTec Pelican dataset (``flights`` cell array of structs; v7.3 via h5py)
+    ``.mat``    the WAVE Lab AscTec Pelican dataset (``formats.pelican``)
+    a log       of timestamped streams (``formats``: PX4 ``.ulg``, DataFlash ``.bin``, ROS bags and
+                ``.mcap``, Crazyflie micro-SD), resampled to one rate (``streams``)
+
+``rate_hz`` resamples every flight to one rate; without it a uniformly sampled flight stays as it
+is and one whose time steps jitter is resampled to its median rate.
 
 Every problem raises ``DataError`` with one line naming the file (and row, column or field).
 With ``skip_bad=True`` a bad flight or file is recorded in ``LoadResult.skipped`` instead.
@@ -16,24 +21,22 @@ With ``skip_bad=True`` a bad flight or file is recorded in ``LoadResult.skipped`
 
 from __future__ import annotations
 
+import dataclasses
 import zipfile
 from pathlib import Path
-from typing import Callable, Iterator, NamedTuple
+from typing import Iterator, NamedTuple
 
 import numpy as np
 
-from . import logs
+from . import formats, logs, streams
+from .formats import pelican
 from .io import atomic_write
 from .errors import DataError
 from .flight import COLUMNS, COMMAND_COLUMNS, STATE_COLUMNS, Flight, check_same_rate, from_table
-from .logs import Item as _Item, Note, one_line as _one_line
+from .logs import Item as _Item, Note, attempt, one_line as _one_line
 
-# The Pelican dataset is sampled at 100 Hz and has no time column.
-PELICAN_DT_S = 0.01
 # Key listing the flight names, in order, in a many-flight npz written by ``write_npz``.
 NPZ_NAMES_KEY = "__flights__"
-# Pelican struct fields feeding each block of ``COLUMNS`` (after ``t``), with their widths.
-PELICAN_FIELDS = (("Euler", 3), ("Pos", 3), ("pqr", 3), ("Vel", 3), ("Motors_CMD", 4))
 # How many reasons the "no usable flights" message lists.
 _REASONS_SHOWN = 8
 
@@ -57,26 +60,43 @@ class LoadResult(NamedTuple):
     origin: dict[str, str] = {}
 
 
-def load_flights(path, *, skip_bad: bool = False, min_samples: int = 0, column_map=None) -> LoadResult:
-    """Read a dataset (CSV folder, npz file or folder, Pelican .mat) and validate every flight.
+@dataclasses.dataclass(frozen=True)
+class ReadOptions:
+    """How files become flights, beyond what the files say themselves."""
+
+    column_map: object = None  # a columns.ColumnMap or map TOML for CSV logs (default: recognise)
+    rate_hz: float | None = None  # resample every flight to this rate (default: each log's own, see streams)
+    topics: object = None  # a formats.streammap.StreamMap or TOML for logs of streams (default: the format's)
+    partial: bool | None = None  # read a truncated or corrupted log up to where it stops (None: with skip_bad)
+
+
+def load_flights(path, *, skip_bad: bool = False, min_samples: int = 0, column_map=None,
+                 rate_hz: float | None = None, topics=None, partial: bool | None = None) -> LoadResult:
+    """Read a dataset and validate every flight.
 
     Args:
-        path: a folder of ``*.csv`` / ``*.npz`` files, a ``.csv``, an ``.npz`` or a Pelican ``.mat`` file.
+        path: a folder (every ``*.csv``, ``*.npz`` and log in it), a ``.csv``, an ``.npz``, a Pelican
+            ``.mat``, or a log of timestamped streams (``quadtcn.formats``: PX4 ULog, DataFlash,
+            ROS 1 / 2 bags and MCAP, Crazyflie micro-SD).
         skip_bad: record bad flights in ``skipped`` instead of raising (a missing path or a
-            dataset with no usable flight still raises).
+            dataset with no usable flight still raises); a truncated log gives what it holds up to
+            where it stops.
         min_samples: the fewest samples a flight may have (the window length ``P + F``); a shorter
-            segment of a mapped log is dropped with a note, a shorter flight is an error.
-        column_map: a ``columns.ColumnMap`` or a map TOML file for the CSV logs (default: recognise).
+            segment of a log is dropped with a note, a shorter flight is an error.
+        column_map, rate_hz, topics, partial: see ``ReadOptions``.
     Raises:
-        DataError: one line naming the file and the problem (ConfigError for a bad column map).
+        DataError: one line naming the file and the problem (ConfigError for a bad column or stream map).
     """
     from .columns import as_column_map
 
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file or directory")
-    reader = logs.LogReader(as_column_map(column_map), min_samples)
-    return _collect(_read_any(path, reader), str(path), skip_bad=skip_bad, min_samples=min_samples)
+    if rate_hz is not None and not (np.isfinite(rate_hz) and rate_hz > 0):
+        raise DataError(f"{path}: sample rate must be a positive number of Hz, got {rate_hz}")
+    options = ReadOptions(as_column_map(column_map), rate_hz, topics, skip_bad if partial is None else partial)
+    reader = logs.LogReader(options.column_map, min_samples, rate_hz)
+    return _collect(_read_any(path, reader, options), str(path), skip_bad=skip_bad, min_samples=min_samples)
 
 
 def read_pelican_mat(path, *, skip_bad: bool = False, min_samples: int = 0) -> LoadResult:
@@ -88,7 +108,7 @@ def read_pelican_mat(path, *, skip_bad: bool = False, min_samples: int = 0) -> L
     path = Path(path)
     if not path.exists():
         raise DataError(f"{path}: no such file or directory")
-    return _collect(_read_mat(path), str(path), skip_bad=skip_bad, min_samples=min_samples)
+    return _collect(pelican.read_mat(path), str(path), skip_bad=skip_bad, min_samples=min_samples)
 
 
 def channel_ranges(flights: list[Flight]) -> dict[str, tuple[float, float]]:
@@ -165,46 +185,68 @@ def _checked(label: str, value, accepted: list[Flight], seen: dict[str, str], mi
     return flight
 
 
-def _attempt(label: str, build: Callable[[], Flight]) -> _Item:
-    """Run one flight's reader, turning its DataError into the item's value."""
-    try:
-        return label, build(), None
-    except DataError as error:
-        return label, error, None
-
-
 # ---------------------------------------------------------------- dispatch
 
 
-def _read_any(path: Path, reader: logs.LogReader) -> Iterator[_Item]:
-    if path.is_dir():
-        return _read_dir(path, reader)
+def _read_any(path: Path, reader: logs.LogReader, options: ReadOptions) -> Iterator[_Item]:
+    if path.is_dir() and formats.detect(path) is None:
+        return _read_dir(path, reader, options)
     suffix = path.suffix.lower()
     if suffix == ".npz":
-        return _read_npz(path)
+        return _at_rate(_read_npz(path), options.rate_hz)
     if suffix == ".mat":
-        return _read_mat(path)
+        return _at_rate(pelican.read_mat(path), options.rate_hz)
     if suffix == ".csv":
         return iter(reader.csv(path))
-    raise DataError(f"{path}: unsupported file type '{path.suffix}' (expected a folder, .csv, .npz or .mat)")
+    if formats.detect(path):
+        return iter(_read_log(path, options, reader.min_samples))
+    raise DataError(f"{path}: unsupported file type '{path.suffix}' (expected a folder, .csv, .npz, .mat, "
+                    f"or a log: {', '.join(formats.FORMATS)})")
 
 
-def _read_dir(directory: Path, reader: logs.LogReader) -> Iterator[_Item]:
-    files = sorted(
-        (p for p in directory.iterdir() if p.is_file() and p.suffix.lower() in (".csv", ".npz")),
-        key=lambda p: p.name,
-    )
-    for file in files:
-        copy = reader.byte_copy(file)
+def _read_dir(directory: Path, reader: logs.LogReader, options: ReadOptions) -> Iterator[_Item]:
+    entries = sorted((p for p in directory.iterdir() if _dataset_entry(p)), key=lambda p: p.name)
+    for entry in entries:
+        copy = reader.byte_copy(entry) if entry.is_file() else None
         if copy:
             yield copy
-        elif file.suffix.lower() == ".csv":
-            yield from reader.csv(file)
-        else:
+        elif entry.suffix.lower() == ".csv":
+            yield from reader.csv(entry)
+        elif entry.suffix.lower() == ".npz":
             try:
-                yield from _read_npz(file)
+                yield from _at_rate(_read_npz(entry), options.rate_hz)
             except DataError as error:
-                yield str(file), error, None
+                yield str(entry), error, None
+        else:
+            yield from _read_log(entry, options, reader.min_samples)
+
+
+def _dataset_entry(path: Path) -> bool:
+    """A file or folder of a dataset folder: a CSV, an npz, or a log of a format ``formats`` reads."""
+    if path.is_file() and path.suffix.lower() in (".csv", ".npz"):
+        return True
+    return formats.detect(path) is not None
+
+
+def _read_log(path: Path, options: ReadOptions, min_samples: int) -> list[_Item]:
+    """The items of one log of streams (``formats``): its resampled flights and notes, or its error."""
+    try:
+        found = formats.read(path, stream_map=options.topics, skip_bad=bool(options.partial))
+        flights, notes = streams.to_flights(found, path.stem, rate_hz=options.rate_hz, min_samples=min_samples)
+    except DataError as error:
+        return [(str(path), error, None)]
+    return [(str(path), note, None) for note in notes] + [(str(path), flight, path.stem) for flight in flights]
+
+
+def _at_rate(items: Iterator[_Item], rate_hz: float | None) -> Iterator[_Item]:
+    """Items with each flight resampled to ``rate_hz`` (``streams.regular``) when one is given."""
+    for label, value, came_from in items:
+        if rate_hz is None or not isinstance(value, Flight):
+            yield label, value, came_from
+            continue
+        flights, notes = streams.regular([value], rate_hz, label)
+        yield from ((label, note, None) for note in notes)
+        yield label, flights[0], came_from
 
 
 # ---------------------------------------------------------------- npz
@@ -215,7 +257,7 @@ def _read_npz(path: Path) -> Iterator[_Item]:
     arrays = _load_npz(path)
     if NPZ_NAMES_KEY in arrays or any("/" in key for key in arrays):
         return iter(list(_npz_many(arrays, path)))
-    return iter([_attempt(str(path), lambda: _npz_flight(arrays, path.stem, "", path))])
+    return iter([attempt(str(path), lambda: _npz_flight(arrays, path.stem, "", path))])
 
 
 def _load_npz(path: Path) -> dict[str, np.ndarray]:
@@ -232,7 +274,7 @@ def _npz_many(arrays: dict[str, np.ndarray], path: Path) -> Iterator[_Item]:
     else:
         names = list(dict.fromkeys(key.rpartition("/")[0] for key in arrays if "/" in key))
     for name in names:
-        yield _attempt(f"{path} [{name}]", lambda name=name: _npz_flight(arrays, name, f"{name}/", path))
+        yield attempt(f"{path} [{name}]", lambda name=name: _npz_flight(arrays, name, f"{name}/", path))
 
 
 def _npz_flight(arrays: dict[str, np.ndarray], name: str, prefix: str, path: Path) -> Flight:
@@ -250,137 +292,6 @@ def _npz_flight(arrays: dict[str, np.ndarray], name: str, prefix: str, path: Pat
     if len(set(lengths.values())) > 1:
         raise DataError(f"{where}: columns have different lengths {lengths}")
     return from_table(name, np.stack(columns, axis=1).astype(np.float64), source=where)
-
-
-# ---------------------------------------------------------------- Pelican .mat
-
-
-def _read_mat(path: Path) -> Iterator[_Item]:
-    import h5py
-
-    if h5py.is_hdf5(str(path)):
-        records = _mat73_records(path)
-    else:
-        records = _mat5_records(path)
-    items = []
-    for i, record in enumerate(records):
-        name = f"flight_{i:02d}"
-        items.append(_attempt(f"{path} {name}", lambda record=record, name=name: _pelican_flight(record, name, path)))
-    return iter(items)
-
-
-def _mat5_records(path: Path, **loadmat_options) -> list[dict[str, np.ndarray]]:
-    """Flights of a MATLAB v5 file as dicts of field -> array.
-
-    Any loadmat convention works (``squeeze_me``, ``struct_as_record``): cells of 1x1 structs,
-    struct arrays, and ``mat_struct`` objects.
-    """
-    import scipy.io
-
-    try:
-        data = scipy.io.loadmat(str(path), **loadmat_options)
-    except Exception as error:  # scipy raises many kinds for a corrupt file
-        raise DataError(f"{path}: cannot read as a MATLAB file ({_one_line(error)})") from None
-    if "flights" not in data:
-        found = ", ".join(k for k in data if not k.startswith("__")) or "none"
-        raise DataError(f"{path}: no variable 'flights' (variables: {found})")
-    flights = data["flights"]
-    if not isinstance(flights, np.ndarray) or not (flights.dtype == object or flights.dtype.names):
-        raise DataError(f"{path}: 'flights' must be a cell array or struct array, got {type(flights).__name__}")
-    return [_record_fields(element, path, i) for i, element in enumerate(flights.ravel(order="F"))]
-
-
-def _record_fields(element, path: Path, index: int) -> dict[str, np.ndarray]:
-    """Field dict of one flight: a struct in a cell, an element of a struct array, or a mat_struct."""
-    element = _unwrap(element)
-    if isinstance(element, np.ndarray) and element.dtype.names and element.size == 1:
-        element = element.reshape(-1)[0]
-    if isinstance(element, np.void) and element.dtype.names:
-        return {name: _unwrap(element[name]) for name in element.dtype.names}
-    if hasattr(element, "_fieldnames"):
-        return {name: _unwrap(getattr(element, name)) for name in element._fieldnames}
-    if isinstance(element, dict):
-        return {name: _unwrap(value) for name, value in element.items()}
-    raise DataError(f"{path}: flights[{index}] is not a struct (got {type(element).__name__})")
-
-
-def _unwrap(value):
-    """Strip the 1x1 object wrappers loadmat puts around cell and struct contents."""
-    while isinstance(value, np.ndarray) and value.dtype == object and value.size == 1:
-        value = value.reshape(-1)[0]
-    return value
-
-
-def _mat73_records(path: Path) -> list[dict[str, np.ndarray]]:
-    """Flights of a MATLAB v7.3 (HDF5) file; arrays are transposed back to MATLAB's N x k."""
-    import h5py
-
-    try:
-        with h5py.File(str(path), "r") as file:
-            if "flights" not in file:
-                raise DataError(f"{path}: no variable 'flights' (variables: {', '.join(file.keys()) or 'none'})")
-            node = file["flights"]
-            if isinstance(node, h5py.Group):  # a struct array: each field holds one reference per flight
-                fields = {name: node[name] for name in node.keys()}
-                if not all(ds.dtype == h5py.ref_dtype for ds in fields.values()):
-                    return [{name: _h5_array(ds) for name, ds in fields.items()}]  # a single 1x1 struct
-                count = min(ds.size for ds in fields.values()) if fields else 0
-                return [{name: _h5_value(file, ds, i) for name, ds in fields.items()} for i in range(count)]
-            refs = node[()].ravel(order="F") if node.ndim else [node[()]]
-            return [{name: _h5_array(group[name]) for name in group.keys()} for group in (file[r] for r in refs)]
-    except DataError:
-        raise
-    except Exception as error:  # h5py raises KeyError, OSError, TypeError for odd layouts
-        raise DataError(f"{path}: cannot read MATLAB v7.3 'flights' ({_one_line(error)})") from None
-
-
-def _h5_value(file, dataset, index: int) -> np.ndarray:
-    """Field ``index`` of a struct-array field dataset holding one reference per flight."""
-    return _h5_array(file[dataset[()].ravel(order="F")[index]])
-
-
-def _h5_array(dataset) -> np.ndarray:
-    return np.asarray(dataset[()]).T
-
-
-def _pelican_flight(fields: dict[str, np.ndarray], name: str, path: Path) -> Flight:
-    where = f"{path} {name}"
-    missing = [f for f, _ in PELICAN_FIELDS if f not in fields]
-    if missing:
-        raise DataError(f"{where}: missing field(s) {', '.join(map(repr, missing))} (has: {', '.join(fields)})")
-    blocks = {field: _field_array(fields[field], width, field, where) for field, width in PELICAN_FIELDS}
-    rows = {field: block.shape[0] for field, block in blocks.items()}
-    if "len" in fields:
-        length = _flight_length(fields["len"], where)
-        short = {f: n for f, n in rows.items() if n < length}
-        if short:
-            raise DataError(f"{where}: field(s) shorter than len={length}: {short}")
-    else:
-        if len(set(rows.values())) > 1:
-            raise DataError(f"{where}: no 'len' field and fields have different row counts {rows}")
-        length = rows["Pos"]
-    t = np.arange(length, dtype=np.float64) * PELICAN_DT_S
-    table = np.concatenate([t[:, None]] + [blocks[f][:length] for f, _ in PELICAN_FIELDS], axis=1)
-    return from_table(name, table, source=where)
-
-
-def _field_array(value, width: int, field: str, where: str) -> np.ndarray:
-    try:
-        array = np.asarray(value, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise DataError(f"{where}: field '{field}' is not numeric (got {type(value).__name__})") from None
-    if array.ndim == 1 and array.shape[0] == width:  # squeeze_me turned a 1 x k field into [k]
-        array = array[None, :]
-    if array.ndim != 2 or array.shape[1] != width:
-        raise DataError(f"{where}: field '{field}' must be N x {width}, got shape {array.shape}")
-    return array
-
-
-def _flight_length(value, where: str) -> int:
-    array = np.asarray(value, dtype=np.float64).ravel()
-    if array.size != 1 or not np.isfinite(array[0]) or array[0] != int(array[0]) or array[0] < 0:
-        raise DataError(f"{where}: field 'len' must be one non-negative integer, got {array.tolist()}")
-    return int(array[0])
 
 
 # ---------------------------------------------------------------- writers

@@ -11,7 +11,7 @@ them on one grid at ``rate_hz``:
     commands    held: the latest command at or before each grid time (what the motors receive)
 
 A grid time inside a gap of any stream (a step longer than ``max_gap_factor`` times that
-stream's median step) is left out, so the flight splits there (``logs.cut_log``). Timestamps
+stream's median step) is left out, so the flight splits there (``segments.cut_log``). Timestamps
 that jitter around their rate are interpolated onto the grid, neither rejected nor taken as
 uniform. Each decision is a note that says what was resampled and from which rate.
 """
@@ -25,8 +25,8 @@ from typing import Mapping
 import numpy as np
 
 from .errors import DataError
-from .flight import Flight
-from .logs import CutRules, Note, cut_log
+from .flight import DT_TOLERANCE, Flight, from_table, is_uniform
+from .segments import CutRules, Note, cut_log
 
 # channel -> width of its values and how it is interpolated onto the grid
 CHANNELS = {"attitude": 4, "position": 3, "velocity": 3, "body_rate": 3, "commands": 4}
@@ -126,6 +126,8 @@ def checked(stream: Stream, source: str, width: int) -> Stream:
     finite = np.isfinite(values).all(axis=1)
     if finite.sum() < 2:
         raise DataError(f"{where}: {int(finite.sum())} usable samples; a flight needs at least 2")
+    if finite.all():  # the same time array: streams on one clock stay recognisably so
+        return Stream(stream.name, t, values)
     return Stream(stream.name, t[finite], values[finite])
 
 
@@ -165,9 +167,8 @@ def resample(streams: Streams, rate_hz: float | None = None) -> tuple[np.ndarray
                         f"earliest end {stop:.3f} s)")
     grid = start + np.arange(int(np.floor((stop - start) * rate_hz * (1 + 1e-9))) + 1) / rate_hz
     keep = np.ones(grid.shape, dtype=bool)
-    notes = [Note(f"{streams.source}: resampled to {rate_hz:g} Hz ({why}) from " + ", ".join(
-        f"{c} {s.rate_hz:.4g} Hz ({s.name})" for c, s in channels.items())
-        + "; attitude by slerp, commands held, the rest linear")]
+    notes = [Note(f"{streams.source}: resampled to {rate_hz:g} Hz ({why}) from {_rates(channels)}; "
+                  "attitude by slerp, commands held, the rest linear")]
     for channel, stream in channels.items():
         inside, note = _outside_gaps(stream, grid, streams.max_gap_factor, streams.source)
         keep &= inside
@@ -180,7 +181,7 @@ def resample(streams: Streams, rate_hz: float | None = None) -> tuple[np.ndarray
 
 def to_flights(streams: Streams, stem: str, *, rate_hz: float | None = None,
                min_samples: int = 0) -> tuple[list[Flight], list[Note]]:
-    """``resample`` then ``logs.cut_log``: the uniformly sampled flights of one log, and notes."""
+    """``resample`` then ``segments.cut_log``: the uniformly sampled flights of one log, and notes."""
     table, notes = resample(streams, rate_hz)
     if len(table) < 2:
         raise DataError(f"{streams.source}: {len(table)} samples left on the grid; a flight needs at least 2")
@@ -189,6 +190,29 @@ def to_flights(streams: Streams, stem: str, *, rate_hz: float | None = None,
     flights, cut_notes = cut_log(table, rules, Path(streams.source), labels, min_samples=min_samples,
                                  stem=stem, rows=("t =", "t ="))
     return flights, [Note(n) for n in streams.notes] + notes + cut_notes
+
+
+def regular(flights: list[Flight], rate_hz: float | None, source: str) -> tuple[list[Flight], list[Note]]:
+    """Gap-free flights from one clock (a CSV log's segments), each uniform at ``rate_hz``.
+
+    A flight already uniform (steps within ``flight.DT_TOLERANCE``) at that rate, or at any rate
+    when ``rate_hz`` is None, stays as it is; any other is resampled (``resample``; default rate:
+    its median rate in whole Hz), its yaw kept on the source's branch of 2 pi.
+    """
+    out, notes = [], []
+    for flight in flights:
+        steps = np.diff(flight.t)
+        at_rate = rate_hz is None or abs(rate_hz * float(np.median(steps)) - 1) <= DT_TOLERANCE
+        if at_rate and is_uniform(flight.t):
+            out.append(flight)
+            continue
+        where = f"{source} [{flight.name}]"
+        table, more = resample(table_streams(flight.table(), where, (-np.inf, np.inf), max_gap_factor=np.inf), rate_hz)
+        yaw = np.interp(table[:, 0], flight.t, flight.euler[:, 2])
+        table[:, 3] = yaw + np.angle(np.exp(1j * (table[:, 3] - yaw)))
+        out.append(from_table(flight.name, table, source=where))
+        notes += more
+    return out, notes
 
 
 def describe(streams: Streams) -> list[str]:
@@ -241,6 +265,15 @@ def _interpolate(kind: str, stream: Stream, grid: np.ndarray) -> np.ndarray:
         index = np.searchsorted(stream.t, grid + _HOLD_SLACK * step, side="right") - 1
         return stream.values[np.clip(index, 0, len(stream.t) - 1)]
     return np.stack([np.interp(grid, stream.t, column) for column in stream.values.T], axis=1)
+
+
+def _rates(channels: Mapping[str, Stream]) -> str:
+    """'rows at 400 Hz (steps jitter 1.2 %)' for streams on one clock, else each stream's rate."""
+    first = next(iter(channels.values()))
+    if all(s.t is first.t for s in channels.values()):
+        steps = np.diff(first.t)
+        return f"rows at {first.rate_hz:.4g} Hz (step jitter {np.std(steps) / np.median(steps):.1%})"
+    return ", ".join(f"{c} {s.rate_hz:.4g} Hz ({s.name})" for c, s in channels.items())
 
 
 def _outside_gaps(stream: Stream, grid: np.ndarray, factor: float, source: str) -> tuple[np.ndarray, Note | None]:

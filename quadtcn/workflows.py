@@ -45,11 +45,13 @@ class Prepared(NamedTuple):
 
 
 def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig | None = None,
-                 skip_bad: bool = False, column_map=None) -> Dataset:
-    """Read ``path`` (any format the readers accept; ``column_map``: a map file or ``ColumnMap`` for
-    CSV logs) or, if None, the built-in synthetic flights."""
+                 skip_bad: bool = False, read: readers.ReadOptions | None = None) -> Dataset:
+    """Read ``path`` (any format the readers accept, with ``read``: column map, rate, stream map)
+    or, if None, the built-in synthetic flights."""
     if path:
-        result = readers.load_flights(path, skip_bad=skip_bad, column_map=column_map)
+        read = read or readers.ReadOptions()
+        result = readers.load_flights(path, skip_bad=skip_bad, column_map=read.column_map, rate_hz=read.rate_hz,
+                                      topics=read.topics, partial=read.partial)
         return Dataset(result.flights, None, result.source, result.dt, list(result.skipped),
                        notes=tuple(result.notes), origin=dict(result.origin))
     config = sim_config or sim.SimConfig(seed=seed)
@@ -88,8 +90,8 @@ class Identification(NamedTuple):
 
 
 def identify_run(out, *, data: str | None = None, vehicle="generic", steps: int = 300, past: str = recipes.PAST,
-                 future: str = recipes.FUTURE, seed: int = 0, split_by: str | None = None, column_map=None,
-                 progress: bool = True) -> Identification:
+                 future: str = recipes.FUTURE, seed: int = 0, split_by: str | None = None,
+                 read: readers.ReadOptions | None = None, progress: bool = True) -> Identification:
     """Both identification stages on the training flights of ``data``, the vehicle written to ``out`` (TOML).
 
     ``vehicle``: the start (preset, TOML path or Vehicle); ``steps``: gradient steps of stage 2
@@ -98,7 +100,7 @@ def identify_run(out, *, data: str | None = None, vehicle="generic", steps: int 
     from . import identify, train
 
     start = vehicles.resolve(vehicle)
-    dataset = load_dataset(data, seed=seed, column_map=column_map)
+    dataset = load_dataset(data, seed=seed, read=read)
     spec = window_spec(past, future, dataset.dt)
     prepared = prepare(dataset, spec, seed=seed, train_stride=recipes.DEFAULT.train_stride,
                        eval_stride=recipes.DEFAULT.test_stride, split_by=split_by)
@@ -261,7 +263,8 @@ class TrainingPlan(NamedTuple):
 def plan_training(model_name: str, *, data: str | None = None, past=recipes.PAST, future=recipes.FUTURE,
                   size: str | None = None, train_stride: int = 1, eval_stride: int = 10,
                   max_train_windows: int | None = None, max_val_windows: int | None = None, seed: int = 0,
-                  split_seed: int = 0, skip_bad: bool = False, column_map=None, split_by: str | None = None,
+                  split_seed: int = 0, skip_bad: bool = False, read: readers.ReadOptions | None = None,
+                  split_by: str | None = None,
                   vehicle=None, prior_steps: int = 1000, progress: bool = False) -> TrainingPlan:
     """Load ``data`` (None: the built-in flights), split it with ``split_seed`` and window it; the
     config of ``model_name`` (``size``) integrating ``vehicle`` (preset, TOML path or None for
@@ -272,7 +275,7 @@ def plan_training(model_name: str, *, data: str | None = None, past=recipes.PAST
     from . import identify, models, train
 
     given = vehicles.resolve(vehicle or default_vehicle(data))  # a bad file fails before any work
-    dataset = load_dataset(data, seed=split_seed, skip_bad=skip_bad, column_map=column_map)
+    dataset = load_dataset(data, seed=split_seed, skip_bad=skip_bad, read=read)
     prepared = prepare(dataset, window_spec(past, future, dataset.dt), seed=split_seed, train_stride=train_stride,
                        eval_stride=eval_stride, max_train_windows=max_train_windows, max_val_windows=max_val_windows,
                        split_by=split_by)
@@ -335,7 +338,8 @@ class SavedModelWindows(NamedTuple):
     notes: tuple[str, ...]  # flights left out for being shorter than one window
 
 
-def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool = False, column_map=None,
+def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool = False,
+                        read: readers.ReadOptions | None = None,
                         stride: int = recipes.DEFAULT.test_stride, vehicle=None) -> SavedModelWindows:
     """The saved model in ``model_dir``, the dataset at its sample rate (its recorded test flights with
     ``test_only``) and that dataset's windows of the model's P and F every ``stride`` steps;
@@ -346,7 +350,10 @@ def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool =
     meta = predictor.metadata
     if vehicle:
         check_vehicle_matches(predictor, vehicles.resolve(vehicle), model_dir)
-    dataset = load_dataset(data, column_map=column_map)
+    read = read or readers.ReadOptions()
+    if read.rate_hz is None and meta.get("dt"):  # a log at another rate is resampled to the model's
+        read = dataclasses.replace(read, rate_hz=1.0 / meta["dt"])
+    dataset = load_dataset(data, read=read)
     if abs(dataset.dt - meta.get("dt", dataset.dt)) > 0.01 * dataset.dt:
         raise DataError(f"{dataset.source}: sample interval {dataset.dt:g} s, but the model was trained at {meta['dt']:g} s")
     spec = windows.WindowSpec(meta["past_steps"], meta["future_steps"], stride=stride)
@@ -385,7 +392,8 @@ class Evaluation(NamedTuple):
     notes: tuple[str, ...]
 
 
-def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = False, column_map=None,
+def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = False,
+                   read: readers.ReadOptions | None = None,
                    stride: int = recipes.DEFAULT.test_stride, vehicle=None, json_path=None,
                    progress: bool = True) -> Evaluation:
     """The MSE per horizon step of the saved model in ``model_dir`` on ``data`` (``saved_model_windows``);
@@ -393,8 +401,7 @@ def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = Fals
     from . import metrics
     from .evaluate import summarize
 
-    saved = saved_model_windows(model_dir, data=data, test_only=test_only, column_map=column_map, stride=stride,
-                                vehicle=vehicle)
+    saved = saved_model_windows(model_dir, data=data, test_only=test_only, read=read, stride=stride, vehicle=vehicle)
     test = saved.windows
     entry = summarize(*_predict_all(saved.predictor, test, progress))
     name = saved.predictor.metadata.get("model_name", "model")
@@ -418,7 +425,8 @@ class Predictions(NamedTuple):
     notes: tuple[str, ...]
 
 
-def write_predictions(model_dir, out, *, data: str | None = None, test_only: bool = False, column_map=None,
+def write_predictions(model_dir, out, *, data: str | None = None, test_only: bool = False,
+                      read: readers.ReadOptions | None = None,
                       stride: int = recipes.DEFAULT.test_stride, progress: bool = True) -> Predictions:
     """The saved model's predictions for every window of ``data`` (``saved_model_windows``), to the npz ``out``.
 
@@ -428,7 +436,7 @@ def write_predictions(model_dir, out, *, data: str | None = None, test_only: boo
     """
     import numpy as np
 
-    saved = saved_model_windows(model_dir, data=data, test_only=test_only, column_map=column_map, stride=stride)
+    saved = saved_model_windows(model_dir, data=data, test_only=test_only, read=read, stride=stride)
     test = saved.windows
     pred, target, std = _predict_all(saved.predictor, test, progress)
     arrays = {

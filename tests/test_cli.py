@@ -51,6 +51,15 @@ def test_inspect_names_the_corrupted_file(sim_dir, tmp_path, capsys):
     assert len(problem) == 1 and "sim_01.csv" in problem[0] and "garbage" in problem[0] and "line 6" in problem[0]
 
 
+def test_inspect_rate_resamples_and_a_bad_rate_is_exit_2(sim_dir, capsys):
+    assert cli.main(["inspect", str(sim_dir), "--rate", "50"]) == 0
+    out = capsys.readouterr().out
+    assert "3 flights at 50 Hz" in out and "resampled to 50 Hz (given) from rows at 100 Hz" in out
+    assert cli.main(["inspect", str(sim_dir), "--rate", "-5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "sample rate must be a positive number of Hz, got -5" in err
+
+
 def test_missing_path_is_one_line_and_exit_2(tmp_path, capsys):
     assert cli.main(["inspect", str(tmp_path / "nope")]) == 2
     err = capsys.readouterr().err

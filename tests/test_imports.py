@@ -190,6 +190,20 @@ def test_import_quadtcn_is_light_and_the_front_door_resolves():
     _light()
 
 
+LOG_LIBRARIES = ("pyulog", "pymavlink", "rosbags")
+
+
+def test_reading_a_csv_loads_no_log_library(tmp_path):
+    """The log formats' libraries are optional extras: only a log of their format imports them."""
+    from quadtcn import readers
+
+    readers.write_csv([build_flight(50)], tmp_path)
+    code = (f"import sys, quadtcn, quadtcn.formats, quadtcn.streams; quadtcn.load_flights({str(tmp_path)!r}); "
+            f"loaded = [m for m in {LOG_LIBRARIES!r} if m in sys.modules]; assert not loaded, loaded")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
 def test_help_is_light():
     assert "simulate" in _light("--help") and "--recipe" in _light("train", "--help")
 

@@ -9,6 +9,7 @@ import scipy.io
 
 from conftest import random_table
 from quadtcn import readers
+from quadtcn.formats import pelican as pelican_format
 from quadtcn.errors import DataError
 from quadtcn.flight import COLUMNS, from_table
 from quadtcn.readers import channel_ranges, load_flights, read_pelican_mat, write_csv, write_npz
@@ -69,7 +70,6 @@ def test_overwrite_is_atomic_and_leaves_no_temp(tmp_path, make_flight):
         (lambda t: t.__setitem__((4, COLUMNS.index("x")), np.nan), r"bad.csv: line 6, column 'x': nan is not a finite number"),
         (lambda t: t.__setitem__((2, 16), np.inf), r"bad.csv: line 4, column 'u4': inf is not a finite number"),
         (lambda t: t.__setitem__((8, 0), t[6, 0]), r"bad.csv: line 10: time stamps not increasing"),
-        (lambda t: t.__setitem__((slice(9, None), 0), t[9:, 0] + 0.003), r"bad.csv: line 11: .*not uniform"),
     ],
 )
 def test_csv_bad_values_name_file_and_line(tmp_path, edit, message):
@@ -346,9 +346,9 @@ def test_pelican_cells(pelican):
 )
 def test_pelican_loadmat_shape_conventions(pelican, options):
     path, tables = pelican
-    records = readers._mat5_records(path, **options)
+    records = pelican_format._mat5_records(path, **options)
     assert len(records) == 3
-    flight = readers._pelican_flight(records[1], "flight_01", path)
+    flight = pelican_format._pelican_flight(records[1], "flight_01", path)
     np.testing.assert_array_equal(flight.vel, tables[1][:, 10:13])
 
 

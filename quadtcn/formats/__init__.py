@@ -78,3 +78,21 @@ def _head(path: Path) -> bytes:
             return handle.read(8)
     except OSError:
         return b""
+
+
+def report(path, *, stream_map=None, skip_bad: bool = False) -> list[str]:
+    """Lines for ``quadtcn inspect``: for each log of streams at ``path`` (the path itself or the
+    entries of a folder) the streams found, their rates and gaps, and what becomes which channel
+    (``streams.describe``). A log that cannot be read is left to the loader's report."""
+    from ..streams import describe
+
+    path = Path(path)
+    logs = [path] if detect(path) else sorted(p for p in path.iterdir() if detect(p)) if path.is_dir() else []
+    lines = []
+    for log in logs:
+        try:
+            found = read(log, stream_map=stream_map, skip_bad=skip_bad)
+        except DataError:
+            continue
+        lines += [f"{log} ({detect(log)}):"] + describe(found)
+    return lines
