@@ -35,9 +35,11 @@ INTERPOLATION = {"attitude": "slerp", "position": "linear", "velocity": "linear"
 # A step longer than this many median steps of its stream is a gap: one lost sample (2x) is
 # interpolated across, two or more split the flight.
 GAP_FACTOR = 2.5
-# Grid times this close (fraction of a stream's step) after a sample count as at the sample, so
-# a grid that meets the samples (400 Hz thinned to 100 Hz) holds their commands despite rounding.
-_HOLD_SLACK = 1e-3
+# A command stamped up to this fraction of its step after a grid time counts as in force at it:
+# where the grid meets the command samples (400 Hz thinned to 100 Hz, or a grid started on the
+# first command) their stamps jitter by a few per cent around it, and the previous command would
+# be taken for about half the rows.
+HOLD_SLACK = 0.25
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -262,7 +264,7 @@ def _interpolate(kind: str, stream: Stream, grid: np.ndarray) -> np.ndarray:
         return Slerp(stream.t, Rotation.from_quat(quat))(np.clip(grid, stream.t[0], stream.t[-1])).as_quat()
     if kind == "hold":
         step = float(np.median(np.diff(stream.t)))
-        index = np.searchsorted(stream.t, grid + _HOLD_SLACK * step, side="right") - 1
+        index = np.searchsorted(stream.t, grid + HOLD_SLACK * step, side="right") - 1
         return stream.values[np.clip(index, 0, len(stream.t) - 1)]
     return np.stack([np.interp(grid, stream.t, column) for column in stream.values.T], axis=1)
 

@@ -81,7 +81,9 @@ def test_commands_are_held_not_interpolated():
     log = _streams(flight, rates={"commands": 20.0, "position": 200.0})
     table, _ = streams.resample(log, 100.0)
     commands = log.channels["commands"]
-    held = commands.values[np.searchsorted(commands.t, table[:, 0] + 1e-9, side="right") - 1]
+    slack = streams.HOLD_SLACK * np.median(np.diff(commands.t))
+    held = commands.values[np.searchsorted(commands.t, table[:, 0] + slack, side="right") - 1]
+    assert len(np.unique(held, axis=0)) < len(held) / 4  # each 20 Hz command over about 5 rows
     np.testing.assert_array_equal(table[:, 13:17], held)
 
 

@@ -1,0 +1,309 @@
+"""ArduPilot DataFlash ``.bin`` logs (pymavlink's ``DFReader``: ``pip install 'quadtcn[dataflash]'``).
+
+Each channel comes from one message type, named in the stream map (``DEFAULT`` below):
+
+    attitude   ATT: Roll Pitch Yaw (deg, ZYX, FRD to NED); or a message with Q1..Q4 (XKQ, NKQ,
+               AHR2: FRD-to-NED quaternion, scalar first); any message with Roll Pitch Yaw works
+    position   XKF1 (NKF1 in EKF2 logs): PN PE PD (m, NED from the EKF origin)
+    velocity   XKF1 (NKF1): VN VE VD (m/s, NED)
+    body_rate  IMU: GyrX GyrY GyrZ (rad/s, FRD); or RATE: R P Y (deg/s)
+    commands   RCOU: C1..C14 (PWM us); ``[commands] motors`` picks u1..u4 (0 is C1), range [1000, 2000]
+
+Time is each message's TimeUS (us since boot; TimeMS in old logs). A message with several
+instances (XKF1 and XKQ per EKF core ``C``, IMU per sensor ``I``) gives its instance 0; ``XKF1[1]``
+in the map picks core 1. When XKF1 (XKQ) is missing and the EKF2 NKF1 (NKQ) is there, that is used.
+Everything is converted from NED / FRD once, by ``streams.from_ned_frd`` and
+``streams.quaternion_from_ned_frd``; ``[frames] world`` must stay ``ned`` and ``[time] clock`` is unused.
+
+A file is checked end to end: each message must start where the one before it ends. pymavlink skips
+bad bytes and stops at a cut-off message silently; here that is an error naming the byte, or with
+``skip_bad`` the bad bytes are skipped, what lies around them is read and a note says so.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+import re
+from pathlib import Path
+
+import numpy as np
+
+from .. import streams
+from ..errors import ConfigError, DataError
+from ..logs import one_line
+from . import DATAFLASH_MAGIC, require
+from .streammap import StreamMap, resolve
+
+DEFAULT = StreamMap(
+    name="dataflash (built-in)",
+    streams={"attitude": "ATT", "position": "XKF1", "velocity": "XKF1", "body_rate": "IMU", "commands": "RCOU"},
+    world="ned", command_range=(1000.0, 2000.0), trim_idle=True, motors=(0, 1, 2, 3), clock="log")
+# channel -> (fields, kind): the first field set the message has is read
+FIELDS = {
+    "attitude": ((("Q1", "Q2", "Q3", "Q4"), "quaternion"), (("Roll", "Pitch", "Yaw"), "euler_deg")),
+    "position": ((("PN", "PE", "PD"), "ned_frd"),),
+    "velocity": ((("VN", "VE", "VD"), "ned_frd"),),
+    "body_rate": ((("GyrX", "GyrY", "GyrZ"), "ned_frd"), (("R", "P", "Y"), "ned_frd_deg")),
+}
+# EKF3 message -> its EKF2 counterpart in older logs
+OLDER = {"XKF1": "NKF1", "XKQ": "NKQ"}
+# The instance column when the log has no FMTU to mark it ('#'): right after the time
+INSTANCE_COLUMNS = ("C", "I", "IMU", "Instance", "Inst", "Core")
+TIME_COLUMNS = (("TimeUS", 1e-6), ("TimeMS", 1e-3))
+# Flash that was never written reads 0xFF (or 0x00 once erased): padding, not data.
+PADDING = b"\x00\xff"
+# pymavlink's own allowance for junk after the last message of a block (page-based) log, bytes
+TRAILING_JUNK = 528
+_SOURCE = re.compile(r"^(\w+)(?:\[(\d+)\])?$")
+_NUMPY = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "f": "<f4", "d": "<f8",
+          "e": "<f2", "q": "<i8", "Q": "<u8", "s": "S"}
+
+
+def read(path, *, stream_map=None, skip_bad: bool = False) -> streams.Streams:
+    """The ``Streams`` of one DataFlash log, in quadtcn's frames (see the module docstring).
+
+    stream_map: a map file or ``StreamMap`` overriding ``DEFAULT``. skip_bad: read around bad
+    bytes (a truncated or corrupted file) instead of raising. Raises DataError (ConfigError for a
+    bad map), one line naming the file.
+    """
+    path = Path(path)
+    smap = resolve(stream_map, DEFAULT)
+    if smap.world != "ned":
+        raise ConfigError(f"{smap.name}: [frames] world must be ned for DataFlash logs (ArduPilot logs NED / FRD)")
+    for channel, source in smap.streams.items():
+        if not _SOURCE.match(source):
+            raise ConfigError(f"{smap.name}: [streams] {channel} = {source!r} is not a DataFlash message "
+                              "name (like XKF1, or XKF1[1] for core 1)")
+    reader = _open(path)
+    try:
+        offsets, notes = _layout(reader, path, skip_bad)
+        log = _Log(path, reader.data_map, {reader.formats[k].name: (reader.formats[k], v) for k, v in offsets.items()})
+        channels = {c: _channel(log, c, smap, notes) for c in streams.CHANNELS}
+        found = tuple(_found(log))
+    finally:
+        with _quiet():
+            reader.close()
+    return streams.Streams(str(path), channels, smap.command_range, smap.trim_idle, smap.max_gap_factor,
+                           found=found, notes=tuple(notes))
+
+
+def _open(path: Path):
+    """pymavlink's indexed reader, silenced (it prints, from C too, about bad bytes), no clock."""
+    dfreader = require("pymavlink.DFReader", "dataflash", path)
+
+    class Reader(dfreader.DFReader_binary):
+        def init_clock(self):
+            """Skipped: times come from TimeUS; pymavlink parses the whole log here when there is no GPS."""
+
+    try:
+        with _quiet():
+            return Reader(str(path))
+    except Exception as error:  # noqa: BLE001 - pymavlink raises anything on a malformed file
+        raise DataError(f"{path}: cannot read as a DataFlash log ({one_line(error)})") from None
+
+
+@contextlib.contextmanager
+def _quiet():
+    """Python's and the C file descriptors' stdout / stderr discarded for the duration."""
+    saved = []
+    try:
+        with open(os.devnull, "w") as null, contextlib.redirect_stdout(io.StringIO()), \
+                contextlib.redirect_stderr(io.StringIO()):
+            for fd in (1, 2):
+                with contextlib.suppress(OSError):  # a closed descriptor has nothing to silence
+                    saved.append((fd, os.dup(fd)))
+                    os.dup2(null.fileno(), fd)
+            yield
+    finally:
+        for fd, copy in saved:
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+# ---------------------------------------------------------------- where the messages lie
+
+
+def _layout(reader, path: Path, skip_bad: bool) -> tuple[dict[int, np.ndarray], list[str]]:
+    """Type -> [n] offsets of its whole messages, and notes; a DataError at the first bad byte."""
+    listed = [(k, np.asarray(v, dtype=np.int64)) for k, v in enumerate(reader.offsets) if len(v)]
+    if not listed:
+        raise DataError(f"{path}: no DataFlash messages")
+    starts = np.concatenate([v for _, v in listed])
+    types = np.concatenate([np.full(len(v), k) for k, v in listed])
+    order = np.argsort(starts, kind="stable")
+    starts, types = starts[order], types[order]
+    lengths = np.zeros(256, dtype=np.int64)
+    lengths[list(reader.formats)] = [fmt.len for fmt in reader.formats.values()]
+    ends = starts + lengths[types]
+    whole = ends <= reader.data_len
+    notes = []
+    stop = _end_of_data(reader.data_map, int(ends[whole][-1]) if whole.any() else 0, reader.data_len, path, notes)
+    # Trusted: whole, and the next message (or the end) starts where it ends. A false header found
+    # among bad bytes, or a message that bad bytes begin inside, is not.
+    trusted = whole & (np.append(starts[1:], stop) == ends)
+    starts, types, ends = starts[trusted], types[trusted], ends[trusted]
+    bad = _bad_spans(starts, ends, stop)
+    if bad:
+        first, count = bad[0][0], sum(b - a for a, b in bad)
+        if not skip_bad:
+            raise DataError(f"{path}: truncated or corrupted at byte {first} of {reader.data_len} "
+                            f"({count} bad bytes in {len(bad)} place(s); skip_bad reads around them)")
+        notes.append(f"{path}: truncated or corrupted: skipped {count} bad bytes in {len(bad)} place(s), "
+                     f"the first at byte {first}; read the whole messages around them")
+    return {int(k): starts[types == k] for k in np.unique(types)}, notes
+
+
+def _end_of_data(data, last_end: int, size: int, path: Path, notes: list[str]) -> int:
+    """Where the messages should stop: the file's end, or before padding or a block log's junk."""
+    tail = bytes(data[last_end:size])
+    if not tail.strip(PADDING):
+        return last_end
+    if len(tail) < TRAILING_JUNK and not tail.startswith(DATAFLASH_MAGIC):
+        notes.append(f"{path}: ignored {len(tail)} bytes of junk after the last message (as block logs have)")
+        return last_end
+    return size
+
+
+def _bad_spans(starts: np.ndarray, ends: np.ndarray, stop: int) -> list[tuple[int, int]]:
+    """[(first, end)] byte ranges that no trusted message covers, in the file's order."""
+    edges = np.concatenate([[0], ends])
+    nexts = np.concatenate([starts, [stop]])
+    return [(int(a), int(b)) for a, b in zip(edges, nexts) if b > a]
+
+
+# ---------------------------------------------------------------- decoding
+
+
+class _Log:
+    """The trusted messages of one file, decoded per type on first use."""
+
+    def __init__(self, path: Path, data, table):
+        self.path, self.data, self.table, self._rows = path, data, table, {}
+
+    def rows(self, name: str) -> np.ndarray:
+        """[n] structured array of the stored values of every ``name`` message (fields f0, f1 ...)."""
+        if name not in self._rows:
+            fmt, offsets = self.table[name]
+            codes = re.findall(r"(\d*)([a-zA-Z])", fmt.msg_struct)
+            dtype = np.dtype([(f"f{i}", _NUMPY[c] + (n if c == "s" else "")) for i, (n, c) in enumerate(codes)])
+            if dtype.itemsize != fmt.len - 3:
+                raise DataError(f"{self.path}: {name}: its FMT says {fmt.len} bytes, format {fmt.format} "
+                                f"packs {dtype.itemsize + 3}")
+            body = b"".join(self.data[o + 3:o + fmt.len] for o in offsets)
+            self._rows[name] = np.frombuffer(body, dtype=dtype)
+        return self._rows[name]
+
+    def instances(self, name: str) -> dict[int | None, np.ndarray]:
+        """Instance -> its rows; {None: all rows} for a type with one instance."""
+        fmt, rows = self.table[name][0], self.rows(name)
+        column = _instance_column(fmt)
+        if column is None:
+            return {None: rows}
+        index = _column(rows, fmt, column)
+        return {int(v): rows[index == v] for v in np.unique(index)}
+
+
+def _column(rows: np.ndarray, fmt, name: str) -> np.ndarray:
+    """[n] float64 values of one numeric column, scaled as pymavlink scales it (centi-degrees ...)."""
+    i = fmt.colhash[name]
+    values = rows[f"f{i}"].astype(np.float64)
+    mult = fmt.msg_mults[i]
+    return values if mult is None else values * mult
+
+
+def _instance_column(fmt) -> str | None:
+    """The FMTU's instance column ('#'), else a numeric C / I ... right after the time."""
+    if fmt.instance_field is not None:
+        return fmt.instance_field
+    second = fmt.columns[1:2]
+    numeric = fmt.format[1:2] not in ("", "n", "N", "Z", "a")
+    return second[0] if second and second[0] in INSTANCE_COLUMNS and numeric else None
+
+
+def _times(rows, fmt) -> np.ndarray | None:
+    """[n] s since boot, or None without a time field."""
+    for column, scale in TIME_COLUMNS:
+        if column in fmt.colhash:
+            return _column(rows, fmt, column) * scale
+    return None
+
+
+def _messages(log: _Log, source: str, notes: list[str]):
+    """(label, fmt, rows [n]) of the map's ``source`` ("XKF1" or "XKF1[1]"): one instance."""
+    match = _SOURCE.match(source)
+    name, index = match.group(1), int(match.group(2) or 0)
+    if name not in log.table and OLDER.get(name) in log.table:
+        note = f"{log.path}: no {name}; read {OLDER[name]} (EKF2) instead"
+        notes += [note] if note not in notes else []
+        name = OLDER[name]
+    if name not in log.table:
+        raise DataError(f"{log.path}: no {name} messages (found: {', '.join(sorted(log.table))})")
+    fmt, instances = log.table[name][0], log.instances(name)
+    if None in instances:
+        if index:
+            raise DataError(f"{log.path}: {name} has one instance (no instance field), not [{index}]")
+        return name, fmt, instances[None]
+    if index not in instances:
+        raise DataError(f"{log.path}: {name} has no instance {index} (field {_instance_column(fmt)}: "
+                        f"{', '.join(map(str, instances))})")
+    return f"{name}[{index}]", fmt, instances[index]
+
+
+def _candidates(channel: str, smap: StreamMap):
+    """(fields, kind) the channel can come from, in order of preference."""
+    if channel == "commands":  # RCOU: C1..C14; ArduCopter 3.1-3.2: Chan1..Chan8
+        return tuple((tuple(f"{prefix}{m + 1}" for m in smap.motors), "raw") for prefix in ("C", "Chan"))
+    return FIELDS[channel]
+
+
+def _channel(log: _Log, channel: str, smap: StreamMap, notes: list[str]) -> streams.Stream:
+    """One channel's ``Stream`` in quadtcn's frames: attitude [N, 4] x y z w, vectors [N, 3] SI."""
+    label, fmt, rows = _messages(log, smap.streams[channel], notes)
+    candidates = _candidates(channel, smap)
+    usable = [(fields, kind) for fields, kind in candidates if all(f in fmt.colhash for f in fields)]
+    if not usable:
+        first = candidates[0][0]
+        missing = next(f for f in first if f not in fmt.colhash)
+        raise DataError(f"{log.path}: {label} has no field {missing} for {channel} (needs "
+                        f"{' or '.join(' '.join(fs) for fs, _ in candidates)}; it has {', '.join(fmt.columns)})")
+    fields, kind = usable[0]
+    t = _times(rows, fmt)
+    if t is None:
+        raise DataError(f"{log.path}: {label} has no time field ({' or '.join(c for c, _ in TIME_COLUMNS)})")
+    values = np.stack([_column(rows, fmt, f) for f in fields], axis=1)
+    return streams.Stream(f"{label} {' '.join(fields)}", t, _convert(kind, values))
+
+
+def _convert(kind: str, values: np.ndarray) -> np.ndarray:
+    """NED / FRD values to quadtcn's frames (``streams`` does the change of frame)."""
+    if kind == "quaternion":
+        return streams.quaternion_from_ned_frd(values)
+    if kind == "euler_deg":  # FRD-to-NED R = Rz(yaw) Ry(pitch) Rx(roll) as x y z w, then scalar first
+        xyzw = streams.quaternion_from_euler(np.radians(values))
+        return streams.quaternion_from_ned_frd(xyzw[:, [3, 0, 1, 2]])
+    if kind == "ned_frd_deg":
+        return streams.from_ned_frd(np.radians(values))
+    if kind == "ned_frd":
+        return streams.from_ned_frd(values)
+    return values
+
+
+def _found(log: _Log):
+    """(name, samples, rate Hz) of every message type; one entry per instance where there are several."""
+    for name in sorted(log.table):
+        fmt = log.table[name][0]
+        try:
+            instances = log.instances(name)
+        except DataError:  # an FMT that does not add up: listed, never read
+            yield name, len(log.table[name][1]), float("nan")
+            continue
+        for index, rows in instances.items():
+            label = name if index is None or list(instances) == [0] else f"{name}[{index}]"
+            yield label, len(rows), _rate(_times(rows, fmt))
+
+
+def _rate(t: np.ndarray | None) -> float:
+    step = float(np.median(np.diff(t))) if t is not None and len(t) > 1 else float("nan")
+    return 1.0 / step if step > 0 else float("nan")
