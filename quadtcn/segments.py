@@ -45,8 +45,9 @@ def cut_log(table: np.ndarray, rules, path: Path, lines: list, *, min_samples: i
         if not active.size:
             return [], [Note(f"{where}: no flight: all {len(t)} rows have every command <= {lo:g} (idle)")]
         keep[:active[0]] = keep[active[-1] + 1:] = False
-        notes.append(Note(f"{where}: trimmed idle rows (every command <= {lo:g}): {active[0]} at the start, "
-                          f"{len(t) - 1 - active[-1]} at the end"))
+        if active[0] or active[-1] < len(t) - 1:
+            notes.append(Note(f"{where}: trimmed idle rows (every command <= {lo:g}): {active[0]} at the start, "
+                              f"{len(t) - 1 - active[-1]} at the end"))
     out = keep & ((u < lo) | (u > hi)).any(axis=1)
     if out.any():
         notes.append(Note(f"{where}: cut {int(out.sum())} rows with a command outside [{lo:g}, {hi:g}] "

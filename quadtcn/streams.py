@@ -134,14 +134,15 @@ def checked(stream: Stream, source: str, width: int) -> Stream:
 
 
 def choose_rate(streams: Streams) -> tuple[float, str]:
-    """The default grid rate and why: the commands' rate, or the slowest stream's if that is slower
-    (nothing is made up between samples by default), rounded to whole Hz above 10 Hz."""
-    rates = {channel: stream.rate_hz for channel, stream in streams.channels.items()}
-    slowest = min(rates, key=rates.get)
-    channel = "commands" if rates["commands"] <= rates[slowest] else slowest
-    rate = rates[channel]
+    """The default grid rate and why: the motor commands' rate, in whole Hz above 10 Hz.
+
+    The models take one command per step, and a command is a step function that thinning would
+    alias; position, velocity and attitude are smooth, so a slower stream of them is interpolated
+    up (the note of ``resample`` names it).
+    """
+    rate = streams.channels["commands"].rate_hz
     rounded = float(round(rate)) if rate >= 10 else float(f"{rate:.3g}")
-    return rounded, f"the rate of the {'motor commands' if channel == 'commands' else f'slowest stream ({channel})'}"
+    return rounded, "the rate of the motor commands"
 
 
 def resample(streams: Streams, rate_hz: float | None = None) -> tuple[np.ndarray, list[Note]]:
@@ -171,6 +172,9 @@ def resample(streams: Streams, rate_hz: float | None = None) -> tuple[np.ndarray
     keep = np.ones(grid.shape, dtype=bool)
     notes = [Note(f"{streams.source}: resampled to {rate_hz:g} Hz ({why}) from {_rates(channels)}; "
                   "attitude by slerp, commands held, the rest linear")]
+    slower = [f"{c} {s.rate_hz:.4g} Hz" for c, s in channels.items() if s.rate_hz < rate_hz * (1 - DT_TOLERANCE)]
+    if slower:
+        notes.append(Note(f"{streams.source}: interpolated up to {rate_hz:g} Hz: {', '.join(slower)}"))
     for channel, stream in channels.items():
         inside, note = _outside_gaps(stream, grid, streams.max_gap_factor, streams.source)
         keep &= inside

@@ -69,11 +69,12 @@ def test_multi_rate_streams_resample_to_the_flight():
     assert np.abs(got.u - want[:, 13:17]).max() < 0.05
 
 
-def test_default_rate_is_the_commands_or_the_slowest_stream():
+def test_default_rate_is_the_commands_and_slower_streams_are_named():
     flight = log_flight(seconds=2.0)
-    assert streams.choose_rate(_streams(flight, rates={"position": 200.0}))[0] == 100.0
-    rate, why = streams.choose_rate(_streams(flight))
-    assert rate == 50.0 and "position" in why
+    rate, why = streams.choose_rate(_streams(flight, rates={"commands": 200.3}))
+    assert rate == 200.0 and "motor commands" in why
+    _, notes = streams.resample(_streams(flight))
+    assert any("interpolated up to 100 Hz: position 50 Hz" in n for n in notes)
 
 
 def test_commands_are_held_not_interpolated():
