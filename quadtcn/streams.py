@@ -109,8 +109,8 @@ def quaternion_from_euler(euler: np.ndarray) -> np.ndarray:
 
 
 def checked(stream: Stream, source: str, width: int) -> Stream:
-    """The stream with non-finite samples taken out, or a DataError: wrong shape, a clock that runs
-    backwards or repeats, fewer than 2 samples."""
+    """The stream with non-finite samples (and zero attitude quaternions) taken out, or a DataError:
+    wrong shape, a clock that runs backwards or repeats, fewer than 2 samples."""
     where = f"{source}: stream {stream.name}"
     t = np.asarray(stream.t, dtype=np.float64)
     values = np.asarray(stream.values, dtype=np.float64)
@@ -126,6 +126,8 @@ def checked(stream: Stream, source: str, width: int) -> Stream:
         what = "runs backwards" if steps[k - 1] < 0 else "repeats a time stamp"
         raise DataError(f"{where}: clock {what} at sample {k} (t={t[k]:.6f} s after {t[k - 1]:.6f} s)")
     finite = np.isfinite(values).all(axis=1)
+    if width == CHANNELS["attitude"]:  # a zero quaternion (an Imu without orientation) is no attitude
+        finite &= np.linalg.norm(np.where(np.isfinite(values), values, 0.0), axis=1) > 1e-9
     if finite.sum() < 2:
         raise DataError(f"{where}: {int(finite.sum())} usable samples; a flight needs at least 2")
     if finite.all():  # the same time array: streams on one clock stay recognisably so

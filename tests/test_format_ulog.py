@@ -159,6 +159,17 @@ def test_actuator_motors_from_a_map_file(tmp_path, flight):
     assert_held(got.u, flight, seconds)
 
 
+def test_default_commands_are_actuator_motors_else_actuator_outputs(tmp_path, flight, plain):
+    """Normalised motor commands whatever the ESC protocol (DShot logs 0..1999 in actuator_outputs);
+    a log without them (PX4 before 1.13) falls back to PWM outputs, and says so."""
+    motors = formats.read(W.write_ulog(flight, tmp_path / "motors.ulg", commands="actuator_motors"))
+    assert motors.channels["commands"].name.startswith("actuator_motors") and motors.command_range == (0.0, 1.0)
+    outputs = formats.read(plain)
+    assert outputs.channels["commands"].name.startswith("actuator_outputs")
+    assert outputs.command_range == ulog.TOPIC_RANGES["actuator_outputs"]
+    assert any("no actuator_motors topic" in note for note in outputs.notes)
+
+
 def test_instance_and_motor_order_from_the_map(tmp_path, flight):
     path = W.write_ulog(flight, tmp_path / "aux.ulg", instance=1)
     assert "actuator_outputs[1]" in [name for name, _, _ in formats.read(path).found]

@@ -110,6 +110,15 @@ def test_non_finite_samples_are_a_gap_not_a_fill():
     assert len(flights) == 2 and all(np.isfinite(f.u).all() for f in flights)
 
 
+def test_zero_attitude_quaternions_are_left_out():
+    flight = log_flight(seconds=4.0)
+    q = _streams(flight).channels["attitude"]
+    values = q.values.copy()
+    values[(q.t > 2.0) & (q.t < 2.3)] = 0.0  # an Imu message without an orientation
+    flights, _ = streams.to_flights(_streams(flight, attitude=Stream("imu", q.t, values)), "log", rate_hz=100.0)
+    assert len(flights) == 2
+
+
 @pytest.mark.parametrize("edit, message", [
     (lambda t: t.__setitem__(50, t[48]), r"log.bin: stream commands: clock runs backwards at sample 50 "),
     (lambda t: t.__setitem__(50, t[49]), r"clock repeats a time stamp at sample 50"),

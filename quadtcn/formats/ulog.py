@@ -3,7 +3,9 @@
 The default map (``DEFAULT``) takes what every PX4 multicopter logs: attitude from
 vehicle_attitude (q, body FRD to world NED, w x y z), position and velocity from
 vehicle_local_position (x y z, vx vy vz: NED), body_rate from vehicle_angular_velocity (xyz: FRD),
-commands from actuator_outputs (output[i], PWM us; i from [commands] motors). A stream map may name
+commands from actuator_motors (control[i], normalised thrust whatever the ESC protocol: PWM, OneShot
+or DShot), or where a log has none (PX4 before 1.13) from actuator_outputs (output[i], PWM us); i
+from [commands] motors. A stream map may name
 other topics; a channel is read from the fields its topic has, so older and newer layouts work:
 
     attitude   q[0..3]: vehicle_attitude, vehicle_odometry, vehicle_visual_odometry,
@@ -51,8 +53,10 @@ DEFAULT = StreamMap(
     name="ulog default map",
     streams={"attitude": "vehicle_attitude", "position": "vehicle_local_position",
              "velocity": "vehicle_local_position", "body_rate": "vehicle_angular_velocity",
-             "commands": "actuator_outputs"},
-    world="ned", command_range=(1000.0, 2000.0), trim_idle=True, clock="header")
+             "commands": "actuator_motors"},
+    world="ned", command_range=(0.0, 1.0), trim_idle=True, clock="header")
+# the default map's commands where a log has no actuator_motors
+FALLBACK_COMMANDS = "actuator_outputs"
 # commands topic -> its range where the map gives none (see the module docstring)
 TOPIC_RANGES = {"actuator_outputs": (1000.0, 2000.0), "actuator_motors": (0.0, 1.0)}
 
@@ -94,11 +98,14 @@ def read(path, *, stream_map=None, skip_bad: bool = False) -> Streams:
         if channel not in stream_map.streams:
             raise DataError(f"{where}: the stream map ({stream_map.name}) names no topic for {channel}")
         source = stream_map.streams[channel]
+        if channel == "commands":
+            source = _commands_source(log, source, notes, where)
+            command_range = _command_range(stream_map, source)
         data = _topic(log, source, channel, stream_map, where)
         channels[channel], note = _READERS[channel](data, source, stream_map, where)
         if note:
             notes.append(f"{where}: {note}")
-    return Streams(where, channels, _command_range(stream_map), stream_map.trim_idle, stream_map.max_gap_factor,
+    return Streams(where, channels, command_range, stream_map.trim_idle, stream_map.max_gap_factor,
                    found=_found(log), notes=tuple(notes))
 
 
@@ -209,11 +216,19 @@ def _topic(log, source: str, channel: str, stream_map: StreamMap, where: str):
     return log.get_dataset(name, instance)
 
 
-def _command_range(stream_map: StreamMap) -> tuple[float, float]:
+def _commands_source(log, source: str, notes: list, where: str) -> str:
+    """``source``, or ``FALLBACK_COMMANDS`` where it is the default's and the log does not have it."""
+    if source != DEFAULT.streams["commands"] or any(d.name == source for d in log.data_list):
+        return source
+    notes.append(f"{where}: no {source} topic (PX4 before 1.13): commands from {FALLBACK_COMMANDS}, PWM")
+    return FALLBACK_COMMANDS
+
+
+def _command_range(stream_map: StreamMap, source: str) -> tuple[float, float]:
     if stream_map.command_range != DEFAULT.command_range:
         return stream_map.command_range
-    name = _TOPIC.match(stream_map.streams["commands"].strip())[1]
-    return TOPIC_RANGES.get(name, stream_map.command_range)
+    match = _TOPIC.match(source.strip())
+    return TOPIC_RANGES.get(match[1], stream_map.command_range) if match else stream_map.command_range
 
 
 # ---------------------------------------------------------------- channels
