@@ -176,7 +176,8 @@ def resample(streams: Streams, rate_hz: float | None = None) -> tuple[np.ndarray
                   "attitude by slerp, commands held, the rest linear")]
     slower = [f"{c} {s.rate_hz:.4g} Hz" for c, s in channels.items() if s.rate_hz < rate_hz * (1 - DT_TOLERANCE)]
     if slower:
-        notes.append(Note(f"{streams.source}: interpolated up to {rate_hz:g} Hz: {', '.join(slower)}"))
+        notes.append(Note(f"{streams.source}: upsampled to {rate_hz:g} Hz (commands held, the rest interpolated): "
+                          f"{', '.join(slower)}"))
     for channel, stream in channels.items():
         inside, note = _outside_gaps(stream, grid, streams.max_gap_factor, streams.source)
         keep &= inside

@@ -74,7 +74,7 @@ def test_default_rate_is_the_commands_and_slower_streams_are_named():
     rate, why = streams.choose_rate(_streams(flight, rates={"commands": 200.3}))
     assert rate == 200.0 and "motor commands" in why
     _, notes = streams.resample(_streams(flight))
-    assert any("interpolated up to 100 Hz: position 50 Hz" in n for n in notes)
+    assert any("upsampled to 100 Hz (commands held, the rest interpolated): position 50 Hz" in n for n in notes)
 
 
 def test_commands_are_held_not_interpolated():
