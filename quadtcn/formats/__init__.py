@@ -54,13 +54,16 @@ def detect(path) -> str | None:
 
 def read(path, *, stream_map=None, skip_bad: bool = False):
     """``Streams`` of one log of any format here; ``stream_map``: a map file or ``StreamMap`` that
-    overrides the format's defaults. Raises DataError (ConfigError for a bad map)."""
+    overrides the format's defaults where it is for this format (``streammap.applies``).
+    Raises DataError (ConfigError for a bad map)."""
     path = Path(path)
     name = detect(path)
     if name is None:
         raise DataError(f"{path}: not a log of a known format ({', '.join(FORMATS)})")
+    from .streammap import applies
+
     module = importlib.import_module(f".{FORMATS[name][0]}", __name__)
-    return module.read(path, stream_map=stream_map, skip_bad=skip_bad)
+    return module.read(path, stream_map=stream_map if applies(stream_map, name) else None, skip_bad=skip_bad)
 
 
 def require(module: str, extra: str, path) -> object:

@@ -2,6 +2,7 @@
 
 A small TOML file, like a column map (``quadtcn.columns``) but for logs of timestamped streams::
 
+    format = "rosbag"              # optional: the formats it is for (a name or a list; default: all)
     [streams]                      # channel = topic (ROS), topic (ULog) or message (DataFlash)
     attitude = "/vicon/cf1/pose"   # PoseStamped, Odometry, TransformStamped, Imu orientation
     position = "/vicon/cf1/pose"
@@ -20,7 +21,7 @@ A small TOML file, like a column map (``quadtcn.columns``) but for logs of times
     max_gap_factor = 2.5           # a step longer than this many median steps splits the flight
 
 Every format has a built-in map (its ``DEFAULT``); a file given with ``--topics`` replaces the
-entries it names and keeps the rest.
+entries it names and keeps the rest, in the logs of the formats it is for (a folder may mix them).
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ class StreamMap:
     motors: tuple[int, ...] = (0, 1, 2, 3)
     clock: str = "header"
     max_gap_factor: float = GAP_FACTOR
+    formats: tuple[str, ...] = ()  # the log formats it is for (``quadtcn.formats.FORMATS``); () all
 
 
 def read_stream_map(path, base: StreamMap) -> StreamMap:
@@ -85,6 +87,8 @@ def read_stream_map(path, base: StreamMap) -> StreamMap:
 def from_dict(data: Mapping, name: str, base: StreamMap) -> StreamMap:
     """``base`` updated by a parsed map (see the module docstring for the layout)."""
     for section, table in data.items():
+        if section == "format":
+            continue
         if section not in _KEYS:
             raise ConfigError(f"{name}: unknown section [{section}] (allowed: {', '.join(_KEYS)})")
         if not isinstance(table, dict):
@@ -106,7 +110,17 @@ def from_dict(data: Mapping, name: str, base: StreamMap) -> StreamMap:
         motors=_motors(commands.get("motors", base.motors), name),
         clock=_choice(time.get("clock", base.clock), CLOCKS, name, "[time] clock"),
         max_gap_factor=_gap(time.get("max_gap_factor", base.max_gap_factor), name),
+        formats=_formats(data.get("format", list(base.formats)), name),
     )
+
+
+def applies(value, fmt: str) -> bool:
+    """Whether a stream map (a ``StreamMap`` or a map file) is for logs of format ``fmt``."""
+    if value is None:
+        return False
+    if not isinstance(value, StreamMap):
+        value = read_stream_map(value, StreamMap(str(value), {}))
+    return not value.formats or fmt in value.formats
 
 
 def resolve(value, base: StreamMap) -> StreamMap:
@@ -144,6 +158,15 @@ def _motors(value, name: str) -> tuple[int, ...]:
     if not ok or len(set(value)) != 4:
         raise ConfigError(f"{name}: [commands] motors must be 4 different output indices >= 0, got {value!r}")
     return tuple(value)
+
+
+def _formats(value, name: str) -> tuple[str, ...]:
+    from . import FORMATS
+
+    names = [value] if isinstance(value, str) else value
+    if not isinstance(names, list) or any(n not in FORMATS for n in names):
+        raise ConfigError(f"{name}: format must be one or a list of {', '.join(FORMATS)}, got {value!r}")
+    return tuple(names)
 
 
 def _gap(value, name: str) -> float:
