@@ -29,6 +29,10 @@ def logs(tmp_path_factory):
     return folder, bag, topics
 
 
+def test_stream_maps_know_every_format():
+    assert tuple(formats.FORMATS) == streammap.FORMAT_NAMES
+
+
 def test_detect_names_each_format_by_suffix_and_first_bytes(logs):
     folder, bag, _ = logs
     assert {p.name: formats.detect(p) for p in folder.iterdir()} == {

@@ -16,6 +16,7 @@ import importlib
 from pathlib import Path
 
 from ..errors import DataError
+from .streammap import applies
 
 # format -> (module in this package, the extra that installs its library, or None)
 FORMATS = {
@@ -60,8 +61,6 @@ def read(path, *, stream_map=None, skip_bad: bool = False):
     name = detect(path)
     if name is None:
         raise DataError(f"{path}: not a log of a known format ({', '.join(FORMATS)})")
-    from .streammap import applies
-
     module = importlib.import_module(f".{FORMATS[name][0]}", __name__)
     return module.read(path, stream_map=stream_map if applies(stream_map, name) else None, skip_bad=skip_bad)
 

@@ -34,6 +34,8 @@ from typing import Mapping
 from ..errors import ConfigError
 from ..streams import CHANNELS, GAP_FACTOR
 
+# the log formats (``quadtcn.formats.FORMATS`` keys) a map may say it is for
+FORMAT_NAMES = ("ulog", "dataflash", "rosbag", "crazyflie")
 WORLDS = ("enu", "ned")
 CLOCKS = ("header", "log")
 _KEYS = {
@@ -161,11 +163,9 @@ def _motors(value, name: str) -> tuple[int, ...]:
 
 
 def _formats(value, name: str) -> tuple[str, ...]:
-    from . import FORMATS
-
     names = [value] if isinstance(value, str) else value
-    if not isinstance(names, list) or any(n not in FORMATS for n in names):
-        raise ConfigError(f"{name}: format must be one or a list of {', '.join(FORMATS)}, got {value!r}")
+    if not isinstance(names, list) or any(n not in FORMAT_NAMES for n in names):
+        raise ConfigError(f"{name}: format must be one or a list of {', '.join(FORMAT_NAMES)}, got {value!r}")
     return tuple(names)
 
 
