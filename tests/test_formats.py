@@ -104,3 +104,9 @@ def test_a_bad_stream_map_is_one_line(tmp_path, text, message):
     with pytest.raises(ConfigError, match=message) as error:
         streammap.read_stream_map(path, streammap.StreamMap("base", {}))
     assert str(error.value).startswith(str(path)) and "\n" not in str(error.value)
+
+
+def test_a_missing_library_names_its_extra(tmp_path):
+    with pytest.raises(readers.DataError, match=r"x.ulg: reading this format needs no_such_module_q: "
+                                                 r"pip install 'quadtcn\[ulog\]'"):
+        formats.require("no_such_module_q.sub", "ulog", tmp_path / "x.ulg")
