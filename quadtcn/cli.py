@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import importlib
+import os
 import sys
 from pathlib import Path
 from typing import Callable
@@ -50,6 +51,9 @@ def run_main(main: Callable, argv=None) -> int:
         return 2
     except KeyboardInterrupt as err:
         return interrupted(err)
+    except BrokenPipeError:  # the reader of the output went away (``quadtcn inspect logs/ | head``)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so the exit's flush finds no pipe
+        return 0
 
 
 def interrupted(err: KeyboardInterrupt) -> int:

@@ -186,19 +186,20 @@ def test_unknown_model_is_rejected(tmp_path, capsys):
     assert code == 2 and "transformer" in capsys.readouterr().err
 
 
-def test_table1_on_a_50hz_csv_folder(tmp_path):
-    """Horizons follow the sample rate: 0.64 s / 0.90 s are P = 32, F = 45 at 50 Hz."""
-    from quadtcn import readers, sim
-    from quadtcn.flight import Flight
+def test_table1_on_a_folder_of_logs_at_a_rate_asked_for(tmp_path):
+    """A folder of Crazyflie micro-SD logs (about 101 Hz, a jittering clock) through --rate 50: the
+    horizons follow the rate, 0.64 s / 0.90 s are P = 32, F = 45."""
+    import write_crazyflie
+    from quadtcn import sim
 
     test = recipes.RECIPES["test"]  # the flights the other tests cached
     flights = sim.builtin_flights(sim.SimConfig(n_flights=test.sim_flights, seconds=test.sim_seconds)).flights
-    half = [Flight(f.name, f.t[::2], f.euler[::2], f.pos[::2], f.body_rate[::2], f.vel[::2], f.u[::2], 2 * f.dt)
-            for f in flights]
-    readers.write_csv(half, tmp_path / "csv50")
+    (tmp_path / "logs").mkdir()
+    for i, flight in enumerate(flights):  # the Pelican's commands 0..200 as the deck's PWM 0..65535
+        write_crazyflie.write_log(tmp_path / "logs" / f"log{i:02d}", flight, seed=i, command_scale=65535 / 200)
     out = tmp_path / "t1_50hz"
-    assert table1_comparison.main(["--data", str(tmp_path / "csv50"), "--budget", "test", "--out", str(out),
-                                   "--no-progress", "--models", "end2end_tcn,physics,hold"]) == 0
+    assert table1_comparison.main(["--data", str(tmp_path / "logs"), "--rate", "50", "--budget", "test",
+                                   "--out", str(out), "--no-progress", "--models", "end2end_tcn,physics,hold"]) == 0
     record = _check_schema(out, "table1_comparison", ("end2end_tcn", "physics", "hold"))
     assert (record["past_steps"], record["future_steps"]) == (32, 45)
     assert record["dataset"]["dt"] == pytest.approx(0.02)
