@@ -69,6 +69,10 @@ class ReadOptions:
     topics: object = None  # a formats.streammap.StreamMap or TOML for logs of streams (default: the format's)
     partial: bool | None = None  # read a truncated or corrupted log up to where it stops (None: with skip_bad)
 
+    def keywords(self) -> dict:
+        """The options as ``load_flights`` keywords."""
+        return {field.name: getattr(self, field.name) for field in dataclasses.fields(self)}
+
 
 def load_flights(path, *, skip_bad: bool = False, min_samples: int = 0, column_map=None,
                  rate_hz: float | None = None, topics=None, partial: bool | None = None) -> LoadResult:

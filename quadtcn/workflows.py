@@ -49,9 +49,7 @@ def load_dataset(path: str | None, *, seed: int = 0, sim_config: sim.SimConfig |
     """Read ``path`` (any format the readers accept, with ``read``: column map, rate, stream map)
     or, if None, the built-in synthetic flights."""
     if path:
-        read = read or readers.ReadOptions()
-        result = readers.load_flights(path, skip_bad=skip_bad, column_map=read.column_map, rate_hz=read.rate_hz,
-                                      topics=read.topics, partial=read.partial)
+        result = readers.load_flights(path, skip_bad=skip_bad, **(read or readers.ReadOptions()).keywords())
         return Dataset(result.flights, None, result.source, result.dt, list(result.skipped),
                        notes=tuple(result.notes), origin=dict(result.origin))
     config = sim_config or sim.SimConfig(seed=seed)
@@ -264,8 +262,7 @@ def plan_training(model_name: str, *, data: str | None = None, past=recipes.PAST
                   size: str | None = None, train_stride: int = 1, eval_stride: int = 10,
                   max_train_windows: int | None = None, max_val_windows: int | None = None, seed: int = 0,
                   split_seed: int = 0, skip_bad: bool = False, read: readers.ReadOptions | None = None,
-                  split_by: str | None = None,
-                  vehicle=None, prior_steps: int = 1000, progress: bool = False) -> TrainingPlan:
+                  split_by: str | None = None, vehicle=None, prior_steps: int = 1000, progress: bool = False) -> TrainingPlan:
     """Load ``data`` (None: the built-in flights), split it with ``split_seed`` and window it; the
     config of ``model_name`` (``size``) integrating ``vehicle`` (preset, TOML path or None for
     ``default_vehicle``), identified on the training flights when the model needs it. A hybrid
@@ -338,12 +335,11 @@ class SavedModelWindows(NamedTuple):
     notes: tuple[str, ...]  # flights left out for being shorter than one window
 
 
-def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool = False,
-                        read: readers.ReadOptions | None = None,
+def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool = False, read=None,
                         stride: int = recipes.DEFAULT.test_stride, vehicle=None) -> SavedModelWindows:
-    """The saved model in ``model_dir``, the dataset at its sample rate (its recorded test flights with
-    ``test_only``) and that dataset's windows of the model's P and F every ``stride`` steps;
-    ``vehicle`` (preset or TOML) is refused unless the model was made for its commands."""
+    """The saved model in ``model_dir``, the dataset read with ``read`` (``readers.ReadOptions``; rate:
+    the model's unless given), its recorded test flights with ``test_only``, and its windows of the
+    model's P and F every ``stride`` steps; ``vehicle`` is refused unless made for the model's commands."""
     from . import saving
 
     predictor = saving.load(model_dir)
@@ -392,8 +388,7 @@ class Evaluation(NamedTuple):
     notes: tuple[str, ...]
 
 
-def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = False,
-                   read: readers.ReadOptions | None = None,
+def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = False, read=None,
                    stride: int = recipes.DEFAULT.test_stride, vehicle=None, json_path=None,
                    progress: bool = True) -> Evaluation:
     """The MSE per horizon step of the saved model in ``model_dir`` on ``data`` (``saved_model_windows``);
@@ -425,8 +420,7 @@ class Predictions(NamedTuple):
     notes: tuple[str, ...]
 
 
-def write_predictions(model_dir, out, *, data: str | None = None, test_only: bool = False,
-                      read: readers.ReadOptions | None = None,
+def write_predictions(model_dir, out, *, data: str | None = None, test_only: bool = False, read=None,
                       stride: int = recipes.DEFAULT.test_stride, progress: bool = True) -> Predictions:
     """The saved model's predictions for every window of ``data`` (``saved_model_windows``), to the npz ``out``.
 
