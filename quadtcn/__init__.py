@@ -5,15 +5,16 @@ The front door, for the shortest path from logs to predictions::
     import quadtcn
     flights = quadtcn.load_flights("my_logs/").flights
     spec = quadtcn.WindowSpec(past_steps=64, future_steps=90)
-    ...
+    data = quadtcn.FitData(quadtcn.make_windows(flights[:-1], spec), quadtcn.make_windows(flights[-1:], spec),
+                           quadtcn.fit_normalization(flights[:-1]))
     result = quadtcn.fit("end2end_tcn", quadtcn.default_config("end2end_tcn", size="quick"), data,
                          quadtcn.TrainConfig(epochs=5), seeds=[0])
     predictor = result.predictor()            # a quadtcn.Predictor, no trip through the disk
     quadtcn.save("run/model", result); quadtcn.load("run/model")
 
 Names resolve on first use, so ``import quadtcn`` (and ``quadtcn --help``) stays light: optax,
-orbax and diffrax load only with the functions that need them. Everything else stays reachable
-in its module (``quadtcn.physics``, ``quadtcn.identify``, ``quadtcn.vehicles`` ...).
+orbax and diffrax load only with the functions that need them. Every module of the package is an
+attribute too, imported on first use (``quadtcn.physics``, ``quadtcn.models``, ``quadtcn.train`` ...).
 """
 
 import importlib
@@ -30,14 +31,14 @@ _EXPORTS = {
     "build": "models",
     "TrainConfig": "fitting",
     "FitData": "fitting",
+    "fit_normalization": "windows",
+    "gather": "windows",
     "fit": "train",
     "save": "saving",
     "load": "saving",
     "Predictor": "predictor",
     "Vehicle": "vehicles",
 }
-# modules reachable as attributes (``quadtcn.control.make_mppi``), imported on first use
-_MODULES = ("control", "export", "ensemble", "flying", "identify", "physics", "recipes", "sim", "vehicles", "windows")
 __all__ = sorted(_EXPORTS)
 
 
@@ -46,10 +47,17 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
         globals()[name] = value
         return value
-    if name in _MODULES:
+    if name in _modules():
         return importlib.import_module(f".{name}", __name__)
     raise AttributeError(f"module 'quadtcn' has no attribute {name!r}")
 
 
+def _modules() -> set[str]:
+    """The package's modules and subpackages (``quadtcn.models``, ``quadtcn.formats`` ...), by name."""
+    import pkgutil
+
+    return {info.name for info in pkgutil.iter_modules(__path__) if not info.name.startswith("_")}
+
+
 def __dir__():
-    return sorted(set(globals()) | set(_EXPORTS) | set(_MODULES))
+    return sorted(set(globals()) | set(_EXPORTS) | _modules())

@@ -190,6 +190,18 @@ def test_import_quadtcn_is_light_and_the_front_door_resolves():
     _light()
 
 
+def test_every_module_of_the_package_resolves_from_the_front_door():
+    """``quadtcn.models``, ``quadtcn.train`` ... on a fresh interpreter, with nothing imported first."""
+    names = sorted({m.split(".")[1] for m in module_files() if m.count(".") >= 1 and m.startswith("quadtcn.")
+                    and not m.split(".")[1].startswith("_")})
+    assert {"models", "train", "metrics", "readers", "formats", "streams"} <= set(names)
+    code = (f"import quadtcn; names = {names!r}; missing = [n for n in names if not hasattr(quadtcn, n)]; "
+            "assert not missing, missing; assert set(names) <= set(dir(quadtcn)); "
+            "assert callable(quadtcn.gather) and callable(quadtcn.fit_normalization)")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert result.returncode == 0, result.stderr[-2000:]
+
+
 LOG_LIBRARIES = ("pyulog", "pymavlink", "rosbags")
 
 

@@ -20,6 +20,7 @@ def quickstart() -> str:
 
 def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
     code = quickstart()
+    assert len(code.strip().splitlines()) <= 8 and "from quadtcn" not in code  # quadtcn alone, 8 lines
     # the only edits: a tiny dataset, the tiny size and a few steps (the calls stay as written)
     for old, new in (('size="quick"', 'size="tiny"'), ("epochs=5", "epochs=1, max_steps_per_epoch=2")):
         assert old in code, f"README quickstart no longer contains {old!r}; update this test"
@@ -33,6 +34,5 @@ def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
     assert pred.shape[1:] == (90, 6) and np.isfinite(pred).all()
     assert (tmp_path / "run" / "model" / "model.json").exists()
     # the reloaded model predicts what the in-memory one did
-    again = scope["predictor"].predict(scope["windows"].gather(scope["quadtcn"].make_windows(scope["flights"][-1:],
-                                                                                           scope["spec"]), np.arange(8)))
+    again = scope["predictor"].predict(scope["quadtcn"].gather(scope["test"], np.arange(8)))
     np.testing.assert_allclose(np.asarray(again), pred, rtol=1e-5, atol=1e-6)

@@ -41,7 +41,7 @@ def fit(
     config: Any,
     data: FitData,
     train_config: TrainConfig,
-    seeds: Sequence[int],
+    seeds: Sequence[int] = (0,),
     *,
     out_dir: str | os.PathLike | None = None,
     resume: bool = False,
@@ -59,7 +59,7 @@ def fit(
         config: the model config, or None.
         data: train / val windows and the normalisation statistics.
         train_config: optimiser, loss, schedule, stopping and checkpointing.
-        seeds: one int per member (its init and dropout keys).
+        seeds: one int per member (its init and dropout keys; default one member, seed 0).
         out_dir: where checkpoints (``checkpoints/``) and ``run.json`` go; None = no checkpoints.
         resume: continue from the newest good checkpoint in ``out_dir`` (a fresh start if there is
             none); the model, its config, the train config, the seeds and the number of training
