@@ -363,22 +363,6 @@ def saved_model_windows(model_dir, *, data: str | None = None, test_only: bool =
     return SavedModelWindows(predictor, dataset, flights, windows.make_windows(flights, spec), notes)
 
 
-def _predict_all(predictor, test: windows.Windows, progress: bool):
-    from .evaluate import predict_windows
-
-    predict = predictor.predict_with_spread if predictor.members > 1 else predictor.predict
-    return predict_windows(predict, test, progress=_bar("predict") if progress else None)
-
-
-def _bar(desc: str):
-    """A tqdm wrapper for an iterable, shown only on a terminal."""
-    import sys
-
-    from tqdm.auto import tqdm
-
-    return lambda items: tqdm(items, desc=desc, disable=not sys.stderr.isatty(), leave=False)
-
-
 class Evaluation(NamedTuple):
     """A saved model's errors on a dataset: ``record`` is results.json's model entry plus what it was
     measured on (model, source, flights, windows, P, F); ``table`` its markdown MSE table."""
@@ -391,22 +375,23 @@ class Evaluation(NamedTuple):
 def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = False, read=None,
                    stride: int = recipes.DEFAULT.test_stride, vehicle=None, json_path=None,
                    progress: bool = True) -> Evaluation:
-    """The MSE per horizon step of the saved model in ``model_dir`` on ``data`` (``saved_model_windows``);
-    with ``json_path`` the record is also written there as JSON."""
-    from . import metrics
-    from .evaluate import summarize
+    """The MSE per horizon step of the saved model in ``model_dir`` on ``data`` (``saved_model_windows``)
+    beside hold-last-state's on the same windows and their ratio ("hold", "ratio_to_hold"); with
+    ``json_path`` the record is also written there as JSON."""
+    from .evaluate import beside_hold, hold_entry, predict_all, ratio_to, summarize
 
     saved = saved_model_windows(model_dir, data=data, test_only=test_only, read=read, stride=stride, vehicle=vehicle)
-    test = saved.windows
-    entry = summarize(*_predict_all(saved.predictor, test, progress))
+    test, dt = saved.windows, saved.dataset.dt
+    entry, hold = summarize(*predict_all(saved.predictor, test, progress=progress)), hold_entry(saved.windows)
     name = saved.predictor.metadata.get("model_name", "model")
-    record = {"model_dir": str(model_dir), "model": name, "source": saved.dataset.source, "dt": saved.dataset.dt,
+    record = {"model_dir": str(model_dir), "model": name, "source": saved.dataset.source, "dt": dt,
               "flights": [f.name for f in saved.flights], "n_windows": len(test), "stride": stride,
-              "past_steps": test.spec.past_steps, "future_steps": test.spec.future_steps, **entry}
+              "past_steps": test.spec.past_steps, "future_steps": test.spec.future_steps, **entry,
+              "hold": hold, "ratio_to_hold": ratio_to(entry, hold, dt=dt)}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
         io.write_json(json_path, record)
-    return Evaluation(record, metrics.markdown_table({name: entry}, dt=saved.dataset.dt, extra_columns=()), saved.notes)
+    return Evaluation(record, beside_hold(name, entry, hold, dt=dt), saved.notes)
 
 
 class Predictions(NamedTuple):
@@ -430,9 +415,11 @@ def write_predictions(model_dir, out, *, data: str | None = None, test_only: boo
     """
     import numpy as np
 
+    from .evaluate import predict_all
+
     saved = saved_model_windows(model_dir, data=data, test_only=test_only, read=read, stride=stride)
     test = saved.windows
-    pred, target, std = _predict_all(saved.predictor, test, progress)
+    pred, target, std = predict_all(saved.predictor, test, progress=progress)
     arrays = {
         "flight": np.asarray(test.flight_names(np.arange(len(test)))),
         "t0_row": (test.starts - test.offsets[test.flight_ids]).astype(np.int64),  # a row of its own flight

@@ -102,11 +102,17 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys, monkeypatch):
     assert len(record["mse_velocity"]) == 20 and len(record["mse_body_rate"]) == 20
     assert record["n_windows"] > 0 and record["flights"] == ["sim_00", "sim_01", "sim_02"]
     assert table.splitlines()[0].count("0.20 s") == 2  # 0.45 s and 0.90 s are past F = 20: one column pair
+    # hold-last-state beside it, on the same windows, and the ratio a user reads the model by
+    assert "| hold |" in table and "end2end_tcn / hold (MSE ratio" in table
+    hold, ratio = record["hold"], record["ratio_to_hold"]
+    assert len(hold["mse_velocity"]) == 20 and set(ratio) == {"vel 0.01 s", "rate 0.01 s", "vel 0.20 s", "rate 0.20 s"}
+    assert ratio["vel 0.20 s"] == pytest.approx(record["mse_velocity"][19] / hold["mse_velocity"][19])
+    assert hold["mse_velocity"][0] < hold["mse_velocity"][19]  # holding drifts from the truth along the horizon
     # predict: the same windows' predictions, each placed in its flight, reproducing evaluate's errors
     preds = tmp_path / "preds.npz"
     assert cli.main(["predict", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--out", str(preds),
                      "--no-progress"]) == 0
-    assert callable(bars[0]) and bars[1:] == [None]  # evaluate with a bar, predict without
+    assert callable(bars[0]) and bars[1:] == [None, None]  # evaluate with a bar (its hold without), predict without
     saved = np.load(preds)
     assert saved["pred"].shape == (record["n_windows"], 20, 6) and list(saved["columns"]) == ["p", "q", "r", "vx", "vy", "vz"]
     np.testing.assert_allclose(((saved["pred"] - saved["target"])[..., 3:] ** 2).mean(axis=(0, 2)),
