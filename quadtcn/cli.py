@@ -168,7 +168,7 @@ def _parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_identify)
 
     _add_export(sub)
-    x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m experiments.NAME)")
+    x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m quadtcn.experiments.NAME)")
     x.add_argument("name", choices=EXPERIMENTS)
     return p
 
@@ -207,8 +207,9 @@ def _experiment(argv: list[str]) -> int:
     if name not in EXPERIMENTS:
         print(f"error: unknown experiment {name!r}; allowed: {', '.join(EXPERIMENTS)}", file=sys.stderr)
         return 2
-    # Looked up by name, like ``python -m experiments.NAME``: the library does not depend on them.
-    module = importlib.import_module(f"experiments.{name}")
+    # Looked up by name, like ``python -m quadtcn.experiments.NAME``: the library below does not
+    # depend on the experiments above it.
+    module = importlib.import_module(f"quadtcn.experiments.{name}")
     return run_main(module.main, rest)
 
 

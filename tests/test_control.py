@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import build_flight, shared_sim_cache
-from experiments import closed_loop, report
+from quadtcn.experiments import closed_loop, report
 from quadtcn import control, ensemble, models, vehicles, windows
 from quadtcn.models.base import Model
 

@@ -10,7 +10,7 @@ from conftest import shared_sim_cache
 import quadtcn
 from quadtcn import recipes
 from quadtcn.cli import run_main
-from experiments import configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
+from quadtcn.experiments import configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
 # Table I end to end: one model per code path (motor_hybrid and accel_error_hybrid are
@@ -93,7 +93,7 @@ def test_table1_every_code_path_figures_and_saved_models(tmp_path):
 
 
 def test_provenance_names_the_commit_a_run_started_from(tmp_path):
-    from experiments import common
+    from quadtcn.experiments import common
 
     now = common.git_state()
     same = common.provenance(None, now)

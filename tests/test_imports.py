@@ -12,7 +12,8 @@ from pathlib import Path
 from conftest import build_flight
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("quadtcn", "experiments", "benchmarks")
+PACKAGES = ("quadtcn", "benchmarks")
+EXPERIMENTS = "quadtcn.experiments"  # the layer above the library, inside the package
 HEAVY = ("optax", "orbax", "orbax.checkpoint", "diffrax", "flax")
 
 
@@ -99,16 +100,20 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_import_cycles():
     graph = import_graph(module_files())
-    assert {"quadtcn.cli", "quadtcn.workflows", "experiments.common", "benchmarks.common"} <= set(graph)
+    assert {"quadtcn.cli", "quadtcn.workflows", "quadtcn.experiments.common", "benchmarks.common"} <= set(graph)
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
 
 def test_the_library_never_imports_experiments_or_benchmarks():
     graph = import_graph(module_files())
-    upward = {m: sorted(t for t in targets if t.split(".")[0] in ("experiments", "benchmarks"))
-              for m, targets in graph.items() if m.split(".")[0] == "quadtcn"}
+    upward = {m: sorted(t for t in targets if _above_the_library(t)) for m, targets in graph.items()
+              if not _above_the_library(m)}
     assert not {m: t for m, t in upward.items() if t}
+
+
+def _above_the_library(module: str) -> bool:
+    return module == EXPERIMENTS or module.startswith(EXPERIMENTS + ".") or module.split(".")[0] == "benchmarks"
 
 
 def test_the_graph_sees_lazy_relative_and_package_imports(tmp_path):
@@ -143,7 +148,7 @@ def _library_calls(path: Path):
 
 
 def test_the_library_neither_prints_nor_reads_argparse():
-    library = [p for m, p in module_files().items() if m.split(".")[0] == "quadtcn" and m != "quadtcn.cli"]
+    library = [p for m, p in module_files().items() if not _above_the_library(m) and m != "quadtcn.cli"]
     found = [f"{p.relative_to(ROOT)}:{line}: {what}" for p in library for line, what in _library_calls(p)]
     assert not found, found
     assert list(_library_calls(ROOT / "quadtcn" / "cli.py"))  # the check sees what the CLI does
@@ -152,7 +157,7 @@ def test_the_library_neither_prints_nor_reads_argparse():
 BACKEND = """
 import jax
 import quadtcn, quadtcn.models, quadtcn.models.frames, quadtcn.sim, quadtcn.train, quadtcn.cli
-import experiments.table1_comparison, experiments.table3_ablation, experiments.floors
+import quadtcn.experiments.table1_comparison, quadtcn.experiments.table3_ablation, quadtcn.experiments.floors
 jax.config.update("jax_num_cpu_devices", 2)
 assert len(jax.devices()) == 2, jax.devices()
 """
@@ -226,3 +231,15 @@ def test_inspect_is_light(tmp_path):
     readers.write_csv([build_flight(120, 0.01, seed, f"f{seed}") for seed in range(2)], tmp_path / "csv")
     out = _light("inspect", str(tmp_path / "csv"))
     assert "2 flights at 100 Hz" in out and "f1: 120 samples" in out
+
+
+def test_the_wheel_installs_no_top_level_experiments_package():
+    """The experiments live under the package (``quadtcn.experiments``): any other project's
+    ``experiments`` cannot collide with them."""
+    import tomllib
+
+    from setuptools import find_packages
+
+    include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
+    found = find_packages(str(ROOT), include=include)
+    assert "quadtcn.experiments" in found and all(p == "quadtcn" or p.startswith("quadtcn.") for p in found)

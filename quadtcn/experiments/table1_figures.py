@@ -1,7 +1,7 @@
 """The figures of a Table I run (Figs. 5-7, what sets the p90 windows apart, coverage, error by regime),
 from its outcomes or from its run folder's results.json and predictions.npz.
 
-``python -m experiments.figures`` is the command; ``table1_comparison`` writes them after its table.
+``python -m quadtcn.experiments.figures`` is the command; ``table1_comparison`` writes them after its table.
 """
 
 from __future__ import annotations

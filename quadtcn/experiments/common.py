@@ -53,7 +53,7 @@ class Setup(NamedTuple):
 
 def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     """The shared flags of every experiment."""
-    p = argparse.ArgumentParser(prog=f"python -m experiments.{experiment}", description=doc,
+    p = argparse.ArgumentParser(prog=f"python -m quadtcn.experiments.{experiment}", description=doc,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", help="dataset: CSV folder, .npz file/folder or the Pelican .mat (default: built-in synthetic flights)")
     p.add_argument("--out", help=f"output folder (default runs/{experiment}-<timestamp>/)")

@@ -1,7 +1,7 @@
 """The paper's figures (5-7) plus calibration and error-by-regime, from a Table I run.
 
-    python -m experiments.figures --run runs/table1_comparison-<timestamp>/
-    python -m experiments.figures [table1 flags]      # runs Table I first (it makes the figures)
+    python -m quadtcn.experiments.figures --run runs/table1_comparison-<timestamp>/
+    python -m quadtcn.experiments.figures [table1 flags]      # runs Table I first (it makes the figures)
 
 (a) error against horizon, log scale, every model (Fig. 5); (b) box-whisker distribution of
 End2End-TCN body-rate error over the horizon (Fig. 6); (c) predicted against true trajectories for
