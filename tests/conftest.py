@@ -7,7 +7,8 @@ import os
 # starts its backend (subprocesses inherit it).
 QUICK_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_cpu_enable_concurrency_optimized_scheduler=false "
                    "--xla_cpu_copy_insertion_use_region_analysis=false")
-os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), QUICK_XLA_FLAGS]))
+if os.environ.get("QUADTCN_TEST_COMPILER") != "default":
+    os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), QUICK_XLA_FLAGS]))
 # Python tracebacks in every MLIR op's location cost about a tenth of lowering and compiling.
 os.environ.setdefault("JAX_INCLUDE_FULL_TRACEBACKS_IN_LOCATIONS", "false")
 os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
@@ -77,6 +78,21 @@ def terminal_sigint():
     signal.signal(signal.SIGINT, previous)
 
 
+@pytest.fixture
+def production_compiles(quick_compiles):
+    """The compiler settings users run, optimisation on, for one test: the numerical-equivalence
+    tests (vmapped members against separate runs, stepped against full evaluation, vmap against a
+    loop, the unrolled solvers against diffrax) check the code as it ships, not as the quick
+    settings compile it. (The XLA_FLAGS above are process-wide: ``QUADTCN_TEST_COMPILER=default``
+    leaves them off for a whole run.)"""
+    import jax
+
+    previous = jax.config.read("jax_disable_most_optimizations")
+    jax.config.update("jax_disable_most_optimizations", False)
+    yield
+    jax.config.update("jax_disable_most_optimizations", previous)
+
+
 @pytest.fixture(scope="session", autouse=True)
 def quick_compiles():
     """Compile with little optimisation (``jax_disable_most_optimizations``) in every test: the tests
@@ -84,6 +100,6 @@ def quick_compiles():
     import jax
 
     previous = jax.config.read("jax_disable_most_optimizations")
-    jax.config.update("jax_disable_most_optimizations", True)
+    jax.config.update("jax_disable_most_optimizations", os.environ.get("QUADTCN_TEST_COMPILER") != "default")
     yield
     jax.config.update("jax_disable_most_optimizations", previous)

@@ -123,6 +123,7 @@ def test_step_with_accel_error_is_jit_vmap_and_grad_friendly():
     np.testing.assert_allclose(np.asarray(grad), DT, rtol=0.05)
 
 
+@pytest.mark.usefixtures("production_compiles")  # checked as users compile it
 @pytest.mark.parametrize("name,reference", [("heun", diffrax.Heun), ("midpoint", diffrax.Midpoint), ("ralston", diffrax.Ralston)])
 def test_unrolled_solvers_match_diffrax(name, reference):
     params = physics.vehicle_params(PELICAN)
@@ -154,6 +155,7 @@ def test_unknown_solver_and_bad_substeps_raise_config_error():
         physics.step(params, jnp.zeros(12), jnp.ones(4), DT, substeps=0)
 
 
+@pytest.mark.usefixtures("production_compiles")  # checked as users compile it
 def test_vmap_equals_loop():
     params = physics.vehicle_params(PELICAN)
     rng = np.random.default_rng(5)
