@@ -432,10 +432,19 @@ def fit_normalization(flights: Sequence[Flight]) -> dict[str, np.ndarray]:
     states = np.concatenate([f.states for f in flights]).astype(np.float64)
     commands = np.concatenate([f.u for f in flights]).astype(np.float64)
     targets = np.concatenate([states[:, BODY_RATE], states[:, VEL]], axis=1)
+    stats = channel_norm({"state": states, "command": commands, "target": targets})
+    return {key: value.astype(np.float32) for key, value in stats.items()}
+
+
+def channel_norm(groups, xp=np) -> dict:
+    """``{name}_mean`` and ``{name}_std`` per channel of each group's [N, k] values (the one
+    normalisation: ``fit_normalization`` over flights, ``models.common.norm_from_batch`` over a
+    batch with ``xp=jax.numpy``); a channel whose std is below ``STD_FLOOR`` relative to
+    max(1, |mean|) is constant and gets std 1."""
     stats = {}
-    for key, values in (("state", states), ("command", commands), ("target", targets)):
-        mean, std = values.mean(axis=0), values.std(axis=0)
-        constant = std <= STD_FLOOR * np.maximum(1.0, np.abs(mean))
-        stats[f"{key}_mean"] = mean.astype(np.float32)
-        stats[f"{key}_std"] = np.where(constant, 1.0, std).astype(np.float32)
+    for key, values in groups.items():
+        mean, std = xp.mean(values, axis=0), xp.std(values, axis=0)
+        constant = std <= STD_FLOOR * xp.maximum(1.0, xp.abs(mean))
+        stats[f"{key}_mean"] = mean
+        stats[f"{key}_std"] = xp.where(constant, 1.0, std)
     return stats

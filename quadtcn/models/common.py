@@ -12,12 +12,10 @@ import jax.numpy as jnp
 from .. import io, physics, vehicles
 from ..errors import ConfigError, DataError
 from ..flight import BODY_RATE, VEL
+from ..windows import channel_norm
 
 NORM_KEYS = ("state_mean", "state_std", "command_mean", "command_std", "target_mean", "target_std")
 NORM_SHAPES = {"state": 12, "command": 4, "target": 6}
-# A channel whose std is below this (relative to max(1, |mean|)) is treated as constant (std 1),
-# matching quadtcn.windows.fit_normalization.
-STD_FLOOR = 1e-6
 
 
 # ----------------------------------------------------------------------------- normalisation
@@ -34,13 +32,7 @@ def norm_from_batch(batch: dict) -> dict[str, jax.Array]:
     targets = state_targets(states)
     if "targets" in batch:
         targets = jnp.concatenate([targets, jnp.asarray(batch["targets"], jnp.float32).reshape(-1, 6)])
-    out = {}
-    for key, values in (("state", states), ("command", commands), ("target", targets)):
-        mean, std = jnp.mean(values, axis=0), jnp.std(values, axis=0)
-        constant = std <= STD_FLOOR * jnp.maximum(1.0, jnp.abs(mean))
-        out[f"{key}_mean"] = mean
-        out[f"{key}_std"] = jnp.where(constant, 1.0, std)
-    return out
+    return channel_norm({"state": states, "command": commands, "target": targets}, xp=jnp)
 
 
 def as_norm(norm: dict | None, batch: dict) -> dict[str, jax.Array]:
