@@ -285,11 +285,13 @@ def _identify(args) -> int:
 
 def _train(args) -> int:
     from . import distributed, workflows
+    from .fitting import TrainConfig
 
     info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
     recipe = recipes.recipe(args.recipe)
-    train_config = workflows.train_config_for(recipe, seed=args.seed, epochs=args.epochs, batch_size=args.batch_size,
-                                              learning_rate=args.learning_rate, steps=args.steps)
+    given = {"epochs": args.epochs, "batch_size": args.batch_size, "learning_rate": args.learning_rate,
+             "steps": args.steps}  # a flag left out keeps the recipe's value
+    train_config = TrainConfig.from_recipe(recipe, seed=args.seed, **{k: v for k, v in given.items() if v is not None})
     if args.epochs and not args.steps:  # --epochs asks for passes, not the recipe's steps
         train_config = dataclasses.replace(train_config, steps=None)
     stride = args.stride or recipe.train_stride

@@ -216,17 +216,6 @@ def member_seeds(seed: int, members: int) -> list[int]:
     return [seed * 1000 + i for i in range(members)]
 
 
-def train_config_for(recipe: recipes.Recipe, *, seed: int = 0, **overrides) -> "train.TrainConfig":
-    """A ``TrainConfig`` with ``recipe``'s training settings (``fitting.RECIPE_FIELDS``); ``overrides``
-    that are not None replace them."""
-    from .fitting import RECIPE_FIELDS
-    from .train import TrainConfig
-
-    values = dict({name: getattr(recipe, name) for name in RECIPE_FIELDS}, seed=seed)
-    values.update({key: value for key, value in overrides.items() if value is not None})
-    return TrainConfig(**values)
-
-
 def fit_and_save(model, config, data: "train.FitData", train_config: "train.TrainConfig", *, seed: int,
                  members: int, model_dir, checkpoint_dir, split: windows.Split, extra: dict, resume: bool = False,
                  progress: bool = True, **fit_options) -> "train.FitResult":

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from quadtcn import models, workflows
+from quadtcn import models
 from quadtcn.recipes import Recipe
 from quadtcn.train import TrainConfig
 
@@ -19,7 +19,7 @@ def train_config(name: str, budget: Recipe, seed: int, steps: int | None = None)
     with ``steps`` when given. ``name`` is accepted so a per-model setting has one place to go;
     none is needed: every model gets the same steps and batch, so the same training windows."""
     del name
-    return workflows.train_config_for(budget, seed=seed, steps=steps)
+    return TrainConfig.from_recipe(budget, seed=seed, **({} if steps is None else {"steps": steps}))
 
 
 def for_model(name: str, setup: Setup):
