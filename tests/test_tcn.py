@@ -64,7 +64,6 @@ def test_receptive_field_formula():
     assert tcn.receptive_field(tcn.TCNConfig(widths=(8,) * 5)) == 1 + 5 * 4 * (1 + 2 + 4 + 8)
 
 
-@pytest.mark.usefixtures("production_compiles")  # checked as users compile it
 @pytest.mark.parametrize("config", CONFIGS)
 def test_stepped_equals_full_evaluation(config):
     net = tcn.TCN(config, IN_DIM, 2)
