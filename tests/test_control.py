@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import build_flight, shared_sim_cache
-from quadtcn.experiments import closed_loop, report
+from quadtcn.experiments import closed_loop, readme_block, report
 from quadtcn import control, ensemble, models, vehicles, windows
 from quadtcn.models.base import Model
 
@@ -248,7 +248,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     assert record["provenance"]["command"] in text
     # the README's closed-loop block is generated from the run, between its markers
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{report.LOOP_BEGIN}\nold\n{report.LOOP_END}\nafter\n")
+    readme.write_text(f"intro\n{readme_block.LOOP_BEGIN}\nold\n{readme_block.LOOP_END}\nafter\n")
     assert report.main([str(out), "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert "old" not in text and text.startswith("intro\n") and text.endswith("after\n")

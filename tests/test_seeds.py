@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from quadtcn.experiments import report, seeds
+from quadtcn.experiments import readme_block, report, run_record, seeds
 from quadtcn.errors import DataError
 
 F = 90  # the check horizons 0.45 s and 0.90 s are steps 44 and 89 at 100 Hz
@@ -54,11 +54,11 @@ def test_prior_lines_and_findings_flag_a_hybrid_above_its_prior():
                   "combined_hybrid": entry([1.2, 1.1]), "end2end_tcn": entry([0.5, 0.6]), "hold": entry([2.0], steps=0)})
     lines = seeds.prior_lines(run)
     assert "**1.15**" in lines[-1] and "**" not in lines[-2]
-    text = "\n".join(report.findings(run))
+    text = "\n".join(run_record.findings(run))
     assert "combined_hybrid vel 0.45 s (1.15x)" in text and "motor_hybrid" not in text.split("Hybrids above")[1]
     assert "Every trained model finite and within 10x hold" in text
     run["models"]["end2end_tcn"] = entry([0.5, 30.0])  # one member above 10x hold, the mean not
-    assert "above 10x hold at some step: end2end_tcn" in "\n".join(report.findings(run))
+    assert "above 10x hold at some step: end2end_tcn" in "\n".join(run_record.findings(run))
 
 
 def test_readme_block_is_replaced_between_its_markers(tmp_path):
@@ -67,7 +67,7 @@ def test_readme_block_is_replaced_between_its_markers(tmp_path):
     models = {"physics_sysid": entry([1.0, 1.0]), "motor_hybrid": entry([0.9, 1.0]), "hold": entry([2.0], steps=0)}
     (run / "results.json").write_text(json.dumps({**record(models), "provenance": {"command": "t1 --seeds 2"}}))
     readme = tmp_path / "README.md"
-    readme.write_text(f"intro\n{report.README_BEGIN}\nstale text\n{report.README_END}\noutro\n")
+    readme.write_text(f"intro\n{readme_block.README_BEGIN}\nstale text\n{readme_block.README_END}\noutro\n")
     assert report.main([str(run), "--readme", str(readme)]) == 0
     text = readme.read_text()
     assert text.startswith("intro\n") and text.endswith("outro\n") and "stale" not in text

@@ -1,0 +1,160 @@
+"""The MPPI rows of the closed loop (``closed_loop``): the predictor each row flies (loaded,
+trained, or End2End-TCN as the ensemble's member 0), the flyer that flies and scores it, the
+``--mppi`` overrides, the run's tables and its figure."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from quadtcn import control, flying, identify, models, saving, sim, windows, workflows
+from quadtcn.errors import ConfigError
+
+from . import aggregation, common, configs
+from .runner import run_model
+
+ENSEMBLE = "end2end_ensemble"
+ENSEMBLE_MEMBERS = 3
+UNTRAINED = ("physics",)
+
+
+def predictor_name(controller: str) -> str:
+    """The saved model a controller row flies with (both ensemble rows share one ensemble)."""
+    return ENSEMBLE if controller.startswith(ENSEMBLE) else controller
+
+
+def predictor_for(setup: common.Setup, name: str, models_from: Path | None, names=(), test_errors=None):
+    """(model, stacked variables, members) of ``name``: loaded, trained, or (physics) initialised.
+
+    With the ensemble among ``names`` (and no ``models_from``), End2End-TCN is its member 0: the
+    members train together, each as it would alone, so one training serves both rows; so too from a
+    ``models_from`` closed-loop run that saved the ensemble and no End2End-TCN of its own. A model
+    trained here leaves its test-window velocity error in ``test_errors[name]`` (run_model scored it).
+    """
+    member0 = (any(n.startswith(ENSEMBLE) for n in names) if models_from is None else
+               not (models_from / "models" / name).is_dir() and (models_from / "models" / ENSEMBLE).is_dir())
+    if name == "end2end_tcn" and member0:
+        model, variables, _ = predictor_for(setup, ENSEMBLE, models_from, test_errors=test_errors)
+        return model, jax.tree.map(lambda x: x[:1], variables), 1
+    source = models_from if models_from is not None and (models_from / "models" / name).is_dir() else setup.out_dir
+    if (source / "models" / name).is_dir():
+        loaded = saving.load(source / "models" / name)
+        return loaded.model, loaded.variables, loaded.members
+    if name in UNTRAINED:
+        model = models.build(name, configs.model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)))
+        example = windows.gather(setup.test, np.arange(2))
+        variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
+        return model, jax.tree.map(lambda x: jnp.asarray(x)[None], variables), 1
+    if models_from is not None:
+        raise ConfigError(f"closed_loop: {models_from / 'models' / name} not found (train it with table1_comparison)")
+    model_name = "end2end_tcn" if name == ENSEMBLE else name
+    config, train_config = configs.for_model(model_name, setup)
+    outcome = run_model(setup, model_name, config, train_config, tag=name,
+                        members=ENSEMBLE_MEMBERS if name == ENSEMBLE else None)
+    if test_errors is not None:
+        test_errors[name] = outcome.entry["mse_velocity"]
+    return models.build(model_name, config), outcome.variables, ENSEMBLE_MEMBERS if name == ENSEMBLE else 1
+
+
+def with_prior(setup: common.Setup, names, models_from: Path | None, test_errors: dict) -> common.Setup:
+    """The setup whose hybrids correct the run's physics_sysid (trained first), as Table I's do."""
+    if models_from is not None or not set(names) & set(workflows.HYBRIDS):
+        return setup
+    model, variables, _ = predictor_for(setup, "physics_sysid", None, test_errors=test_errors)
+    return setup._replace(prior=identify.vehicle_from_variables(model.config.vehicle, variables, member=0))
+
+
+def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, seed: int):
+    """MPPI with one predictor as (fly(variables, courses=None: the held-out ones, samples=None:
+    the loop's) -> traces, score(variables, traces, test_mse=None: computed here) -> entry)."""
+    vehicle = sim.sim_vehicle(setup.sim_config)
+    mppi = control.make_mppi(control.predictor_fn(model, members), mppi_config, vehicle, setup.dt)
+    hover = np.full(4, control.command_bounds(vehicle)[2], np.float32)
+    past, future = setup.spec.past_steps, setup.spec.future_steps
+
+    def fly(variables, courses=None, samples=None):
+        courses = loop["courses"] if courses is None else courses
+        return [flying.fly(setup.sim_config, c, samples or loop["samples"],
+                           flying.mppi_policy(mppi, variables, c, past, hover, jax.random.PRNGKey(seed + i)))
+                for i, c in enumerate(courses)]
+
+    def score(variables, traces, test_mse=None):
+        entry = flying.summarize(traces, vehicle.command_range)
+        entry.update(flying.prediction_error(model, variables, traces, past, future, hover) or {})
+        entry["test_mse_velocity"] = test_mse or aggregation.test_mse(setup, model, variables)
+        return entry
+
+    return fly, score
+
+
+def table(entries: dict, dt: float, future: int) -> str:
+    horizon = f"{future * dt:.2f} s"
+    lines = [f"| controller | position RMSE (m) | max error (m) | saturated | crashes | ms per step | "
+             f"vel MSE at {horizon} along its flights | on the test windows | ratio |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for name, e in entries.items():
+        lines.append(f"| {name} | {e['position_rmse_m']:.3f} | {e['max_error_m']:.3f} | {e['saturated_fraction']:.3f} | "
+                     f"{e['crashes']} | {e['ms_per_step']:.2f} | {aggregation.error_cells(e)} |")
+    return "\n".join(lines)
+
+
+def mppi_overrides(items: list[str]) -> dict:
+    """{field: value} from --mppi FIELD=VALUE flags, each value parsed as its field's default is typed."""
+    defaults, out = control.MPPIConfig(), {}
+    for item in items:
+        field, sep, text = item.partition("=")
+        if not sep or not hasattr(defaults, field) or field in ("samples", "horizon", "hold"):
+            raise ConfigError(f"closed_loop: --mppi {item!r}: expected FIELD=VALUE with an MPPIConfig field other than "
+                              "samples, horizon and hold (--samples sets K)")
+        default = getattr(defaults, field)
+        try:
+            out[field] = tuple(float(v) for v in text.split(",")) if isinstance(default, tuple) else type(default)(text)
+        except ValueError:
+            raise ConfigError(f"closed_loop: --mppi {item!r}: {text!r} is not a {type(default).__name__}") from None
+    return out
+
+
+def tables(record: dict) -> str:
+    """A run's markdown: the controllers, the machine of their compute times and, after data
+    aggregation, one row per round."""
+    dt, future = record["dataset"]["dt"], record["future_steps"]
+    text = table(record["controllers"], dt, future)
+    text += f"\n\nCompute per control step measured on {record['closed_loop']['machine']}."
+    if record.get("aggregation"):
+        text += ("\n\nData aggregation, End2End-TCN (round 0: before it):\n\n"
+                 + aggregation.table(record["aggregation"], dt, future))
+    return text
+
+
+def figure(traces: dict[str, list[flying.Trace]], entries: dict, dt: float, path: Path) -> Path:
+    """Top view of the first flight, position error over time, each predictor's velocity MSE along its flights."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4.2), constrained_layout=True)
+    first = next(iter(traces.values()))[0]
+    axes[0].plot(first["ref"][:, 0], first["ref"][:, 1], "k--", lw=1.5, label="reference")
+    for name, flown in traces.items():
+        t = flown[0]
+        axes[0].plot(t["truth"][:, 3], t["truth"][:, 4], lw=1.1, label=name)
+        axes[1].plot(dt * np.arange(len(t["truth"])), np.linalg.norm(t["truth"][:, 3:6] - t["ref"], axis=1),
+                     lw=1.1, label=name)
+    axes[0].set(xlabel="x (m)", ylabel="y (m)", title="first held-out flight, top view")
+    axes[1].set(xlabel="time (s)", ylabel="position error (m)", yscale="log", title="tracking error", ylim=(1e-3, None))
+    for name, entry in entries.items():
+        mse = entry.get("prediction_mse_velocity")
+        if mse:
+            axes[2].plot(dt * np.arange(1, len(mse) + 1), mse, lw=1.1, label=name)
+    axes[2].set(xlabel="time ahead (s)", ylabel="velocity MSE (m/s)$^2$", yscale="log",
+                title="prediction error along the flown flights")
+    for ax in axes:
+        ax.grid(True, alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
