@@ -20,7 +20,7 @@ def _constant_flight(n=80, dt=0.01):
                   tile(state[9:12]), tile(np.full(4, 120.0)), dt)
 
 
-def _model(anchored, ramp=10, form="learned"):
+def _model(anchored, ramp=10, form="ramp"):
     config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), anchored=anchored, frame="world",
                                  anchor_ramp_steps=ramp, anchor_form=form)
     return models.build("end2end_tcn", config)
@@ -74,7 +74,7 @@ def test_closed_gate_predicts_the_change_from_the_last_state(constant_batch):
 
 def test_learned_gain_starts_at_the_ramp_and_scales_each_step(constant_batch):
     batch, norm = constant_batch
-    learned, gain = _model(True, ramp=4, form="learned"), _model(True, ramp=4, form="learned_gain")
+    learned, gain = _model(True, ramp=4, form="ramp"), _model(True, ramp=4, form="ramp_gain")
     variables = gain.init(jax.random.PRNGKey(2), batch, norm=norm)
     assert variables["params"]["anchor_log_gain"].shape == (10, 6)
     plain = {**variables, "params": {k: v for k, v in variables["params"].items() if k != "anchor_log_gain"}}
@@ -89,7 +89,7 @@ def test_learned_gain_starts_at_the_ramp_and_scales_each_step(constant_batch):
     np.testing.assert_allclose(np.asarray(gain.predict(bent, batch)) - last, expected, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("form", ["learned", "learned_gain"])
+@pytest.mark.parametrize("form", ["ramp", "ramp_gain"])
 def test_constant_flight_predicts_itself_after_training(constant_batch, form):
     batch, norm = constant_batch
     model = _model(True, ramp=5, form=form)

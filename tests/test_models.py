@@ -355,6 +355,9 @@ def test_registry_errors():
     for retired in ("blend", "residual", "integrated"):
         with pytest.raises(ConfigError, match="anchor_form"):
             end2end.End2EndConfig(anchor_form=retired)
+    # the names before the rename (in saved models) read as the forms they named
+    assert end2end.End2EndConfig(anchor_form="learned").anchor_form == "ramp"
+    assert end2end.End2EndConfig(anchor_form="learned_gain") == end2end.End2EndConfig()
     with pytest.raises(ConfigError, match="command_integrals"):
         config_from_dict("end2end_tcn", {"command_integrals": 2})
     with pytest.raises(ConfigError, match="size"):

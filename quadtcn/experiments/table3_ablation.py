@@ -13,8 +13,8 @@ and quadtcn's additions (the paper's rows see world-frame states, unanchored, wi
     bn_l1_heading           bn_l1 seeing states in the last state's heading frame (End2EndConfig.frame)
     bn_l1_anchored          bn_l1 predicting relative to the last measured state (End2EndConfig.anchored)
     bn_l1_anchored_heading  bn_l1_anchored in the last state's heading frame (End2EndConfig.frame)
-    bn_l1_anchored_heading_ramp  that with the fixed anchor ramp (anchor_form="learned") instead
-                            of the learned per-step gain ("learned_gain", the default)
+    bn_l1_anchored_heading_ramp  that with the fixed anchor ramp (anchor_form="ramp") instead
+                            of the learned per-step gain ("ramp_gain", the default)
     bn_l1_anchored_heading_linear  that with a per-step linear path beside the TCN
                             (End2EndConfig.linear_head): quadtcn's default End2End-TCN
 Prints MSE of velocity and body rate at 0.01 s, 0.45 s and 0.90 s per row.
@@ -42,7 +42,7 @@ ROWS = {
     "bn_l1_heading": dict(model=dict(frame="heading"), train=dict(loss="l1")),
     "bn_l1_anchored": dict(model=dict(anchored=True), train=dict(loss="l1")),
     "bn_l1_anchored_heading": dict(model=dict(anchored=True, frame="heading"), train=dict(loss="l1")),
-    "bn_l1_anchored_heading_ramp": dict(model=dict(anchored=True, frame="heading", anchor_form="learned"),
+    "bn_l1_anchored_heading_ramp": dict(model=dict(anchored=True, frame="heading", anchor_form="ramp"),
                                         train=dict(loss="l1")),
     "bn_l1_anchored_heading_linear": dict(model=dict(anchored=True, frame="heading", linear_head=True),
                                           train=dict(loss="l1")),

@@ -20,7 +20,9 @@ from .base import Model
 
 IN_DIM = 16
 OUT_DIM = 6
-ANCHOR_FORMS = ("learned", "learned_gain")
+ANCHOR_FORMS = ("ramp", "ramp_gain")
+# names the anchor forms had before (in saved models' configs), read as the current ones
+ANCHOR_FORMS_RENAMED = {"learned": "ramp", "learned_gain": "ramp_gain"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,11 +53,11 @@ class End2EndConfig:
     # the first steps stay close to the measured state instead of the network having to learn to
     # reproduce it from normalised inputs.
     anchored: bool = True
-    # "learned": the fixed ramp r_k above. "learned_gain": r_k * exp(g_k) in place of r_k, g per
+    # "ramp": the fixed ramp r_k above. "ramp_gain": r_k * exp(g_k) in place of r_k, g per
     # horizon step and output, starting at 0 (the ramp): the network's output head is the same at
     # every position, so a fixed ramp asks it for a corner at step anchor_ramp_steps; a learned
     # gain lets the head stay smooth.
-    anchor_form: str = "learned_gain"
+    anchor_form: str = "ramp_gain"
     # Steps over which the prediction blends from the last state to the network's output (>= 1).
     anchor_ramp_steps: int = 10
     # "world": the network sees states as recorded (the paper); "heading": in the frame of the last
@@ -72,6 +74,7 @@ class End2EndConfig:
     linear_head: bool = True
 
     def __post_init__(self):
+        object.__setattr__(self, "anchor_form", ANCHOR_FORMS_RENAMED.get(self.anchor_form, self.anchor_form))
         common.check_choice(self.anchor_form, ANCHOR_FORMS, "End2EndConfig.anchor_form")
         common.check_choice(self.frame, frames.FRAMES, "End2EndConfig.frame")
         if self.anchor_ramp_steps < 1:
@@ -172,7 +175,7 @@ def anchor(config: End2EndConfig, net: jax.Array, last: jax.Array, params: dict)
     last = last[:, None, :]
     delta = net - jax.nn.sigmoid(params["anchor_logit"])[None] * last
     gain = anchor_ramp(net.shape[1], config.anchor_ramp_steps, net.dtype)[:, None]
-    if config.anchor_form == "learned_gain":
+    if config.anchor_form == "ramp_gain":
         gain = gain * jnp.exp(params["anchor_log_gain"])
     return last + gain[None] * delta
 
@@ -253,7 +256,7 @@ def make_model(config: End2EndConfig | None = None) -> Model:
         gate_shape = (example_batch["future_commands"].shape[1], OUT_DIM)
         if config.anchored:
             params["anchor_logit"] = jnp.zeros(gate_shape, jnp.float32)
-        if config.anchored and config.anchor_form == "learned_gain":
+        if config.anchored and config.anchor_form == "ramp_gain":
             params["anchor_log_gain"] = jnp.zeros(gate_shape, jnp.float32)
         if config.linear_head:
             params["linear_head"] = jnp.zeros((gate_shape[0], LINEAR_FEATURES, OUT_DIM), jnp.float32)
