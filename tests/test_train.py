@@ -489,3 +489,18 @@ def test_warm_start_continues_from_the_given_variables(data):
     assert warm.initial_val_loss[0] == pytest.approx(min(h["val_loss"] for h in first.history), rel=1e-4)
     with pytest.raises(ConfigError, match="init_variables hold"):
         run(data, seeds=(0, 1), epochs=1, init_variables=first.variables)  # one member given for two
+
+
+def test_a_checkpoint_from_before_a_renamed_option_still_resumes(tmp_path):
+    """Checkpoints record the model config; one written as anchor_form="learned_gain" (the old name of
+    "ramp_gain") matches the same run today, and a config that really differs is still refused."""
+    from quadtcn.models import build
+    from quadtcn.train import checkpoint
+
+    model = build("end2end_tcn", end2end.End2EndConfig(widths=(4,), dilations=(1,)))
+    ident = checkpoint.identity(model, train.TrainConfig(steps=2), [0], 1, 10)
+    old = dict(ident, config=dict(ident["config"], anchor_form="learned_gain"))
+    mgr = ocp.CheckpointManager(tmp_path)
+    checkpoint._check_identity(old, ident, 1, mgr)
+    with pytest.raises(ConfigError, match="different config"):
+        checkpoint._check_identity(dict(ident, config=dict(ident["config"], anchor_form="ramp")), ident, 1, mgr)

@@ -179,12 +179,24 @@ def restore(mgr: ocp.CheckpointManager, state: dict, ident: dict) -> tuple[dict,
 
 
 def _check_identity(saved: dict, ident: dict, step: int, mgr: ocp.CheckpointManager) -> None:
+    saved = dict(saved, config=_current(saved.get("config"), ident["model_name"]))
     for key, value in ident.items():
         if io.to_jsonable(saved.get(key)) != io.to_jsonable(value):
             raise ConfigError(
                 f"resume: checkpoint step {step} in {mgr.directory} was made with a different {key} "
                 f"({saved.get(key)!r} != {value!r})"
             )
+
+
+def _current(config, model_name: str):
+    """A checkpoint's model config as this version writes it (a renamed option under its new
+    name), so a run checkpointed before a rename resumes; as saved where it does not rebuild."""
+    from ..models import config_from_dict
+
+    try:
+        return io.to_jsonable(config_from_dict(model_name, config))
+    except (ConfigError, TypeError, ValueError):
+        return config
 
 
 # ----------------------------------------------------------------------------- signals
