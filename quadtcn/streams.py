@@ -25,7 +25,7 @@ from typing import Mapping
 import numpy as np
 
 from .errors import DataError
-from .flight import DT_TOLERANCE, Flight, from_table, is_uniform
+from .flight import BODY_RATE, DT_TOLERANCE, EULER, POS, VEL, Flight, from_table, is_uniform
 from .segments import CutRules, Note, cut_log
 
 # channel -> width of its values and how it is interpolated onto the grid
@@ -58,8 +58,29 @@ class Stream:
 
     @property
     def rate_hz(self) -> float:
-        """1 / median step; nan for fewer than 2 samples."""
-        return 1.0 / float(np.median(np.diff(self.t))) if len(self.t) > 1 else float("nan")
+        """``rate_hz(t)``."""
+        return rate_hz(self.t)
+
+
+def rate_hz(t) -> float:
+    """1 / median step of [N] times (s), Hz; nan for fewer than 2 samples or a clock that does not
+    advance (the rate every reader lists its streams with)."""
+    t = np.asarray(t, dtype=np.float64)
+    step = float(np.median(np.diff(t))) if t.size > 1 else 0.0
+    return 1.0 / step if step > 0 else float("nan")
+
+
+def body_to_world(quat_xyzw: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """[N, 3] body-frame vectors turned to the world by [N, 4] x y z w body-to-world quaternions
+    (an odometry twist); NaN where a quaternion is not finite or zero, so the sample is left out."""
+    from scipy.spatial.transform import Rotation
+
+    quat_xyzw = np.asarray(quat_xyzw, dtype=np.float64)
+    ok = np.isfinite(quat_xyzw).all(axis=1) & (np.linalg.norm(np.nan_to_num(quat_xyzw), axis=1) > 0)
+    out = np.full(np.shape(vectors), np.nan)
+    if ok.any():
+        out[ok] = Rotation.from_quat(quat_xyzw[ok]).apply(np.asarray(vectors, dtype=np.float64)[ok])
+    return out
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -216,7 +237,7 @@ def regular(flights: list[Flight], rate_hz: float | None, source: str) -> tuple[
             out.append(flight)
             continue
         where = f"{source} [{flight.name}]"
-        table, more = resample(table_streams(flight.table(), where, (-np.inf, np.inf), max_gap_factor=np.inf), rate_hz)
+        table, more = resample(_one_clock(flight.table(), where), rate_hz)
         yaw = np.interp(table[:, 0], flight.t, flight.euler[:, 2])
         table[:, 3] = yaw + np.angle(np.exp(1j * (table[:, 3] - yaw)))
         out.append(from_table(flight.name, table, source=where))
@@ -233,20 +254,16 @@ def describe(streams: Streams) -> list[str]:
         if stream is None:
             lines.append(f"  {channel:<9} <- (none found)")
             continue
-        steps = np.diff(np.asarray(stream.t, dtype=np.float64))
-        median = float(np.median(steps)) if steps.size else float("nan")
-        gaps = int((steps > streams.max_gap_factor * median).sum()) if steps.size else 0
+        steps, median, gaps = _gaps(np.asarray(stream.t, dtype=np.float64), streams.max_gap_factor)
         jitter = float(np.std(steps) / median) if steps.size else float("nan")
         lines.append(f"  {channel:<9} <- {stream.name}: {len(stream.t)} samples, {stream.rate_hz:.4g} Hz, "
-                     f"step jitter {jitter:.1%}, {gaps} gap(s) > {streams.max_gap_factor:g} steps")
+                     f"step jitter {jitter:.1%}, {gaps.size} gap(s) > {streams.max_gap_factor:g} steps")
     return lines + [f"  note: {note}" for note in streams.notes]
 
 
-def table_streams(table: np.ndarray, source: str, command_range: tuple[float, float], *,
-                  trim_idle: bool = False, max_gap_factor: float = GAP_FACTOR) -> Streams:
-    """The streams of an [N, 17] ``COLUMNS`` table on one clock (a CSV log), for ``--rate``."""
-    from .flight import EULER, POS, BODY_RATE, VEL
-
+def _one_clock(table: np.ndarray, source: str) -> Streams:
+    """The streams of a gap-free [N, 17] ``COLUMNS`` table on one clock (a CSV log's segment, already
+    cut by its own rules: no command range, no idle trim, no gap left to find here)."""
     t, states, u = table[:, 0], table[:, 1:13], table[:, 13:17]
     channels = {
         "attitude": Stream("roll pitch yaw", t, quaternion_from_euler(states[:, EULER])),
@@ -255,9 +272,8 @@ def table_streams(table: np.ndarray, source: str, command_range: tuple[float, fl
         "body_rate": Stream("p q r", t, states[:, BODY_RATE]),
         "commands": Stream("u1 u2 u3 u4", t, u),
     }
-    rate = 1.0 / float(np.median(np.diff(t)))
-    return Streams(source, channels, command_range, trim_idle, max_gap_factor,
-                   found=(("rows", len(t), rate),))
+    return Streams(source, channels, (-np.inf, np.inf), trim_idle=False, max_gap_factor=np.inf,
+                   found=(("rows", len(t), rate_hz(t)),))
 
 
 # ---------------------------------------------------------------- interpolation
@@ -285,16 +301,22 @@ def _rates(channels: Mapping[str, Stream]) -> str:
     return ", ".join(f"{c} {s.rate_hz:.4g} Hz ({s.name})" for c, s in channels.items())
 
 
+def _gaps(t: np.ndarray, factor: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """(steps, median step, indices k of the steps t[k] -> t[k+1] longer than ``factor`` medians)."""
+    steps = np.diff(t)
+    median = float(np.median(steps)) if steps.size else float("nan")
+    return steps, median, np.flatnonzero(steps > factor * median)
+
+
 def _outside_gaps(stream: Stream, grid: np.ndarray, factor: float, source: str) -> tuple[np.ndarray, Note | None]:
     """[M] True where the grid time lies in no gap of ``stream``; a note naming its gaps."""
-    steps = np.diff(stream.t)
-    median = float(np.median(steps))
-    gaps = np.flatnonzero(steps > factor * median)
+    steps, median, gaps = _gaps(stream.t, factor)
     if not gaps.size:
         return np.ones(grid.shape, dtype=bool), None
-    inside = np.ones(grid.shape, dtype=bool)
-    for k in gaps:
-        inside &= ~((grid > stream.t[k]) & (grid < stream.t[k + 1]))
+    in_gap_step = np.zeros(steps.shape, dtype=bool)
+    in_gap_step[gaps] = True
+    before = np.clip(np.searchsorted(stream.t, grid, side="right") - 1, 0, steps.size - 1)  # last sample <= grid
+    inside = ~(in_gap_step[before] & (grid > stream.t[before]) & (grid < stream.t[before + 1]))
     longest = int(gaps[np.argmax(steps[gaps])])
     return inside, Note(f"{source}: stream {stream.name} has {gaps.size} gap(s) longer than {factor:g} of its "
                         f"{median * 1e3:.3g} ms steps (longest {steps[longest]:.3g} s at t={stream.t[longest]:.3f} s); "

@@ -116,7 +116,7 @@ def read(path, *, stream_map=None, skip_bad: bool = False) -> st.Streams:
     for channel, source in smap.streams.items():
         if channel in st.CHANNELS:
             channels[channel] = _stream(log, channel, source, smap, notes)
-    found = tuple((e.name, len(e.t), _rate(e.t)) for e in log.events)
+    found = tuple((e.name, len(e.t), st.rate_hz(e.t)) for e in log.events)
     return st.Streams(log.source, channels, smap.command_range, smap.trim_idle, smap.max_gap_factor,
                       found=found, notes=tuple(notes))
 
@@ -238,12 +238,6 @@ def _events(eid: int, name: str, variables: tuple, dtype: np.dtype, chunks: list
     layout = np.dtype([("#id", "<u2"), ("#t", stamp)] + dtype.descr)
     records = np.frombuffer(b"".join(chunks), dtype=layout)
     return Events(eid, name, variables, records["#t"].astype(np.float64) * tick_s, records)
-
-
-def _rate(t: np.ndarray) -> float:
-    """1 / median step (Hz); nan for fewer than 2 events or a stuck clock."""
-    step = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
-    return 1.0 / step if step > 0 else float("nan")
 
 
 # ---------------------------------------------------------------- streams

@@ -301,9 +301,6 @@ def _found(log: _Log):
             continue
         for index, rows in instances.items():
             label = name if index is None or list(instances) == [0] else f"{name}[{index}]"
-            yield label, len(rows), _rate(_times(rows, fmt))
+            times = _times(rows, fmt)
+            yield label, len(rows), float("nan") if times is None else streams.rate_hz(times)
 
-
-def _rate(t: np.ndarray | None) -> float:
-    step = float(np.median(np.diff(t))) if t is not None and len(t) > 1 else float("nan")
-    return 1.0 / step if step > 0 else float("nan")

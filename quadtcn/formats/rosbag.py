@@ -32,7 +32,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import DataError
-from ..streams import CHANNELS, Stream, Streams, from_ned_frd, quaternion_from_ned_frd
+from ..streams import CHANNELS, Stream, Streams, body_to_world, from_ned_frd, quaternion_from_ned_frd, rate_hz
 from . import bagsalvage, require
 from .streammap import StreamMap, resolve
 
@@ -266,7 +266,7 @@ def _stream(channel: str, source: tuple, msgtype: str, times: list, rows: list, 
     topic, child = source
     values = np.asarray(rows, dtype=np.float64).reshape(len(rows), -1) if rows else np.empty((0, CHANNELS[channel]))
     if channel == "velocity" and _short(msgtype) == ODOMETRY:
-        values = _rotate(values[:, :4], values[:, 4:])
+        values = body_to_world(values[:, :4], values[:, 4:])
     if channel == "attitude":  # an unset orientation (zeros: an Imu without one) is no sample
         values[np.linalg.norm(values, axis=1) == 0] = np.nan
     if world == "ned" and channel == "attitude":
@@ -278,20 +278,10 @@ def _stream(channel: str, source: tuple, msgtype: str, times: list, rows: list, 
     return Stream(name, np.asarray(times, dtype=np.float64), values)
 
 
-def _rotate(quat: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """[N, 3] body vectors turned to world by [N, 4] x y z w quaternions (a zero one gives NaN: the
-    sample is dropped); v + w t + u x t with t = 2 u x v, for the unit q = (u, w)."""
-    with np.errstate(invalid="ignore", divide="ignore"):
-        quat = quat / np.linalg.norm(quat, axis=1, keepdims=True)
-    u, w = quat[:, :3], quat[:, 3:]
-    turn = 2.0 * np.cross(u, vectors)
-    return vectors + w * turn + np.cross(u, turn)
-
-
 def _rate(log_times, count: int, span_s: float) -> float:
-    """Hz: 1 / median step of a topic read, else its mean rate over the bag."""
+    """Hz: ``streams.rate_hz`` of a topic read, else its mean rate over the bag."""
     if log_times is not None and len(log_times) > 1:
-        return 1.0 / float(np.median(np.diff(log_times)))
+        return rate_hz(log_times)
     return (count - 1) / span_s if count > 1 and span_s > 0 else float("nan")
 
 

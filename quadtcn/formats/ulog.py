@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ConfigError, DataError
-from ..streams import CHANNELS, Stream, Streams, from_ned_frd, quaternion_from_ned_frd
+from ..streams import CHANNELS, Stream, Streams, body_to_world, from_ned_frd, quaternion_from_ned_frd, rate_hz
 from . import ULOG_MAGIC, require
 from .streammap import StreamMap, resolve
 
@@ -188,10 +188,9 @@ def _found(log) -> tuple[tuple[str, int, float], ...]:
     """(topic, samples, rate Hz) of every topic with samples; instances above 0 as topic[i]."""
     found = []
     for data in log.data_list:
-        steps = np.diff(data.data["timestamp"].astype(np.float64)) * 1e-6
-        median = float(np.median(steps)) if steps.size else 0.0
+        t = data.data["timestamp"].astype(np.float64) * 1e-6
         name = f"{data.name}[{data.multi_id}]" if data.multi_id else data.name
-        found.append((name, len(steps) + 1, 1.0 / median if median > 0 else float("nan")))
+        found.append((name, len(t), rate_hz(t)))
     return tuple(found)
 
 
@@ -322,19 +321,8 @@ def _velocity(data, source, stream_map, where) -> tuple[Stream, str | None]:
     values = stream.values.copy()
     inside = frame == body
     if inside.any():
-        values[inside] = _to_world(_attitude(data, source, stream_map, where)[0].values[inside], values[inside])
+        values[inside] = body_to_world(_attitude(data, source, stream_map, where)[0].values[inside], values[inside])
     return Stream(stream.name + (" (body FRD turned to the world)" if inside.any() else ""), stream.t, values), note
-
-
-def _to_world(quat_xyzw: np.ndarray, vectors: np.ndarray) -> np.ndarray:
-    """[N, 3] body vectors turned to the world by [N, 4] x y z w quaternions; NaN where q is."""
-    from scipy.spatial.transform import Rotation
-
-    ok = np.isfinite(quat_xyzw).all(axis=1) & (np.linalg.norm(np.nan_to_num(quat_xyzw), axis=1) > 0)
-    out = np.full(vectors.shape, np.nan)
-    if ok.any():
-        out[ok] = Rotation.from_quat(quat_xyzw[ok]).apply(vectors[ok])
-    return out
 
 
 def _commands(data, source, stream_map, where) -> tuple[Stream, str | None]:
