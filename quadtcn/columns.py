@@ -130,19 +130,21 @@ def column_map_from_dict(data: Mapping, name: str) -> ColumnMap:
     if unknown:
         raise ConfigError(f"{name}: unknown section(s) {', '.join(unknown)} (allowed: {', '.join(_SECTIONS)})")
     section = {key: _table(data, key, name) for key in _SECTIONS}
-    attitude = _choice(section["attitude"].get("kind", "euler"), ("euler", "quaternion"), name, "attitude.kind")
+    attitude = choice_field(section["attitude"].get("kind", "euler"), ("euler", "quaternion"), name, "attitude.kind")
     columns = _columns(section["columns"], attitude, name)
     quaternion, order = (), "scalar_last"
     if attitude == "quaternion":
         quaternion = _names(section["attitude"].get("columns"), 4, name, "attitude.columns")
-        order = _choice(section["attitude"].get("order", "scalar_last"), _ORDERS, name, "attitude.order")
+        order = choice_field(section["attitude"].get("order", "scalar_last"), _ORDERS, name, "attitude.order")
     frames = section["frames"]
-    lo, hi = _range(section["commands"].get("range", [-math.inf, math.inf]), name)
+    lo, hi = range_field(section["commands"].get("range", [-math.inf, math.inf]), name, "commands.range")
     inspect = section["inspect"]
     inspect_quaternion = ()
     if "quaternion" in inspect:
         inspect_quaternion = _names(inspect["quaternion"], 4, name, "inspect.quaternion")
-        if _choice(inspect.get("quaternion_order", "scalar_last"), _ORDERS, name, "inspect.quaternion_order") == "scalar_first":
+        inspect_order = choice_field(inspect.get("quaternion_order", "scalar_last"), _ORDERS, name,
+                                     "inspect.quaternion_order")
+        if inspect_order == "scalar_first":
             inspect_quaternion = inspect_quaternion[1:] + inspect_quaternion[:1]
     rates = inspect.get("rates", {})
     if not isinstance(rates, dict):
@@ -154,10 +156,10 @@ def column_map_from_dict(data: Mapping, name: str) -> ColumnMap:
         attitude=attitude,
         quaternion=quaternion,
         quaternion_order=order,
-        body_rate_frame=_choice(frames.get("body_rate", "body"), ("body", "world"), name, "frames.body_rate"),
-        velocity_frame=_choice(frames.get("velocity", "world"), ("world", "body"), name, "frames.velocity"),
+        body_rate_frame=choice_field(frames.get("body_rate", "body"), ("body", "world"), name, "frames.body_rate"),
+        velocity_frame=choice_field(frames.get("velocity", "world"), ("world", "body"), name, "frames.velocity"),
         command_range=(lo, hi),
-        trim_idle=_bool(section["commands"].get("trim_idle", False), name, "commands.trim_idle"),
+        trim_idle=bool_field(section["commands"].get("trim_idle", False), name, "commands.trim_idle"),
         gap_tolerance=_positive(section["time"].get("gap_tolerance", 0.25), name, "time.gap_tolerance"),
         inspect_quaternion=inspect_quaternion,
         inspect_rates={k: _names(v, 3, name, f"inspect.rates.{k}") for k, v in rates.items()},
@@ -265,7 +267,7 @@ def _factors(units: dict, scale: dict, attitude: str, name: str) -> dict[str, fl
     for channel, group in _GROUP_OF.items():
         unit = units.get(channel, units.get(group, next(iter(UNITS[group]))))
         field = f"units.{channel if channel in units else group}"
-        factors[channel] = UNITS[group][_choice(unit, tuple(UNITS[group]), name, field)]
+        factors[channel] = UNITS[group][choice_field(unit, tuple(UNITS[group]), name, field)]
         if attitude == "quaternion" and group == "angles":
             factors[channel] = 1.0
     for channel, value in scale.items():
@@ -277,9 +279,10 @@ def _factors(units: dict, scale: dict, attitude: str, name: str) -> dict[str, fl
     return factors
 
 
-def _choice(value, allowed: tuple[str, ...], name: str, field: str) -> str:
+def choice_field(value, allowed: tuple[str, ...], name: str, field: str) -> str:
+    """A map file's field that must be one of ``allowed``."""
     if value not in allowed:
-        raise ConfigError(f"{name}: {field} = {value!r} is not allowed (allowed: {', '.join(allowed)})")
+        raise ConfigError(f"{name}: {field} must be one of {', '.join(allowed)} (it says {field} = {value!r})")
     return value
 
 
@@ -289,15 +292,17 @@ def _names(value, count: int, name: str, field: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _range(value, name: str) -> tuple[float, float]:
-    ok = isinstance(value, list) and len(value) == 2 and all(
+def range_field(value, name: str, field: str) -> tuple[float, float]:
+    """A map file's [low, high] field (``name``: the file, ``field``: where in it) as two floats."""
+    ok = isinstance(value, (list, tuple)) and len(value) == 2 and all(
         isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
     if not ok or not value[0] < value[1]:
-        raise ConfigError(f"{name}: commands.range must be [lo, hi] with lo < hi, got {value!r}")
+        raise ConfigError(f"{name}: {field} must be [low, high] numbers with low < high, got {value!r}")
     return float(value[0]), float(value[1])
 
 
-def _bool(value, name: str, field: str) -> bool:
+def bool_field(value, name: str, field: str) -> bool:
+    """A map file's true / false field."""
     if not isinstance(value, bool):
         raise ConfigError(f"{name}: {field} must be true or false, got {value!r}")
     return value

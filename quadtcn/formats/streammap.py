@@ -31,6 +31,7 @@ import tomllib
 from pathlib import Path
 from typing import Mapping
 
+from ..columns import bool_field, choice_field, range_field
 from ..errors import ConfigError
 from ..streams import CHANNELS, GAP_FACTOR
 
@@ -106,11 +107,11 @@ def from_dict(data: Mapping, name: str, base: StreamMap) -> StreamMap:
     frames, commands, time = data.get("frames", {}), data.get("commands", {}), data.get("time", {})
     return dataclasses.replace(
         base, name=name, streams=streams,
-        world=_choice(frames.get("world", base.world), WORLDS, name, "[frames] world"),
-        command_range=_range(commands.get("range", base.command_range), name),
-        trim_idle=_bool(commands.get("trim_idle", base.trim_idle), name, "[commands] trim_idle"),
+        world=choice_field(frames.get("world", base.world), WORLDS, name, "[frames] world"),
+        command_range=range_field(commands.get("range", base.command_range), name, "[commands] range"),
+        trim_idle=bool_field(commands.get("trim_idle", base.trim_idle), name, "[commands] trim_idle"),
         motors=_motors(commands.get("motors", base.motors), name),
-        clock=_choice(time.get("clock", base.clock), CLOCKS, name, "[time] clock"),
+        clock=choice_field(time.get("clock", base.clock), CLOCKS, name, "[time] clock"),
         max_gap_factor=_gap(time.get("max_gap_factor", base.max_gap_factor), name),
         formats=_formats(data.get("format", list(base.formats)), name),
     )
@@ -132,26 +133,6 @@ def resolve(value, base: StreamMap) -> StreamMap:
     if isinstance(value, StreamMap):
         return value
     return read_stream_map(value, base)
-
-
-def _choice(value, allowed: tuple[str, ...], name: str, field: str) -> str:
-    if value not in allowed:
-        raise ConfigError(f"{name}: {field} must be one of {', '.join(allowed)}, got {value!r}")
-    return value
-
-
-def _range(value, name: str) -> tuple[float, float]:
-    ok = isinstance(value, (list, tuple)) and len(value) == 2 and all(
-        isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-    if not ok or not value[0] < value[1]:
-        raise ConfigError(f"{name}: [commands] range must be [low, high] numbers with low < high, got {value!r}")
-    return float(value[0]), float(value[1])
-
-
-def _bool(value, name: str, field: str) -> bool:
-    if not isinstance(value, bool):
-        raise ConfigError(f"{name}: {field} must be true or false, got {value!r}")
-    return value
 
 
 def _motors(value, name: str) -> tuple[int, ...]:
