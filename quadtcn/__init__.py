@@ -17,6 +17,7 @@ orbax and diffrax load only with the functions that need them. Every module of t
 attribute too, imported on first use (``quadtcn.physics``, ``quadtcn.models``, ``quadtcn.train`` ...).
 """
 
+import functools
 import importlib
 
 __version__ = "0.2.0"
@@ -52,11 +53,13 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'quadtcn' has no attribute {name!r}")
 
 
-def _modules() -> set[str]:
-    """The package's modules and subpackages (``quadtcn.models``, ``quadtcn.formats`` ...), by name."""
+@functools.cache
+def _modules() -> frozenset[str]:
+    """The package's modules and subpackages (``quadtcn.models``, ``quadtcn.formats`` ...), by name;
+    listed once, not on every attribute lookup that misses."""
     import pkgutil
 
-    return {info.name for info in pkgutil.iter_modules(__path__) if not info.name.startswith("_")}
+    return frozenset(info.name for info in pkgutil.iter_modules(__path__) if not info.name.startswith("_"))
 
 
 def __dir__():
