@@ -18,7 +18,6 @@ import sys
 from pathlib import Path
 
 from quadtcn import metrics
-from quadtcn.evaluate import ratio_to
 
 from . import seeds
 from .readme_block import headline, splice
@@ -33,11 +32,13 @@ def hold_checks(record: dict) -> list[str]:
     if "hold" not in models:
         return []
     dt, hold = record["dataset"]["dt"], models["hold"]
-    head = ["model"] + [f"{label} / hold" for label in ratio_to(hold, hold, dt=dt, seconds=seeds.CHECK_SECONDS)]
+    future = len(hold["mse_velocity"])
+    steps = metrics.horizon_steps(dt, seeds.CHECK_SECONDS, future)
+    head = ["model"] + [f"{q} {(k + 1) * dt:.2f} s / hold" for k in steps for q in ("vel", "rate")]
     lines = ["| " + " | ".join(head + ["max over steps / hold", "finite"]) + " |", "|" + "---|" * (len(head) + 2)]
     for name, m in models.items():
         ratios = {q: [a / b for a, b in zip(m[f"mse_{q}"], hold[f"mse_{q}"])] for q in ("velocity", "body_rate")}
-        cells = [f"{v:.3g}" for v in ratio_to(m, hold, dt=dt, seconds=seeds.CHECK_SECONDS).values()]
+        cells = [f"{ratios[q][k]:.3g}" for k in steps for q in ("velocity", "body_rate")]
         worst = max(max(r) for r in ratios.values())
         finite = all(math.isfinite(x) for q in ("velocity", "body_rate") for x in m[f"mse_{q}"])
         lines.append("| " + " | ".join([name, *cells, f"{worst:.3g}", "yes" if finite else "**no**"]) + " |")
