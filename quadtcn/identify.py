@@ -234,9 +234,10 @@ def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int
     their mean (``thrust_coeffs``), so it integrates exactly as the trained model does.
     """
     from . import models, train
+    from .models.common import PhysicsPrior
     from .models.reference import PhysicsConfig
 
-    config = PhysicsConfig(vehicle=start, dt_s=dt)
+    config = PhysicsConfig(PhysicsPrior(vehicle=start, dt_s=dt))
     train_config = train.TrainConfig(steps=steps, batch_size=batch_size, learning_rate=learning_rate,
                                      schedule="cosine", loss="l1", patience=None, seed=seed)
     result = train.fit(models.build("physics_sysid", config), None, data, train_config, [seed], out_dir=out_dir,

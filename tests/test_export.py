@@ -18,8 +18,9 @@ def data():
     return tiny_fit_data(P, F)
 
 
-def saved(tmp_path, data, name: str, members: int = 1, **config_overrides):
+def saved(tmp_path, data, name: str, members: int = 1, tcn=None, **config_overrides):
     config = dataclasses.replace(models.default_config(name, size="tiny"), **config_overrides)
+    config = models.with_tcn(config, **tcn) if tcn else config
     model = models.build(name, config)
     example = windows.gather(data.train, np.arange(4))
     stacked = ensemble.stack([model.init(jax.random.PRNGKey(s), example, norm=data.norm) for s in range(members)])
@@ -65,7 +66,7 @@ def test_physics_exports_and_wrong_shapes_are_refused(tmp_path, data):
 
 
 def test_tcn_hybrid_gets_the_jax_artifact_and_a_reason_for_no_onnx(tmp_path, data):
-    path = saved(tmp_path, data, "motor_hybrid", blocks=1, dilations=(1,), kernel_size=2)
+    path = saved(tmp_path, data, "motor_hybrid", tcn=dict(widths=(1,), dilations=(1,), kernel_size=2))
     result = export.export(path, tmp_path / "out", batch=B)
     batch, inputs = arrays(data)
     mean, _ = export.load_jax(tmp_path / "out")(*inputs)

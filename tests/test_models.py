@@ -14,8 +14,12 @@ from quadtcn.vehicles import PELICAN
 from quadtcn import physics
 from quadtcn.errors import ConfigError, DataError
 from quadtcn import io, vehicles
+from quadtcn.tcn import TCNConfig
 from quadtcn.models import (MODEL_NAMES, PhysicsPrior, build, config_from_dict, config_to_dict, default_config, end2end,
-                            hybrid, param_count, vehicle_of, with_dt, with_physics, with_vehicle)
+                            hybrid, param_count, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle)
+
+TCN_FIELDS = {f.name for f in dataclasses.fields(TCNConfig)}
+PRIOR_FIELDS = {f.name for f in dataclasses.fields(PhysicsPrior)}
 
 # Unmodelled acceleration of the "true" vehicle (angular rad/s^2, linear m/s^2).
 TRUE_ACCEL_ERROR = np.array([0.8, -0.5, 0.3, 0.6, -0.4, 0.3], np.float32)
@@ -71,9 +75,11 @@ def tiny(name, **overrides):
     Euler steps here (smaller programs; RK4 is checked against physics.rollout)."""
     config = default_config(name, "tiny")
     if vehicle_of(config) is not None:
-        config = with_physics(config, solver="euler")
-    if hasattr(config, "dilations"):  # two convolutions per block keep the compiled programs small
-        overrides = {"dilations": (1, 2), "kernel_size": 3, **overrides}
+        prior = {k: overrides.pop(k) for k in list(overrides) if k in PRIOR_FIELDS}
+        config = with_physics(config, **{"solver": "euler", **prior})
+    if hasattr(config, "tcn"):  # two convolutions per block keep the compiled programs small
+        trunk = {k: overrides.pop(k) for k in list(overrides) if k in TCN_FIELDS}
+        config = with_tcn(config, **{"dilations": (1, 2), "kernel_size": 3, **trunk})
     return dataclasses.replace(config, **overrides)
 
 
@@ -100,7 +106,7 @@ def test_vmapped_init_and_apply_shapes(name, batch):
 @pytest.mark.parametrize("size", ["5", "8", "10", "12"])
 def test_table2_parameter_counts(size):
     config = default_config("end2end_tcn", size)
-    assert len(config.widths) == int(size)
+    assert len(config.tcn.widths) == int(size)
     count = end2end.param_count(config)  # from the shapes: nothing allocated
     assert abs(count / end2end.PAPER_PARAMS[size] - 1) < 0.05
 
@@ -289,7 +295,7 @@ def test_complete_configs_name_the_missing_field():
     cases = [("end2end_tcn", ("linear_head",), "lacks End2EndConfig field.s. linear_head"),
              ("lstm_hybrid", ("frame",), "lacks LSTMConfig field.s. frame"),
              ("motor_hybrid", ("physics", "dt_s"), r"motor_hybrid config: physics: lacks PhysicsPrior field.s. dt_s"),
-             ("physics", ("solver",), "lacks PhysicsConfig field.s. solver")]
+             ("physics", ("physics", "solver"), "lacks PhysicsPrior field.s. solver")]
     for name, path, message in cases:
         data = config_to_dict(default_config(name, "tiny"))
         assert config_from_dict(name, data, complete=True) == default_config(name, "tiny")
@@ -351,7 +357,7 @@ def test_registry_errors():
     with pytest.raises(ConfigError, match="train_mode"):
         hybrid.HybridConfig(train_mode="both")
     with pytest.raises(ConfigError, match="sg_join"):
-        end2end.End2EndConfig(widths=(4, 4), sg=True, sg_join=2)
+        end2end.End2EndConfig(tcn=TCNConfig(widths=(4, 4)), sg=True, sg_join=2)
     for retired in ("blend", "residual", "integrated"):
         with pytest.raises(ConfigError, match="anchor_form"):
             end2end.End2EndConfig(anchor_form=retired)
@@ -364,3 +370,25 @@ def test_registry_errors():
         default_config("end2end_tcn", "huge")
     with pytest.raises(DataError, match="inputs"):
         build("end2end_tcn", tiny("end2end_tcn")).apply({}, {"future_commands": np.zeros((1, 2, 4))})
+
+
+def test_configs_saved_flat_by_earlier_versions_read_as_composed():
+    """Saved models and checkpoints from before the configs held a TCNConfig and a PhysicsPrior
+    kept their fields flat (these dicts are such saves); they read as the same networks, with
+    the fields those versions never set (batch-norm momentum, correction scales) at their defaults."""
+    trunk = {"kernel_size": 5, "dilations": [1, 2, 4, 8], "batch_norm": True, "dropout": 0.0, "skip_every": 2}
+    e2e = {"widths": [8, 8], **trunk, "sg": False, "sg_join": 0, "anchored": True, "anchor_form": "learned_gain",
+           "anchor_ramp_steps": 10, "frame": "heading", "linear_head": True}
+    assert config_from_dict("end2end_tcn", e2e, complete=True) == default_config("end2end_tcn", "tiny")
+    prior = config_to_dict(PhysicsPrior(dt_s=0.02))
+    motor = {"target_params": 3270, "blocks": 2, "widths": [], **trunk, "train_mode": "single_step",
+             "physics": prior, "frame": "world"}
+    read = config_from_dict("motor_hybrid", motor, complete=True)
+    assert hybrid.component_widths(read, "motor", "motor") == hybrid.component_widths(
+        with_dt(default_config("motor_hybrid", "tiny"), 0.02), "motor", "motor")
+    explicit = config_from_dict("motor_hybrid", {**motor, "widths": [3, 5]}, complete=True)
+    assert hybrid.component_widths(explicit, "motor", "motor") == (3, 5)
+    flat = {k: prior[k] for k in ("vehicle", "dt_s", "solver", "substeps")}
+    assert config_from_dict("physics", flat, complete=True) == default_config("physics", dt_s=0.02)
+    with pytest.raises(ConfigError, match="lacks PhysicsPrior field.s. substeps"):
+        config_from_dict("physics", {k: v for k, v in flat.items() if k != "substeps"}, complete=True)

@@ -64,7 +64,7 @@ def test_selection_scores_the_start_and_keeps_it_when_training_makes_validation_
                                                                         learning_rate=1.0), seeds=[0, 1])
     # the start is scored with the tables' error: the untrained hybrid is its physics, so its free
     # 6-step rollout over every validation window, squared and scaled by the training std
-    physics = build("physics", dataclasses.replace(euler("physics"), vehicle=config.physics.vehicle))
+    physics = build("physics", with_vehicle(euler("physics"), config.physics.vehicle))
     everything = windows.gather(data.val, np.arange(len(data.val)))
     pred = jax.jit(physics.predict)(physics.init(jax.random.PRNGKey(0), everything), everything)
     expected = np.mean(((np.asarray(pred) - everything["targets"]) / data.norm["target_std"]) ** 2)

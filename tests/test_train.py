@@ -16,7 +16,8 @@ from conftest import build_flight
 from quadtcn import ensemble, io, recipes, train, windows
 from quadtcn.train import loop
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
-from quadtcn.models import end2end
+from quadtcn.models import end2end, with_tcn
+from quadtcn.tcn import TCNConfig
 from quadtcn.models.base import Model
 
 P, F = 6, 4
@@ -283,7 +284,7 @@ def test_model_without_params_is_returned_untrained(data):
     assert result.variables["consts"]["norm"]["target_std"].shape == (2, 6)
 
 
-REAL_TCN = end2end.sized_config("tiny", dropout=0.1)
+REAL_TCN = with_tcn(end2end.sized_config("tiny"), dropout=0.1)
 REAL_OPTIONS = train.TrainConfig(**dict(FAST, epochs=2, max_steps_per_epoch=3, checkpoint_every=2))
 
 
@@ -497,7 +498,7 @@ def test_a_checkpoint_from_before_a_renamed_option_still_resumes(tmp_path):
     from quadtcn.models import build
     from quadtcn.train import checkpoint
 
-    model = build("end2end_tcn", end2end.End2EndConfig(widths=(4,), dilations=(1,)))
+    model = build("end2end_tcn", end2end.End2EndConfig(tcn=TCNConfig(widths=(4,), dilations=(1,))))
     ident = checkpoint.identity(model, train.TrainConfig(steps=2), [0], 1, 10)
     old = dict(ident, config=dict(ident["config"], anchor_form="learned_gain"))
     mgr = ocp.CheckpointManager(tmp_path)

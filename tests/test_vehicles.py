@@ -79,7 +79,7 @@ def test_actuator_thrusts_delay_and_lag():
 def test_physics_model_integrates_the_configured_vehicle():
     cf = vehicles.preset("crazyflie")
     config = models.default_config("physics", dt_s=0.01, vehicle="crazyflie")
-    assert config.vehicle == cf
+    assert config.physics.vehicle == cf
     model = models.build("physics", config)
     hover = cf.hover_command()
     batch = {"past_states": jnp.zeros((1, 3, 12)), "past_commands": jnp.full((1, 3, 4), hover),

@@ -64,7 +64,7 @@ def with_prior(setup: common.Setup, names, models_from: Path | None, test_errors
     if models_from is not None or not set(names) & set(workflows.HYBRIDS):
         return setup
     model, variables, _ = predictor_for(setup, "physics_sysid", None, test_errors=test_errors)
-    return setup._replace(prior=identify.vehicle_from_variables(model.config.vehicle, variables, member=0))
+    return setup._replace(prior=identify.vehicle_from_variables(model.config.physics.vehicle, variables, member=0))
 
 
 def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, seed: int):

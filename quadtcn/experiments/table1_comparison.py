@@ -48,7 +48,7 @@ def main(argv=None) -> int:
             config = dataclasses.replace(config, frame=args.hybrid_frame)
         outcome = run_model(setup, name, config, train_config)
         if name == "physics_sysid":  # every hybrid after it corrects this fit, and starts as it
-            setup = setup._replace(prior=identify.vehicle_from_variables(config.vehicle, outcome.variables, member=0))
+            setup = setup._replace(prior=identify.vehicle_from_variables(config.physics.vehicle, outcome.variables, member=0))
         if name in names:
             entries[name], outcomes[name] = outcome.entry, outcome
     entries = {name: entries[name] for name in names}  # the table in the order asked for

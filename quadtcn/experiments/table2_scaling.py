@@ -46,7 +46,7 @@ def forward_rate_hz(name: str, config, setup: common.Setup, *, calls: int = 50) 
 def trained_config(size: str, budget: Recipe):
     full = models.default_config("end2end_tcn", size=size)
     d = budget.scaling_width_divisor
-    return dataclasses.replace(full, widths=tuple(max(4, w // d) for w in full.widths))
+    return models.with_tcn(full, widths=tuple(max(4, w // d) for w in full.tcn.widths))
 
 
 def main(argv=None) -> int:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from quadtcn import metrics
+from quadtcn import metrics, models
 
 from . import common, configs
 from .runner import run_model
@@ -33,9 +33,9 @@ WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
 # What every row starts from: the paper's End2End-TCN (quadtcn's additions off).
 PAPER_MODEL = dict(anchored=False, frame="world", linear_head=False)
 ROWS = {
-    "plain": dict(model=dict(batch_norm=False), train=dict(loss="l2")),
+    "plain": dict(model=dict(tcn=dict(batch_norm=False)), train=dict(loss="l2")),
     "bn": dict(model=dict(), train=dict(loss="l2")),
-    "bn_drop": dict(model=dict(dropout=0.2), train=dict(loss="l2")),
+    "bn_drop": dict(model=dict(tcn=dict(dropout=0.2)), train=dict(loss="l2")),
     "bn_sg": dict(model=dict(sg=True), train=dict(loss="l2")),
     "bn_wl2": dict(model=dict(), train=dict(loss="wl2", output_weights=WL2_OUTPUT_WEIGHTS, horizon_weighting="linear")),
     "bn_l1": dict(model=dict(), train=dict(loss="l1")),
@@ -60,13 +60,19 @@ def main(argv=None) -> int:
     entries = {}
     for row in rows:
         change = ROWS[row]
-        model_config = dataclasses.replace(base_model, **{**PAPER_MODEL, **change["model"]})
+        model_config = changed(base_model, {**PAPER_MODEL, **change["model"]})
         train_config = dataclasses.replace(base_train, **change["train"])
         outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
         entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}
     common.write_outputs(setup, common.results_record(setup, "table3_ablation", entries),
                          metrics.markdown_table(entries, dt=setup.dt))
     return 0
+
+
+def changed(config, changes: dict):
+    """``config`` with ``changes``, those under "tcn" made to its TCN trunk."""
+    rest = {k: v for k, v in changes.items() if k != "tcn"}
+    return dataclasses.replace(models.with_tcn(config, **changes.get("tcn", {})), **rest)
 
 
 if __name__ == "__main__":

@@ -4,9 +4,9 @@
     variables = model.init(key, batch, norm=norm)
     pred, _ = model.apply(variables, batch)       # [B, F, 6] SI body_rate, vel
 
-The physics-based configs keep their rigid body in different places (PhysicsConfig's own fields,
-the hybrids' ``physics`` PhysicsPrior); ``vehicle_of``, ``with_vehicle``, ``with_dt`` and
-``with_physics`` read and set it in any of them.
+Configs are composed: a TCN model's ``tcn`` is a ``quadtcn.tcn.TCNConfig``, and every model that
+integrates a rigid body keeps it in ``physics``, a ``PhysicsPrior`` (vehicle, dt_s, solver);
+``vehicle_of``, ``with_vehicle``, ``with_dt`` and ``with_physics`` read and set it, ``with_tcn`` the trunk.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from __future__ import annotations
 from ..errors import ConfigError
 from . import common, end2end, hybrid, lstm, reference
 from .base import Model
-from .common import PhysicsPrior, vehicle_of, with_dt, with_physics, with_vehicle
+from .common import PhysicsPrior, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle
 
 MODEL_NAMES = ("hold", "physics", "physics_sysid", "end2end_tcn", "motor_hybrid", "accel_error_hybrid",
                "combined_hybrid", "lstm_hybrid")
@@ -71,7 +71,7 @@ def _sized_config(name: str, size: str | None):
     if name == "end2end_tcn":
         return e2e
     if name in HYBRID_KINDS:
-        return hybrid.HybridConfig(target_params=end2end.param_count(e2e), blocks=len(e2e.widths))
+        return hybrid.HybridConfig(tcn=e2e.tcn, target_params=end2end.param_count(e2e))
     return lstm.LSTMConfig(**LSTM_SIZES.get(size, {}))
 
 
@@ -121,4 +121,4 @@ def param_count(name: str, config=None) -> int:
 
 
 __all__ = ["MODEL_NAMES", "SIZES", "Model", "PhysicsPrior", "build", "default_config", "config_from_dict",
-           "config_to_dict", "param_count", "vehicle_of", "with_dt", "with_physics", "with_vehicle"]
+           "config_to_dict", "param_count", "vehicle_of", "with_dt", "with_physics", "with_tcn", "with_vehicle"]

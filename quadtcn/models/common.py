@@ -152,35 +152,52 @@ class PhysicsPrior:
         check_integration("PhysicsPrior", self.solver, self.substeps, self.dt_s)
 
 
-def check_prior(config, where: str) -> None:
-    """Raise ConfigError unless ``config.physics`` is a PhysicsPrior."""
-    if not isinstance(config.physics, PhysicsPrior):
-        raise ConfigError(f"{where}.physics: expected a PhysicsPrior, got {type(config.physics).__name__}")
+def check_type(value, kind: type, field: str) -> None:
+    """ConfigError unless ``value`` is a ``kind`` (a nested config given as something else)."""
+    if not isinstance(value, kind):
+        raise ConfigError(f"{field}: expected a {kind.__name__}, got {type(value).__name__}")
 
 
-def _integrated(config):
-    """The dataclass holding ``config``'s vehicle and dt_s: its ``physics`` prior, itself, or None."""
-    holder = config.physics if isinstance(getattr(config, "physics", None), PhysicsPrior) else config
-    return holder if hasattr(holder, "vehicle") and hasattr(holder, "dt_s") else None
+def nest_fields(data: dict, field: str, kind: type, uncopied: tuple[str, ...]) -> dict:
+    """``data`` (a saved config dict) with the fields of ``kind`` found at its top level moved into
+    ``data[field]``: how configs that once copied some of a nested config's fields are read now.
+    The ``uncopied`` fields take ``kind``'s defaults, which is what those versions built with."""
+    names = {f.name for f in dataclasses.fields(kind)}
+    flat = {k: v for k, v in data.items() if k in names}
+    if not flat:
+        return data
+    defaults = {f.name: io.to_jsonable(f.default) for f in dataclasses.fields(kind) if f.name in uncopied}
+    rest = {k: v for k, v in data.items() if k not in names}
+    return {**rest, field: {**defaults, **flat}}
 
 
 def vehicle_of(config) -> vehicles.Vehicle | None:
-    """The vehicle a model config integrates (``physics.vehicle`` or ``vehicle``); None if none."""
-    holder = _integrated(config)
-    return holder.vehicle if holder is not None else None
+    """The vehicle a model config integrates (its ``physics`` prior's); None for a model without one."""
+    prior = getattr(config, "physics", None)
+    return prior.vehicle if isinstance(prior, PhysicsPrior) else None
 
 
 def with_physics(config, **changes):
-    """``config`` with fields of its rigid-body settings (vehicle, dt_s, solver, substeps and, for
-    the hybrids, the correction scales) replaced, wherever the config keeps them."""
-    holder = _integrated(config)
-    if holder is None:
+    """``config`` with fields of its ``physics`` prior (vehicle, dt_s, solver, substeps, the
+    correction scales) replaced."""
+    if vehicle_of(config) is None:
         raise ConfigError(f"{type(config).__name__} integrates no rigid body; cannot set {', '.join(changes)}")
     try:
-        changed = dataclasses.replace(holder, **changes)
+        return dataclasses.replace(config, physics=dataclasses.replace(config.physics, **changes))
     except TypeError as err:
-        raise ConfigError(f"{type(holder).__name__}: {err}") from None
-    return changed if holder is config else dataclasses.replace(config, physics=changed)
+        raise ConfigError(f"PhysicsPrior: {err}") from None
+
+
+def with_tcn(config, **changes):
+    """``config`` with fields of its TCN trunk (``tcn``: widths, kernel_size, dilations, batch_norm,
+    dropout ...) replaced."""
+    trunk = getattr(config, "tcn", None)
+    if trunk is None:
+        raise ConfigError(f"{type(config).__name__} has no TCN; cannot set {', '.join(changes)}")
+    try:
+        return dataclasses.replace(config, tcn=dataclasses.replace(trunk, **changes))
+    except TypeError as err:
+        raise ConfigError(f"TCNConfig: {err}") from None
 
 
 def with_vehicle(config, vehicle):
@@ -214,6 +231,8 @@ def config_from_dict(cls, data: dict, *, where: str = "config", complete: bool =
         return data
     if not isinstance(data, dict):
         raise ConfigError(f"{where}: expected a dict for {cls.__name__}, got {type(data).__name__}")
+    if hasattr(cls, "upgrade"):  # a layout an earlier version saved
+        data = cls.upgrade(data)
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown:

@@ -13,7 +13,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from .. import tcn, windows
+from .. import windows
+from ..tcn import TCN, TCNConfig
 from ..errors import ConfigError
 from . import common, frames
 from .base import Model
@@ -29,18 +30,9 @@ ANCHOR_FORMS_RENAMED = {"learned": "ramp", "learned_gain": "ramp_gain"}
 class End2EndConfig:
     """End2End-TCN hyper-parameters."""
 
-    # Output channels of each TCN block (Table II's "layers" = number of blocks).
-    widths: tuple[int, ...] = (86,) * 8
-    # Taps per causal convolution.
-    kernel_size: int = 5
-    # Dilations of the convolutions inside each block.
-    dilations: tuple[int, ...] = (1, 2, 4, 8)
-    # Batch norm between blocks (False = ablation "plain").
-    batch_norm: bool = True
-    # Dropout after each block in training (ablation "Drop"); 0 disables.
-    dropout: float = 0.0
-    # Extra skip connection on every skip_every-th block (authors' design); 0 disables.
-    skip_every: int = 2
+    # The TCN trunk: block widths (Table II's "layers" = blocks), taps, dilations, batch norm
+    # between blocks (False: the ablation's "plain"), dropout (the ablation's "Drop"), skips.
+    tcn: TCNConfig = TCNConfig(widths=(86,) * 8)
     # Shortened gradient path: future commands join at block ``sg_join`` instead of the input.
     sg: bool = False
     # Block index where future commands join when sg (0 = the middle block, len(widths) // 2).
@@ -79,21 +71,20 @@ class End2EndConfig:
         common.check_choice(self.frame, frames.FRAMES, "End2EndConfig.frame")
         if self.anchor_ramp_steps < 1:
             raise ConfigError(f"End2EndConfig.anchor_ramp_steps: must be >= 1, got {self.anchor_ramp_steps}")
-        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
-        object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
+        common.check_type(self.tcn, TCNConfig, "End2EndConfig.tcn")
         if self.sg:
-            join = self.join_block
-            if not 1 <= join < len(self.widths):
-                raise ConfigError(f"End2EndConfig.sg_join: must be in 1..{len(self.widths) - 1} "
-                                  f"for {len(self.widths)} blocks, got {join}")
+            join, blocks = self.join_block, len(self.tcn.widths)
+            if not 1 <= join < blocks:
+                raise ConfigError(f"End2EndConfig.sg_join: must be in 1..{blocks - 1} for {blocks} blocks, got {join}")
 
     @property
     def join_block(self) -> int:
-        return self.sg_join or len(self.widths) // 2
+        return self.sg_join or len(self.tcn.widths) // 2
 
-    def tcn_config(self, widths) -> tcn.TCNConfig:
-        return tcn.TCNConfig(widths=tuple(widths), kernel_size=self.kernel_size, dilations=self.dilations,
-                             batch_norm=self.batch_norm, dropout=self.dropout, skip_every=self.skip_every)
+    @classmethod
+    def upgrade(cls, data: dict) -> dict:
+        """A saved config as this version reads it: the TCN's fields, once kept flat here, nested in ``tcn``."""
+        return common.nest_fields(data, "tcn", TCNConfig, uncopied=("bn_momentum", "bn_epsilon"))
 
 
 # Named sizes. "5" .. "12" follow Table II (blocks, parameter count within 5 %:
@@ -110,19 +101,21 @@ PAPER_PARAMS = {"5": 298_346, "8": 1_166_794, "10": 4_640_266, "12": 18_517_706}
 
 
 def sized_config(size: str = "8", **overrides) -> End2EndConfig:
-    """The End2EndConfig of a named size (``SIZE_WIDTHS``) with field overrides."""
+    """The End2EndConfig of a named size (``SIZE_WIDTHS``) with field overrides (``common.with_tcn``
+    changes its trunk)."""
     if size not in SIZE_WIDTHS:
         raise ConfigError(f"unknown end2end_tcn size '{size}'; allowed: {', '.join(SIZE_WIDTHS)}")
-    return End2EndConfig(**{"widths": SIZE_WIDTHS[size], **overrides})
+    return End2EndConfig(**{"tcn": TCNConfig(widths=SIZE_WIDTHS[size]), **overrides})
 
 
-def networks(config: End2EndConfig) -> tuple[tcn.TCN, ...]:
+def networks(config: End2EndConfig) -> tuple[TCN, ...]:
     """The TCN stages: one full network, or (before join, after join) when sg."""
+    trunk = config.tcn
     if not config.sg:
-        return (tcn.TCN(config.tcn_config(config.widths), IN_DIM, OUT_DIM),)
+        return (TCN(trunk, IN_DIM, OUT_DIM),)
     j = config.join_block
-    first = tcn.TCN(config.tcn_config(config.widths[:j]), IN_DIM)
-    second = tcn.TCN(config.tcn_config(config.widths[j:]), config.widths[j - 1] + 4, OUT_DIM)
+    first = TCN(dataclasses.replace(trunk, widths=trunk.widths[:j]), IN_DIM)
+    second = TCN(dataclasses.replace(trunk, widths=trunk.widths[j:]), trunk.widths[j - 1] + 4, OUT_DIM)
     return first, second
 
 

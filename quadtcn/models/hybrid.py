@@ -36,23 +36,13 @@ COMPONENT_OUT = {"motor": 4, "accel_error": 6}
 class HybridConfig:
     """Hyper-parameters shared by the three TCN hybrids."""
 
-    # Total trainable parameters of the learned component(s); a constant width is chosen to match
-    # (ignored when widths is given). Default: the 8-block End2End-TCN of Table II.
+    # Each TCN component: its blocks (``len(tcn.widths)``), taps, dilations, batch norm, dropout,
+    # skips. With ``target_params`` > 0 the blocks take one constant width chosen so the
+    # components' parameters total ``target_params`` (the listed widths then only count the
+    # blocks); with 0 they are ``tcn.widths`` as given. Default: the budget and 8 blocks of the
+    # Table II End2End-TCN.
+    tcn: tcn.TCNConfig = tcn.TCNConfig(widths=(86,) * 8)
     target_params: int = 1_166_794
-    # Blocks per TCN component when the widths come from target_params.
-    blocks: int = 8
-    # Explicit block widths of each component (overrides target_params); () = derive.
-    widths: tuple[int, ...] = ()
-    # Taps per causal convolution.
-    kernel_size: int = 5
-    # Dilations of the convolutions inside each block.
-    dilations: tuple[int, ...] = (1, 2, 4, 8)
-    # Batch norm between blocks.
-    batch_norm: bool = True
-    # Dropout after each block (full passes in training only); 0 disables.
-    dropout: float = 0.0
-    # Extra skip connection on every skip_every-th block; 0 disables.
-    skip_every: int = 2
     # "single_step": teacher forcing from true states (parallel); "multi_step": through the free rollout.
     train_mode: str = "single_step"
     # The rigid body the components correct, its integration and the scale of their outputs:
@@ -64,17 +54,24 @@ class HybridConfig:
     frame: str = "world"
 
     def __post_init__(self):
-        object.__setattr__(self, "widths", tuple(int(w) for w in self.widths))
         common.check_choice(self.frame, frames.FRAMES, "HybridConfig.frame")
-        object.__setattr__(self, "dilations", tuple(int(d) for d in self.dilations))
         common.check_choice(self.train_mode, TRAIN_MODES, "HybridConfig.train_mode")
-        common.check_prior(self, "HybridConfig")
-        if not self.widths and (self.target_params < 1 or self.blocks < 1):
-            raise ConfigError("HybridConfig: need widths, or target_params >= 1 and blocks >= 1")
+        common.check_type(self.tcn, tcn.TCNConfig, "HybridConfig.tcn")
+        common.check_type(self.physics, common.PhysicsPrior, "HybridConfig.physics")
+        if self.target_params < 0:
+            raise ConfigError(f"HybridConfig.target_params: must be >= 0 (0: tcn.widths as given), got {self.target_params}")
 
-    def tcn_config(self, widths) -> tcn.TCNConfig:
-        return tcn.TCNConfig(widths=tuple(widths), kernel_size=self.kernel_size, dilations=self.dilations,
-                             batch_norm=self.batch_norm, dropout=self.dropout, skip_every=self.skip_every)
+    @classmethod
+    def upgrade(cls, data: dict) -> dict:
+        """A saved config as this version reads it: the TCN's fields, once kept flat here, nested in
+        ``tcn``; explicit ``widths`` (``target_params`` then unused) or ``blocks`` of derived width."""
+        data = dict(data)
+        blocks, widths = data.pop("blocks", None), data.get("widths")
+        if widths:
+            data["target_params"] = 0
+        elif "widths" in data or blocks is not None:
+            data["widths"] = (1,) * int(blocks or 8)  # only counts the blocks: their width is derived
+        return common.nest_fields(data, "tcn", tcn.TCNConfig, uncopied=("bn_momentum", "bn_epsilon"))
 
 
 def component_names(kind: str) -> tuple[str, ...]:
@@ -85,21 +82,22 @@ def component_names(kind: str) -> tuple[str, ...]:
 @functools.lru_cache(maxsize=128)
 def component_widths(config: HybridConfig, kind: str, name: str) -> tuple[int, ...]:
     """Block widths of one component: explicit, or a constant width fitting its share of the budget."""
-    if config.widths:
-        return config.widths
+    blocks = len(config.tcn.widths)
+    if not config.target_params:
+        return config.tcn.widths
     names = component_names(kind)
-    make = lambda n, w: tcn.TCN(config.tcn_config((w,) * config.blocks), IN_DIM, COMPONENT_OUT[n])  # noqa: E731
+    make = lambda n, w: tcn.TCN(dataclasses.replace(config.tcn, widths=(w,) * blocks), IN_DIM, COMPONENT_OUT[n])  # noqa: E731
     if name == names[0]:
         share = config.target_params // len(names)
     else:  # the second component takes what the first left, so the total lands on the target
         first = component_widths(config, kind, names[0])
         share = config.target_params - make(names[0], first[0]).param_count()
     width = tcn.width_for_budget(share, lambda w: make(name, w))
-    return (width,) * config.blocks
+    return (width,) * blocks
 
 
 def networks(config: HybridConfig, kind: str) -> dict[str, tcn.TCN]:
-    return {name: tcn.TCN(config.tcn_config(component_widths(config, kind, name)), IN_DIM,
+    return {name: tcn.TCN(dataclasses.replace(config.tcn, widths=component_widths(config, kind, name)), IN_DIM,
                           COMPONENT_OUT[name], zero_head=True)
             for name in component_names(kind)}
 

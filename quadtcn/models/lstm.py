@@ -51,7 +51,7 @@ class LSTMConfig:
     def __post_init__(self):
         common.check_choice(self.output, tuple(OUTPUTS), "LSTMConfig.output")
         common.check_choice(self.frame, frames.FRAMES, "LSTMConfig.frame")
-        common.check_prior(self, "LSTMConfig")
+        common.check_type(self.physics, common.PhysicsPrior, "LSTMConfig.physics")
         if min(self.hidden, self.context_steps, self.encoder_hidden) < 1:
             raise ConfigError("LSTMConfig: hidden, context_steps and encoder_hidden must be >= 1")
 

@@ -29,20 +29,21 @@ class HoldConfig:
 
 @dataclasses.dataclass(frozen=True)
 class PhysicsConfig:
-    """Options of the physics-based predictors (nominal and system-identified): the rigid-body
-    fields of ``common.PhysicsPrior`` without its correction scales, since nothing is corrected."""
+    """Options of the physics-based predictors (nominal and system-identified)."""
 
-    # The vehicle integrated (physics) or the start of the fit (physics_sysid).
-    vehicle: vehicles.Vehicle = vehicles.PELICAN
-    # Sample interval integrated per step, s (the paper's data: 100 Hz).
-    dt_s: float = 0.01
-    # diffrax solver for one interval (see quadtcn.physics.SOLVERS).
-    solver: str = "rk4"
-    # Fixed solver steps per interval.
-    substeps: int = 1
+    # The vehicle integrated (physics) or the start of the fit (physics_sysid), the sample interval
+    # and its solver; the prior's correction scales go unused: nothing is corrected.
+    physics: common.PhysicsPrior = common.PhysicsPrior()
 
     def __post_init__(self):
-        common.check_integration("PhysicsConfig", self.solver, self.substeps, self.dt_s)
+        common.check_type(self.physics, common.PhysicsPrior, "PhysicsConfig.physics")
+
+    @classmethod
+    def upgrade(cls, data: dict) -> dict:
+        """A saved config as this version reads it: vehicle, dt_s, solver and substeps, once kept
+        flat here, nested in ``physics``."""
+        return common.nest_fields(data, "physics", common.PhysicsPrior,
+                                  uncopied=("thrust_scale_hover", "angular_accel_scale", "linear_accel_scale"))
 
 
 def make_hold(config: HoldConfig | None = None) -> Model:
@@ -64,9 +65,10 @@ def make_hold(config: HoldConfig | None = None) -> Model:
 
 def batched_rollout(physics_params: dict, batch: dict, config: PhysicsConfig) -> jax.Array:
     """[B, F, 6] body_rate, vel of the physics rollout from each window's last state."""
-    thrusts = common.future_thrusts(physics_params, batch, config.vehicle, config.dt_s)
-    one = lambda s, t: physics.rollout_thrusts(physics_params, s, t, config.dt_s,  # noqa: E731
-                                               solver=config.solver, substeps=config.substeps)
+    prior = config.physics
+    thrusts = common.future_thrusts(physics_params, batch, prior.vehicle, prior.dt_s)
+    one = lambda s, t: physics.rollout_thrusts(physics_params, s, t, prior.dt_s,  # noqa: E731
+                                               solver=prior.solver, substeps=prior.substeps)
     return common.state_targets(jax.vmap(one)(batch["last_state"], thrusts))
 
 
@@ -77,7 +79,7 @@ def make_physics(config: PhysicsConfig | None = None) -> Model:
     def init(key, example_batch, *, norm=None):
         del key
         consts = {"norm": common.as_norm(norm, example_batch),
-                  "physics": physics.vehicle_params(config.vehicle)}
+                  "physics": physics.vehicle_params(config.physics.vehicle)}
         return common.make_variables({}, {}, consts)
 
     def apply(variables, batch, *, train=False, rng=None):
@@ -115,13 +117,13 @@ def make_physics_sysid(config: PhysicsConfig | None = None) -> Model:
 
     def init(key, example_batch, *, norm=None):
         del key
-        base = physics.vehicle_params(config.vehicle)
+        base = physics.vehicle_params(config.physics.vehicle)
         # A zero drag cannot grow by a log-scale: start the fit from a small one instead.
         base["k_t"] = jnp.maximum(base["k_t"], 0.01)
         base["k_r"] = jnp.maximum(base["k_r"], 0.01 * jnp.min(base["inertia"]))
         params = {"log_scale": {k: jnp.zeros_like(base[k]) for k in LOG_SCALED},
                   "thrust_offset": {k: jnp.zeros_like(base[k]) for k in THRUST_TERMS}}
-        consts = {"norm": common.as_norm(norm, example_batch), "physics": base, "thrust_scale": thrust_scales(base, config.vehicle)}
+        consts = {"norm": common.as_norm(norm, example_batch), "physics": base, "thrust_scale": thrust_scales(base, config.physics.vehicle)}
         return common.make_variables(params, {}, consts)
 
     def apply(variables, batch, *, train=False, rng=None):
