@@ -3,7 +3,7 @@
     python -m benchmarks.jacobian_rate [--quick] [--json PATH] [--models end2end_tcn@quick,...]
 
 For each model (``name`` or ``name@size``), batch 1: ms per call (median) of the jit-compiled
-prediction [F, 6] from ``windows.make_batch(past_states, past_commands, u)``, of ``jax.jacfwd``
+prediction [F, 6] from ``windowing.make_batch(past_states, past_commands, u)``, of ``jax.jacfwd``
 and of ``jax.jacrev`` of it with respect to u [F, 4] (the full [F, 6, F, 4] Jacobian), and the
 largest difference between the two Jacobians. Weights are the untrained initialisation (speed
 does not depend on them). ``--quick`` times fewer calls.
@@ -22,7 +22,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import common  # noqa: E402
-from quadtcn import windows  # noqa: E402
+from quadtcn import windowing  # noqa: E402
 from quadtcn.models import build, default_config  # noqa: E402
 
 MODELS = ("physics", "end2end_tcn@quick", "end2end_tcn@5", "motor_hybrid@quick", "lstm_hybrid@quick")
@@ -37,7 +37,7 @@ def measure(label: str, *, budget_s: float, past: int, future: int) -> dict:
     xs, us, u = data["past_states"][0], data["past_commands"][0], data["future_commands"][0]
 
     def predict(u):
-        return model.predict(variables, windows.make_batch(xs, us, u))[0]
+        return model.predict(variables, windowing.make_batch(xs, us, u))[0]
 
     fns = {"predict": jax.jit(predict), "jacfwd": jax.jit(jax.jacfwd(predict)), "jacrev": jax.jit(jax.jacrev(predict))}
     row = {"model": label, "name": name, "size": size or None}

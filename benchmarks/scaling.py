@@ -48,11 +48,11 @@ def measure(devices: int, *, size: str, batch_size: int, steps: int, epochs: int
     import jax
 
     from quadtcn import models, train
-    from quadtcn import windows as windows_lib
+    from quadtcn import windowing
 
     flights = _flights(windows)
-    data = train.FitData(windows_lib.make_windows(flights, windows_lib.WindowSpec(common.PAST_STEPS, common.FUTURE_STEPS)),
-                         None, windows_lib.fit_normalization(flights))
+    data = train.FitData(windowing.make_windows(flights, windowing.WindowSpec(common.PAST_STEPS, common.FUTURE_STEPS)),
+                         None, windowing.fit_normalization(flights))
     config = train.TrainConfig(epochs=epochs, batch_size=batch_size, max_steps_per_epoch=steps, patience=None,
                                checkpoint_every=10**9)
     result = train.fit("end2end_tcn", models.default_config("end2end_tcn", size=size), data, config,

@@ -65,7 +65,8 @@ def interrupted(err: KeyboardInterrupt) -> int:
 
 def _by_recipe(field: str) -> str:
     """'quick 5, paper 50, test 1': a recipe field's value in every recipe, for help texts."""
-    return ", ".join(f"{name} {getattr(r, field):g}" for name, r in recipes.RECIPES.items())
+    value = lambda v: f"{v:g}" if isinstance(v, (int, float)) else str(v)  # noqa: E731
+    return ", ".join(f"{name} {value(getattr(r, field))}" for name, r in recipes.RECIPES.items())
 
 
 def _no_progress(parser: argparse.ArgumentParser, what: str) -> None:
@@ -106,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
                    help=f"training settings (quadtcn.recipes; default {default.name}); the flags below override them")
     t.add_argument("--past", default=recipes.PAST, help=f"past window: steps or seconds with an s suffix (default {recipes.PAST})")
     t.add_argument("--future", default=recipes.FUTURE, help=f"horizon: steps or seconds with an s suffix (default {recipes.FUTURE})")
-    t.add_argument("--size", help="End2End-TCN named size (tiny, quick, 5, 8, 10, 12)")
+    t.add_argument("--size", help="named size (tiny, quick, 5, 8, 10, 12): End2End-TCN's, and the TCN hybrids' parameter "
+                   f"budget (default: the recipe's: {_by_recipe('end2end_size')})")
     t.add_argument("--steps", type=int, help="optimiser steps (default: the recipe's: "
                    + ", ".join(f"{n} {r.steps or 'none'}" for n, r in recipes.RECIPES.items()) + ")")
     t.add_argument("--epochs", type=int, help="training epochs instead of steps (default: the recipe's steps, or its "
@@ -262,11 +264,14 @@ def _inspect(args) -> int:
 
 def _identify(args) -> int:
     from . import vehicles
+    from .runspec import RunSpec, SplitSpec
     from .workflows import identify_run
 
-    report = identify_run(args.out, data=args.data, vehicle=args.vehicle, steps=args.steps, past=args.past,
-                          future=args.future, seed=args.seed, split_by=args.split_by, read=read_options(args),
-                          progress=not args.no_progress)
+    split = SplitSpec(seed=args.seed, split_by=args.split_by, train_stride=recipes.DEFAULT.train_stride,
+                      eval_stride=recipes.DEFAULT.test_stride)
+    spec = RunSpec(data=args.data, read=read_options(args), split=split, past=args.past, future=args.future,
+                   vehicle=args.vehicle, seed=args.seed)
+    report = identify_run(spec, args.out, steps=args.steps, progress=not args.no_progress)
     _notes(report.notes)
     fit = report.fit
     print(f"least squares on {fit.samples} samples: R^2 " + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items())
@@ -284,36 +289,44 @@ def _identify(args) -> int:
 
 
 def _train(args) -> int:
-    from . import distributed, workflows
-    from .fitting import TrainConfig
+    from . import distributed, runspec, workflows
 
     info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
-    recipe = recipes.recipe(args.recipe)
-    given = {"epochs": args.epochs, "batch_size": args.batch_size, "learning_rate": args.learning_rate,
-             "steps": args.steps}  # a flag left out keeps the recipe's value
-    train_config = TrainConfig.from_recipe(recipe, seed=args.seed, **{k: v for k, v in given.items() if v is not None})
-    if args.epochs and not args.steps:  # --epochs asks for passes, not the recipe's steps
-        train_config = dataclasses.replace(train_config, steps=None)
-    stride = args.stride or recipe.train_stride
+    spec = train_spec(args)
     lead = info.process_id == 0
-    plan = workflows.plan_training(
-        args.model, data=args.data, past=args.past, future=args.future, size=args.size, train_stride=stride,
-        eval_stride=max(stride, recipe.test_stride), max_train_windows=recipe.max_train_windows,
-        max_val_windows=recipe.max_val_windows, seed=args.seed, split_seed=args.split_seed, skip_bad=args.skip_bad,
-        read=read_options(args), split_by=args.split_by, vehicle=args.vehicle,
-        prior_steps=train_config.steps or recipe.steps or 1000, progress=lead and not args.no_progress)
+    prepared = runspec.prepare(spec)
     if lead:
-        _notes(plan.notes, plan.skipped)
+        _notes(prepared.notes, prepared.dataset.skipped)
     out = Path(args.out)
-    result = workflows.train_model(plan, train_config, out, members=args.seeds, resume=args.resume,
-                                   progress=lead and not args.no_progress, data_parallel=args.data_parallel,
-                                   shard=args.shard)
+    result = workflows.train_run(spec, prepared, out, resume=args.resume, progress=lead and not args.no_progress,
+                                 data_parallel=args.data_parallel, shard=args.shard)
     if lead:
         _notes(result.notes)
-        print(f"trained {args.model} on {len(plan.prepared.train)} windows in {result.train_seconds:.0f} s; "
+        print(f"trained {args.model} on {len(prepared.train)} windows in {result.train_seconds:.0f} s; "
               f"saved to {out / 'model'}")
         print(f"load it with: quadtcn.load({str(out / 'model')!r})")
     return 0
+
+
+def train_spec(args):
+    """The RunSpec of ``quadtcn train``'s flags: the --recipe's, with what the flags give (a flag left
+    out keeps the recipe's value; --epochs without --steps asks for passes, not the recipe's steps)."""
+    from . import runspec, workflows
+
+    recipe = recipes.recipe(args.recipe)
+    given = {"epochs": args.epochs, "batch_size": args.batch_size, "learning_rate": args.learning_rate,
+             "steps": args.steps}
+    train = {k: v for k, v in given.items() if v is not None}
+    if args.epochs and not args.steps:
+        train["steps"] = None
+    stride = args.stride or recipe.train_stride
+    spec = runspec.RunSpec.from_recipe(recipe, split=runspec.SplitSpec(seed=args.split_seed, split_by=args.split_by),
+                                       seed=args.seed, train=train, data=args.data, read=read_options(args),
+                                       skip_bad=args.skip_bad, past=args.past, future=args.future, vehicle=args.vehicle,
+                                       model=args.model, members=args.seeds)
+    split = dataclasses.replace(spec.split, train_stride=stride, eval_stride=max(stride, recipe.test_stride))
+    return dataclasses.replace(spec, split=split, size=args.size or spec.size, prior_steps=spec.train.steps or spec.prior_steps,
+                               identify=workflows.needs_identification(args.model, spec.given_vehicle()))
 
 
 def _evaluate(args) -> int:

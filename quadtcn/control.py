@@ -26,7 +26,7 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import physics, vehicles, windows
+from . import physics, vehicles, windowing
 from .errors import ConfigError
 from .models import end2end
 from .models.base import Model, Variables
@@ -122,7 +122,7 @@ def broadcast_past(model: Model) -> PredictFn:
 
     def predict(variables, past_states, past_commands, future_commands):
         k = future_commands.shape[0]
-        batch = windows.make_batch(jnp.broadcast_to(past_states, (k,) + past_states.shape),
+        batch = windowing.make_batch(jnp.broadcast_to(past_states, (k,) + past_states.shape),
                                    jnp.broadcast_to(past_commands, (k,) + past_commands.shape), future_commands)
         return model.predict(variables, batch), None
 

@@ -3,12 +3,12 @@ against hold-last-state, the bar any model must clear."""
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from . import metrics
-from .windows import Windows, gather
+from .windowing import Windows, gather
 
 PredictFn = Callable[[dict], object]
 
@@ -38,11 +38,49 @@ def predict_windows(predict: PredictFn, windows: Windows, idx: np.ndarray | None
     return pred, target, (np.concatenate(stds) if stds else None)
 
 
-def predict_all(predictor, windows: Windows, *, progress: bool = False):
-    """``predict_windows`` of a ``Predictor`` (its members' mean and spread when it has several), with a
-    progress bar on a terminal when ``progress``."""
-    predict = predictor.predict_with_spread if predictor.members > 1 else predictor.predict
-    return predict_windows(predict, windows, progress=_bar("predict") if progress else None)
+class Scored(NamedTuple):
+    """``score``'s result: the results.json entry and the predictions it was computed from."""
+
+    entry: dict
+    pred: np.ndarray  # [N, F, 6] SI; the members' mean for an ensemble
+    std: np.ndarray | None  # [N, F, 6] the members' spread (calibrated on ``val`` when given); None: one member
+    target: np.ndarray  # [N, F, 6]
+
+
+def score(predict: PredictFn, windows: Windows, *, val: Windows | None = None, batch_size: int = 512,
+          progress: bool = False) -> Scored:
+    """The errors of ``predict`` on ``windows``: the one evaluation path of every model, trained,
+    untrained or loaded.
+
+    ``predict`` maps a batch to [B, F, 6], or to [B, K, F, 6] for K ensemble members
+    (``ensemble.member_predictions``, ``Predictor.predict_members``). With several members the entry
+    also scores each member alone (``member_errors``) and the members' spread; with ``val`` the
+    spread is first scaled to fit the validation windows (``metrics.fit_spread_scale``), the raw
+    spread's coverage and NLL kept as "raw_...". ``progress``: a bar on a terminal.
+    """
+    bar = _bar("predict") if progress else None
+    preds, target, _ = predict_windows(predict, windows, batch_size=batch_size, progress=bar)
+    if preds.ndim == 3 or preds.shape[1] == 1:
+        pred = preds if preds.ndim == 3 else preds[:, 0]
+        return Scored(summarize(pred, target), pred, None, target)
+    pred, std = preds.mean(axis=1), preds.std(axis=1)
+    entry = member_errors(preds, target)
+    if val is not None:
+        val_preds, val_target, _ = predict_windows(predict, val, batch_size=batch_size)
+        scale = metrics.fit_spread_scale(val_preds.mean(axis=1), val_preds.std(axis=1), val_target)
+        entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})
+        entry["spread_scale"] = scale.tolist()
+        std = std * scale[None]
+    entry.update(summarize(pred, target, std))
+    return Scored(entry, pred, std, target)
+
+
+def member_errors(preds: np.ndarray, target: np.ndarray) -> dict:
+    """Every member scored on its own (preds [N, K, F, 6]): {"members_mse_velocity",
+    "members_mse_body_rate": [K][F]}, so a table can give the mean and spread over members as
+    seeds, not only the ensemble mean's error."""
+    per_member = [metrics.mse_per_step(preds[:, k], target) for k in range(preds.shape[1])]
+    return {f"members_mse_{q}": [m[q].tolist() for m in per_member] for q in ("velocity", "body_rate")}
 
 
 def _bar(desc: str):
@@ -75,7 +113,7 @@ def hold_entry(windows: Windows) -> dict:
 
     hold = build("hold")
     variables = hold.init(None, gather(windows, np.arange(1)))
-    return summarize(*predict_windows(lambda batch: hold.predict(variables, batch), windows))
+    return score(lambda batch: hold.predict(variables, batch), windows).entry
 
 
 def ratio_to(entry: dict, reference: dict, *, dt: float, seconds=(0.01, 0.45, 0.90)) -> dict[str, float]:

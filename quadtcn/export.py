@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import io, saving, windows
+from . import io, saving, windowing
 from .errors import ConfigError
 
 JAX_FILE = "predict.jax_export"
@@ -66,7 +66,7 @@ def predict_function(predictor: saving.Predictor) -> Callable:
     model, variables = predictor.model, predictor.variables
 
     def predict(past_states, past_commands, future_commands):
-        batch = windows.make_batch(past_states, past_commands, future_commands)
+        batch = windowing.make_batch(past_states, past_commands, future_commands)
         preds = jax.vmap(lambda v: model.apply(v, batch, train=False)[0])(variables)
         return jnp.mean(preds, axis=0), jnp.std(preds, axis=0)
 

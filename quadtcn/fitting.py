@@ -14,7 +14,7 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from . import recipes
-from . import windows as windows_lib
+from . import windowing
 from .errors import ConfigError
 from .flight import TARGET_DIM
 
@@ -131,8 +131,8 @@ class FitData(NamedTuple):
     """What ``fit`` trains on: train windows, validation windows (None or empty: no validation),
     and the normalisation statistics of ``windows.fit_normalization`` (train flights only)."""
 
-    train: windows_lib.Windows
-    val: windows_lib.Windows | None
+    train: windowing.Windows
+    val: windowing.Windows | None
     norm: dict[str, np.ndarray]
 
 

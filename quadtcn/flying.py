@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import cascade, control, physics, sim, windows
+from . import cascade, control, physics, sim, windowing
 from .flight import Flight
 
 CRASH_DISTANCE_M = 3.0  # a position error beyond this (or the ground, or NaN) ends the flight as a crash
@@ -183,7 +183,7 @@ def prediction_error(model, variables, traces: list[Trace], past: int, future: i
             target.append(t["truth"][t0 + 1:t0 + 1 + future, 9:12])
     if not target:
         return None
-    batch = windows.make_batch(np.stack(past_s), np.stack(past_u), np.stack(future_u))
+    batch = windowing.make_batch(np.stack(past_s), np.stack(past_u), np.stack(future_u))
     pred = jax.jit(jax.vmap(lambda v: model.predict(v, batch)))(variables).mean(axis=0)
     mse = np.mean((np.asarray(pred)[..., 3:6] - np.stack(target)) ** 2, axis=(0, 2))
     return {"prediction_mse_velocity": mse.tolist(), "prediction_windows": len(target)}

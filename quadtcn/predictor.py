@@ -105,6 +105,11 @@ class Predictor:
         self._check_geometry(batch)
         return self._predict(self.variables, batch)
 
+    def predict_members(self, batch: Batch) -> jax.Array:
+        """[B, K, F, 6]: every member's own prediction (``evaluate.score`` scores each and their spread)."""
+        self._check_geometry(batch)
+        return ensemble.member_predictions(self.model, self.variables, batch)
+
     def _check_geometry(self, batch: Batch) -> None:
         """DataError unless each window array is [B, steps, channels] with the P and F the model was
         trained with (where saved)."""

@@ -40,12 +40,12 @@ def build_flight(n: int = 200, dt: float = 0.01, seed: int = 0, name: str = "fli
 def tiny_fit_data(past: int, future: int):
     """FitData of windows (past, future) from two short random flights: train on one, validate on
     the other, normalised by the training flight."""
-    from quadtcn import fitting, windows
+    from quadtcn import fitting, windowing
 
     flights = [build_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((80, 90))]
-    spec = windows.WindowSpec(past, future)
-    return fitting.FitData(windows.make_windows(flights[:1], spec), windows.make_windows(flights[1:], spec),
-                           windows.fit_normalization(flights[:1]))
+    spec = windowing.WindowSpec(past, future)
+    return fitting.FitData(windowing.make_windows(flights[:1], spec), windowing.make_windows(flights[1:], spec),
+                           windowing.fit_normalization(flights[:1]))
 
 
 def shared_sim_cache(tmp_path_factory) -> str:

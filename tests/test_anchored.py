@@ -7,7 +7,7 @@ import numpy as np
 import optax
 import pytest
 
-from quadtcn import models, windows
+from quadtcn import models, windowing
 from quadtcn.errors import ConfigError
 from quadtcn.flight import Flight
 from quadtcn.models.end2end import anchor_ramp
@@ -28,9 +28,9 @@ def _model(anchored, ramp=10, form="ramp"):
 
 @pytest.fixture
 def constant_batch(make_flight):
-    win = windows.make_windows([_constant_flight()], windows.WindowSpec(16, 10))
-    norm = windows.fit_normalization([make_flight(n=200, seed=2)])  # the constant state is off the mean
-    return windows.gather(win, np.arange(len(win))), norm
+    win = windowing.make_windows([_constant_flight()], windowing.WindowSpec(16, 10))
+    norm = windowing.fit_normalization([make_flight(n=200, seed=2)])  # the constant state is off the mean
+    return windowing.gather(win, np.arange(len(win))), norm
 
 
 def test_ramp_weights():

@@ -10,7 +10,7 @@ import pytest
 
 from conftest import build_flight, shared_sim_cache
 from quadtcn.experiments import closed_loop, readme_block, report
-from quadtcn import control, ensemble, models, vehicles, windows
+from quadtcn import control, ensemble, models, vehicles, windowing
 from quadtcn.models.base import Model
 
 DT, F, P = 0.01, 10, 4
@@ -111,18 +111,18 @@ def test_integrate_path_position_and_yaw():
 
 def test_broadcast_past_equals_one_window_per_candidate(quick_compiles):
     flights = [build_flight(60, DT, 0, "f0")]
-    spec = windows.WindowSpec(P, F)
-    w = windows.make_windows(flights, spec)
-    batch = windows.gather(w, np.arange(3))
+    spec = windowing.WindowSpec(P, F)
+    w = windowing.make_windows(flights, spec)
+    batch = windowing.gather(w, np.arange(3))
     model = models.build("end2end_tcn", models.default_config("end2end_tcn", size="tiny"))
-    variables = model.init(jax.random.PRNGKey(0), batch, norm=windows.fit_normalization(flights))
+    variables = model.init(jax.random.PRNGKey(0), batch, norm=windowing.fit_normalization(flights))
     past_s, past_u = batch["past_states"][0], batch["past_commands"][0]
     futures = jnp.asarray(batch["future_commands"])
     mean, spread = control.broadcast_past(model)(variables, past_s, past_u, futures)
     assert spread is None and mean.shape == (3, F, 6)
     predict = jax.jit(model.predict)
     for k in range(3):
-        one = windows.make_batch(past_s, past_u, futures[k])
+        one = windowing.make_batch(past_s, past_u, futures[k])
         np.testing.assert_allclose(mean[k], predict(variables, one)[0], atol=1e-5)
 
 
@@ -151,8 +151,8 @@ def test_shared_past_equals_the_batched_prediction(sg, quick_compiles):
     config = dataclasses.replace(models.default_config("end2end_tcn", size="tiny"), sg=sg, sg_join=1 if sg else 0)
     model = models.build("end2end_tcn", config)
     flights = [build_flight(40, DT, 0, "f0")]
-    batch = windows.gather(windows.make_windows(flights, windows.WindowSpec(P, F)), np.arange(2))
-    variables = random_variables(model.init(jax.random.PRNGKey(0), batch, norm=windows.fit_normalization(flights)))
+    batch = windowing.gather(windowing.make_windows(flights, windowing.WindowSpec(P, F)), np.arange(2))
+    variables = random_variables(model.init(jax.random.PRNGKey(0), batch, norm=windowing.fit_normalization(flights)))
     window = random_window()
     assert control.has_shared_past(model)
     plain, none = jax.jit(control.broadcast_past(model))(variables, *window)
@@ -259,10 +259,10 @@ def test_for_predictor_takes_horizon_dt_and_vehicle_from_the_saved_model(tmp_pat
     from quadtcn import saving, train
 
     flights = [build_flight(60, DT, 0, "f0")]
-    batch = windows.gather(windows.make_windows(flights, windows.WindowSpec(P, F)), np.arange(2))
+    batch = windowing.gather(windowing.make_windows(flights, windowing.WindowSpec(P, F)), np.arange(2))
     config = models.default_config("physics", dt_s=DT)
     model = models.build("physics", config)
-    norm = windows.fit_normalization(flights)
+    norm = windowing.fit_normalization(flights)
     stacked = ensemble.stack([model.init(jax.random.PRNGKey(0), batch, norm=norm)])
     parts = dict(model_name="physics", config=config, variables=stacked, norm=norm, seeds=(0,),
                  train_config=train.TrainConfig(epochs=1), window={"past_steps": P, "future_steps": F, "dt": DT})

@@ -10,7 +10,7 @@ from conftest import shared_sim_cache
 import quadtcn
 from quadtcn import recipes
 from quadtcn.cli import run_main
-from quadtcn.experiments import configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
+from quadtcn.experiments import common, configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
 # Table I end to end: one model per code path (motor_hybrid and accel_error_hybrid are
@@ -118,8 +118,11 @@ def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time(
     assert (quick.steps + 100) * sum(recipes.STEP_SECONDS.values()) > recipes.QUICK_TRAIN_SECONDS  # no slack left
     assert recipes.steps_within(10.0, {"a": 0.5, "b": 0.5}, multiple=5) == 10
     assert recipes.steps_within(0.1, {"a": 1.0}) == 100  # never below one multiple
-    setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, args=SimpleNamespace(seed=0, steps=7))
+    args = common.parser("table1_comparison", "").parse_args(["--budget", "quick", "--steps", "7"])
+    spec = common.run_spec(args, "table1_comparison")
+    setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
     assert configs.for_model("motor_hybrid", setup)[1].steps == 7  # --steps reaches every model
+    assert spec.train == configs.train_config("motor_hybrid", quick, 0, steps=7)
 
 
 def test_table2_scaling(tmp_path, capsys):
@@ -154,17 +157,17 @@ def test_table3_every_row_makes_a_model_and_a_train_config():
 
     import jax
 
-    from quadtcn import models, windows
+    from quadtcn import models, windowing
     from conftest import build_flight
 
     test = recipes.RECIPES["test"]
     base_model, base_train = configs.model_config("end2end_tcn", test, 0.01), configs.train_config("end2end_tcn", test, 0)
     flight = build_flight(60)
-    batch = windows.gather(windows.make_windows([flight], windows.WindowSpec(16, 8, stride=10)), np.arange(3))
-    norm = windows.fit_normalization([flight])
+    batch = windowing.gather(windowing.make_windows([flight], windowing.WindowSpec(16, 8, stride=10)), np.arange(3))
+    norm = windowing.fit_normalization([flight])
     made = set()
     for row, change in table3_ablation.ROWS.items():
-        config = dataclasses.replace(base_model, **{**table3_ablation.PAPER_MODEL, **change["model"]})
+        config = table3_ablation.changed(base_model, {**table3_ablation.PAPER_MODEL, **change["model"]})
         train_config = dataclasses.replace(base_train, **change["train"])
         model = models.build("end2end_tcn", config)  # traced, not compiled: the two trained rows ran the rest
         variables = jax.eval_shape(lambda key, b, m=model: m.init(key, b, norm=norm), jax.random.PRNGKey(0), batch)

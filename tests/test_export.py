@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import tiny_fit_data
-from quadtcn import cli, ensemble, export, models, saving, train, windows
+from quadtcn import cli, ensemble, export, models, saving, train, windowing
 
 P, F, B = 6, 4, 3
 
@@ -22,7 +22,7 @@ def saved(tmp_path, data, name: str, members: int = 1, tcn=None, **config_overri
     config = dataclasses.replace(models.default_config(name, size="tiny"), **config_overrides)
     config = models.with_tcn(config, **tcn) if tcn else config
     model = models.build(name, config)
-    example = windows.gather(data.train, np.arange(4))
+    example = windowing.gather(data.train, np.arange(4))
     stacked = ensemble.stack([model.init(jax.random.PRNGKey(s), example, norm=data.norm) for s in range(members)])
     parts = dict(model_name=name, config=config, variables=stacked, norm=data.norm, seeds=tuple(range(members)),
                  train_config=train.TrainConfig(epochs=1), window={"past_steps": P, "future_steps": F, "dt": 0.01})
@@ -30,7 +30,7 @@ def saved(tmp_path, data, name: str, members: int = 1, tcn=None, **config_overri
 
 
 def arrays(data):
-    batch = windows.gather(data.val, np.arange(B))
+    batch = windowing.gather(data.val, np.arange(B))
     return batch, [np.asarray(batch[k]) for k in export.INPUT_NAMES]
 
 

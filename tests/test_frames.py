@@ -7,14 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadtcn import models, windows
+from quadtcn import models, windowing
 from quadtcn.models import frames
 
 
 def _batch(make_flight, n=6):
     flight = make_flight(n=300, seed=4)
-    win = windows.make_windows([flight], windows.WindowSpec(20, 12, stride=40))
-    return windows.gather(win, np.arange(min(n, len(win)))), windows.fit_normalization([flight])
+    win = windowing.make_windows([flight], windowing.WindowSpec(20, 12, stride=40))
+    return windowing.gather(win, np.arange(min(n, len(win)))), windowing.fit_normalization([flight])
 
 
 def _moved(batch, yaw, shift):

@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from quadtcn import identify, sim, train, vehicles, windows
+from quadtcn import identify, sim, train, vehicles, windowing
 from quadtcn.errors import DataError
 
 # A 250-class quadrotor with ESC pulse-width commands: nothing like the Pelican's 0..200 map.
@@ -70,9 +70,9 @@ def test_a_start_with_the_wrong_motor_order_is_one_line(simulated):
 def test_gradient_refinement_keeps_every_parameter_physical(simulated):
     flights, _ = simulated
     fit = identify.least_squares(flights, QUAD250, 0.01)
-    spec = windows.WindowSpec(16, 20, stride=10)
-    data = train.FitData(windows.make_windows(flights[:5], spec), windows.make_windows(flights[5:], spec),
-                         windows.fit_normalization(flights[:5]))
+    spec = windowing.WindowSpec(16, 20, stride=10)
+    data = train.FitData(windowing.make_windows(flights[:5], spec), windowing.make_windows(flights[5:], spec),
+                         windowing.fit_normalization(flights[:5]))
     refined, result = identify.refine(fit.vehicle, data, dt=0.01, steps=3, batch_size=16)
     assert refined.mass_kg > 0 and min(refined.inertia_kg_m2) > 0 and refined.linear_drag_per_s > 0
     assert "gradient fit" in refined.identified and refined.command_range == fit.vehicle.command_range

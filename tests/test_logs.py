@@ -1,5 +1,5 @@
 """Real logs as they come (quadtcn.logs, quadtcn.columns): NanoBench-layout CSVs built here, column
-maps, segments, cuts, copies, and group splits (quadtcn.windows.group_flights)."""
+maps, segments, cuts, copies, and group splits (quadtcn.windowing.group_flights)."""
 
 import shutil
 
@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from quadtcn import cli, columns, logs, windows, workflows
+from quadtcn import cli, columns, logs, runspec, windowing
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.flight import COLUMNS
 from quadtcn.readers import load_flights
@@ -173,9 +173,9 @@ def test_nothing_usable_names_files_and_reasons(tmp_path):
 def test_one_usable_flight_and_a_short_one_says_which(tmp_path):
     write_log(tmp_path / "long.csv", nanobench_rows(300)[0])
     write_log(tmp_path / "tiny.csv", nanobench_rows(60)[0])
-    dataset = workflows.load_dataset(str(tmp_path))
+    dataset = runspec.load_dataset(str(tmp_path))
     with pytest.raises(DataError) as error:
-        workflows.prepare(dataset, windows.WindowSpec(64, 90))
+        runspec.split_windows(dataset, windowing.WindowSpec(64, 90))
     message = str(error.value)
     assert "\n" not in message and "long" in message and "tiny: left out, 20 samples" in message
 
@@ -186,19 +186,19 @@ def test_one_usable_flight_and_a_short_one_says_which(tmp_path):
 def test_split_by_keeps_repetitions_and_segments_together():
     names = [f"{traj}_rep{k}" for traj in "abcdefghij" for k in (1, 2, 3)] + ["k_rep1_seg1", "k_rep1_seg2"]
     origin = {n: n.replace("_seg1", "").replace("_seg2", "") for n in names}
-    groups = windows.group_flights(names, origin, "_rep[0-9]+")
+    groups = windowing.group_flights(names, origin, "_rep[0-9]+")
     assert groups["a_rep2"] == "a" and groups["k_rep1_seg2"] == "k"
     for seed in range(6):
-        split = windows.split_flights(names, seed=seed, groups=groups)
+        split = windowing.split_flights(names, seed=seed, groups=groups)
         parts = [{groups[n] for n in getattr(split, p)} for p in ("train", "val", "test")]
         assert not (parts[0] & parts[2]) and not (parts[0] & parts[1]) and not (parts[1] & parts[2])
-        assert split == windows.split_flights(names, seed=seed, groups=groups)  # deterministic
-    by_segment = windows.group_flights(names, origin, None)  # no regex: segments still one group
+        assert split == windowing.split_flights(names, seed=seed, groups=groups)  # deterministic
+    by_segment = windowing.group_flights(names, origin, None)  # no regex: segments still one group
     assert by_segment["k_rep1_seg1"] == by_segment["k_rep1_seg2"] == "k_rep1"
-    named = windows.split_flights(names, groups=groups, test_names=["b_rep1", "k"])
+    named = windowing.split_flights(names, groups=groups, test_names=["b_rep1", "k"])
     assert set(named.test) == {"b_rep1", "b_rep2", "b_rep3", "k_rep1_seg1", "k_rep1_seg2"}
     with pytest.raises(ConfigError, match=r"--split-by: '\(' is not a regular expression"):
-        windows.group_flights(names, origin, "(")
+        windowing.group_flights(names, origin, "(")
 
 
 def test_prepare_groups_from_a_folder(tmp_path):
@@ -207,8 +207,8 @@ def test_prepare_groups_from_a_folder(tmp_path):
         if name == "c_rep2":
             table = np.delete(table, [120], axis=0)
         write_log(tmp_path / f"{name}.csv", table)
-    dataset = workflows.load_dataset(str(tmp_path))
-    data = workflows.prepare(dataset, windows.WindowSpec(16, 16), seed=1, split_by="_rep[0-9]+")
+    dataset = runspec.load_dataset(str(tmp_path))
+    data = runspec.split_windows(dataset, windowing.WindowSpec(16, 16), runspec.SplitSpec(seed=1, split_by="_rep[0-9]+"))
     assert data.groups["c_rep2_seg1"] == data.groups["c_rep2_seg2"] == "c"
     parts = [{data.groups[n] for n in getattr(data.split, p)} for p in ("train", "val", "test")]
     assert sorted(map(len, parts)) == [1, 1, 1] and len(set.union(*parts)) == 3
@@ -263,7 +263,7 @@ def test_flags_and_results_record_groups():
     train = cli._parser().parse_args(["train", "--model", "m", "--out", "o", "--split-by", "_r", "--column-map", "m"])
     assert (train.split_by, train.column_map) == ("_r", "m")
     groups = {"a_rep1": "a", "a_rep2": "a", "b_rep1": "b", "c_rep1": "c"}
-    split = windows.split_flights(list(groups), groups=groups, seed=0)
+    split = windowing.split_flights(list(groups), groups=groups, seed=0)
     setup = SimpleNamespace(source="s", dt=0.01, split=split, groups=groups, train=[], test=[],
                             budget=SimpleNamespace(test_stride=10))
     record = common.dataset_record(setup)

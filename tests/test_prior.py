@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadtcn import identify, train, vehicles, windows
+from quadtcn import identify, train, vehicles, windowing
 from quadtcn.models import build, default_config, with_physics, with_vehicle
 from quadtcn.vehicles import PELICAN
 
@@ -65,7 +65,7 @@ def test_selection_scores_the_start_and_keeps_it_when_training_makes_validation_
     # the start is scored with the tables' error: the untrained hybrid is its physics, so its free
     # 6-step rollout over every validation window, squared and scaled by the training std
     physics = build("physics", with_vehicle(euler("physics"), config.physics.vehicle))
-    everything = windows.gather(data.val, np.arange(len(data.val)))
+    everything = windowing.gather(data.val, np.arange(len(data.val)))
     pred = jax.jit(physics.predict)(physics.init(jax.random.PRNGKey(0), everything), everything)
     expected = np.mean(((np.asarray(pred) - everything["targets"]) / data.norm["target_std"]) ** 2)
     np.testing.assert_allclose(result.initial_val_loss, [expected, expected], rtol=1e-4)
@@ -73,7 +73,7 @@ def test_selection_scores_the_start_and_keeps_it_when_training_makes_validation_
     assert all(min(h["val_loss_members"]) > max(result.initial_val_loss) for h in result.history)
     assert result.best_epoch == (0, 0)
     model = build("motor_hybrid", config)
-    initial = model.init(jax.random.split(jax.random.PRNGKey(0))[0], windows.gather(data.train, np.arange(2)),
+    initial = model.init(jax.random.split(jax.random.PRNGKey(0))[0], windowing.gather(data.train, np.arange(2)),
                          norm=data.norm)
     kept = jax.tree_util.tree_map(lambda x: x[0], result.variables["params"])
     jax.tree_util.tree_map(np.testing.assert_array_equal, kept, initial["params"])

@@ -13,7 +13,7 @@ import pytest
 
 import quadtcn
 from conftest import tiny_fit_data
-from quadtcn import ensemble, io, models, saving, train, windows
+from quadtcn import ensemble, io, models, saving, train, windowing
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.models import end2end
 from quadtcn.models.base import Model
@@ -43,7 +43,7 @@ def constant_variables(b: float) -> dict:
 
 
 def test_ensemble_mean_and_spread_known_case(data):
-    batch = windows.gather(data.val, np.arange(5))
+    batch = windowing.gather(data.val, np.arange(5))
     stacked = ensemble.stack([constant_variables(b) for b in (1.0, 3.0, 5.0)])
     assert ensemble.num_members(stacked) == 3 and float(ensemble.member(stacked, 1)["params"]["b"]) == 3.0
     mean, std = ensemble.ensemble_predict(constant_model(), stacked, batch)
@@ -62,10 +62,10 @@ def test_ensemble_mean_and_spread_known_case(data):
 def test_save_load_predicts_identically(data, tmp_path):
     config = end2end.sized_config("tiny")
     model = models.build("end2end_tcn", config)
-    example = windows.gather(data.train, np.arange(8))
+    example = windowing.gather(data.train, np.arange(8))
     members = [model.init(jax.random.PRNGKey(seed), example, norm=data.norm) for seed in (0, 1)]
     stacked = ensemble.stack(members)
-    split = windows.Split(train=("f0",), val=("f1",), test=())
+    split = windowing.Split(train=("f0",), val=("f1",), test=())
     parts = dict(model_name="end2end_tcn", config=config, variables=stacked, norm=data.norm, seeds=(0, 1),
                  train_config=train.TrainConfig(epochs=3), window={"past_steps": P, "future_steps": F, "dt": 0.01})
     path = saving.save(tmp_path / "e2e", parts, split=split, extra={"note": "test"})
@@ -73,7 +73,7 @@ def test_save_load_predicts_identically(data, tmp_path):
     predictor = quadtcn.saving.load(path)
     assert predictor.config == config and predictor.members == 2 and predictor.model.name == "end2end_tcn"
     assert_same_tree(predictor.variables, stacked)
-    batch = windows.gather(data.val, np.arange(7))
+    batch = windowing.gather(data.val, np.arange(7))
     apply = jax.jit(model.apply)
     expected = np.stack([np.asarray(apply(m, batch)[0]) for m in members])
     np.testing.assert_allclose(predictor.predict(batch), expected.mean(axis=0), rtol=1e-5, atol=1e-6)
@@ -87,14 +87,14 @@ def test_save_load_predicts_identically(data, tmp_path):
     np.testing.assert_array_equal(predictor.norm["target_std"], data.norm["target_std"])
     # live data: the batch from make_batch predicts the same, a jacobian in the commands runs,
     # and a window of another length is refused with the saved geometry named
-    live = windows.make_batch(batch["past_states"], batch["past_commands"], batch["future_commands"])
+    live = windowing.make_batch(batch["past_states"], batch["past_commands"], batch["future_commands"])
     np.testing.assert_allclose(predictor.predict(live), predictor.predict(batch), rtol=1e-6, atol=1e-7)
     xs, us = batch["past_states"][0], batch["past_commands"][0]
-    jac = jax.jacfwd(lambda u: predictor.predict(windows.make_batch(xs, us, u)))(batch["future_commands"][0])
+    jac = jax.jacfwd(lambda u: predictor.predict(windowing.make_batch(xs, us, u)))(batch["future_commands"][0])
     assert jac.shape == (1, F, 6, F, 4) and np.abs(np.asarray(jac)).max() > 0
     with pytest.raises(DataError, match=r"batch future_commands has shape \(1, 5, 4\), expected \[B, 4, 4\]: "
                                         r"the model was trained with past_steps=6, future_steps=4"):
-        predictor.predict(windows.make_batch(xs, us, np.zeros((F + 1, 4))))
+        predictor.predict(windowing.make_batch(xs, us, np.zeros((F + 1, 4))))
     with pytest.raises(DataError, match=r"batch inputs has shape \(7, 9, 16\), expected \[B, 10, 16\]"):
         predictor.predict({"inputs": batch["inputs"][:, 1:], "future_commands": batch["future_commands"],
                            "last_state": batch["last_state"]})
@@ -114,7 +114,7 @@ def test_fit_result_of_parameterless_model_round_trips(data, tmp_path):
     path = saving.save(tmp_path / "hold", result)
     predictor = saving.load(path)
     assert predictor.variables["params"] == {} and predictor.metadata["past_steps"] == P
-    batch = windows.gather(data.val, np.arange(3))
+    batch = windowing.gather(data.val, np.arange(3))
     np.testing.assert_array_equal(predictor.predict(batch), np.repeat(
         np.concatenate([batch["last_state"][:, 6:9], batch["last_state"][:, 9:12]], axis=1)[:, None], F, axis=1))
 
@@ -129,7 +129,7 @@ def test_overwrite_custom_model_and_bad_directories(data, tmp_path):
     saving.save(path, parts, overwrite=True)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m"]
     predictor = saving.load(path, model=constant_model())
-    np.testing.assert_allclose(predictor.predict(windows.gather(data.val, np.arange(2))), 7.0)
+    np.testing.assert_allclose(predictor.predict(windowing.gather(data.val, np.arange(2))), 7.0)
     with pytest.raises(DataError, match="model.json not found"):
         saving.load(tmp_path)
     (tmp_path / "bad").mkdir()
@@ -149,7 +149,7 @@ def assert_same_tree(a, b):
 def _tiny_saved(data, path):
     config = end2end.sized_config("tiny")
     model = models.build("end2end_tcn", config)
-    variables = ensemble.stack([model.init(jax.random.PRNGKey(0), windows.gather(data.train, np.arange(4)), norm=data.norm)])
+    variables = ensemble.stack([model.init(jax.random.PRNGKey(0), windowing.gather(data.train, np.arange(4)), norm=data.norm)])
     return saving.save(path, dict(model_name="end2end_tcn", config=config, variables=variables, norm=data.norm,
                                   window={"past_steps": P, "future_steps": F, "dt": 0.01}))
 
@@ -210,7 +210,7 @@ def test_fit_result_gives_a_predictor(data):
     result = train.fit("end2end_tcn", end2end.sized_config("tiny"), data,
                        train.TrainConfig(epochs=1, batch_size=8, max_steps_per_epoch=1), [0], progress=False)
     predictor = result.predictor()
-    batch = windows.gather(data.val, np.arange(3))
+    batch = windowing.gather(data.val, np.arange(3))
     assert isinstance(predictor, quadtcn.Predictor) and predictor.members == 1
     np.testing.assert_allclose(predictor.predict(batch),
                                models.build("end2end_tcn", result.config).predict(ensemble.member(result.variables, 0), batch),

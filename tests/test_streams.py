@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from logflight import log_flight
-from quadtcn import readers, streams, windows
+from quadtcn import readers, streams, windowing
 from quadtcn.errors import DataError
 from quadtcn.flight import COLUMNS
 from quadtcn.streams import Stream, Streams
@@ -163,10 +163,10 @@ def test_rate_100_on_a_400_hz_csv_equals_rows_thinned_by_hand(tmp_path):
     fast = readers.load_flights(_write_table(tmp_path / "fast.csv", table), rate_hz=100.0)
     thin = readers.load_flights(_write_table(tmp_path / "thin.csv", flight.table()[::4]))
     assert abs(fast.dt - 0.01) < 1e-9 and any("resampled to 100 Hz (given) from rows at 400 Hz" in n for n in fast.notes)
-    spec = windows.WindowSpec(20, 30, stride=5)
-    a, b = windows.make_windows(fast.flights, spec), windows.make_windows(thin.flights, spec)
+    spec = windowing.WindowSpec(20, 30, stride=5)
+    a, b = windowing.make_windows(fast.flights, spec), windowing.make_windows(thin.flights, spec)
     assert len(a) == len(b) > 0
-    got, want = windows.gather(a, np.arange(len(a))), windows.gather(b, np.arange(len(b)))
+    got, want = windowing.gather(a, np.arange(len(a))), windowing.gather(b, np.arange(len(b)))
     # states: the clock's 20 us off the true sample times; commands held: at most one 400 Hz step late
     for key in want:
         width = want[key].shape[-1]

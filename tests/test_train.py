@@ -13,7 +13,7 @@ import pytest
 from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpointHandler
 
 from conftest import build_flight
-from quadtcn import ensemble, io, recipes, train, windows
+from quadtcn import ensemble, io, recipes, train, windowing
 from quadtcn.train import loop
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
 from quadtcn.models import end2end, with_tcn
@@ -83,11 +83,11 @@ TINY = tiny_model()  # one Model object: fits reuse its compiled train step
 def make_data(n_train=(120, 140), n_val=(90,), shuffled_val=False):
     train_flights = [build_flight(n, 0.01, 10 + i, f"train{i}") for i, n in enumerate(n_train)]
     val_flights = [build_flight(n, 0.01, 20 + i, f"val{i}") for i, n in enumerate(n_val)]
-    spec = windows.WindowSpec(P, F)
-    val = windows.make_windows(val_flights, spec)
+    spec = windowing.WindowSpec(P, F)
+    val = windowing.make_windows(val_flights, spec)
     if shuffled_val:  # samples in random order: unpredictable, so fitting train makes val worse
         val = dataclasses.replace(val, states=np.random.default_rng(0).permutation(val.states))
-    return train.FitData(windows.make_windows(train_flights, spec), val, windows.fit_normalization(train_flights))
+    return train.FitData(windowing.make_windows(train_flights, spec), val, windowing.fit_normalization(train_flights))
 
 
 @pytest.fixture(scope="module")
@@ -129,11 +129,11 @@ def test_step_program_is_the_step_fit_runs(data):
     """Three steps of the public step program reach the parameters of a 3-step fit (no validation)."""
     options = train.TrainConfig(**dict(FAST, epochs=1, max_steps_per_epoch=3))
     fitted = train.fit(TINY, None, data._replace(val=None), options, (0, 1), progress=False)
-    example = windows.gather(data.train, np.arange(16))
+    example = windowing.gather(data.train, np.arange(16))
     program = train.step_program(TINY, None, options, (0, 1), example, data.norm, total_steps=3)
     state = program.state
-    for idx in list(windows.iterate_batches(data.train, 16, seed=0, epoch=0))[:3]:
-        state, loss = program.step(state, windows.gather(data.train, idx), program.target_std, program.weights)
+    for idx in list(windowing.iterate_batches(data.train, 16, seed=0, epoch=0))[:3]:
+        state, loss = program.step(state, windowing.gather(data.train, idx), program.target_std, program.weights)
     assert loss.shape == (2,) and int(state["step"]) == 3
     assert_trees_close(state["params"], fitted.variables["params"])
     assert not np.allclose(jax.tree.leaves(state["params"])[0], jax.tree.leaves(program.state["params"])[0])
@@ -243,9 +243,9 @@ def test_two_runs_cannot_share_an_out_dir(data, tmp_path):
 def first_nan_step(train_windows, batch_size, steps_per_epoch, epochs, seed=0):
     """1-based step whose batch first contains a NaN, or None."""
     for epoch in range(epochs):
-        batches = windows.iterate_batches(train_windows, batch_size, seed=seed, epoch=epoch)
+        batches = windowing.iterate_batches(train_windows, batch_size, seed=seed, epoch=epoch)
         for i, idx in zip(range(steps_per_epoch), batches):
-            if np.isnan(windows.gather(train_windows, idx)["inputs"]).any():
+            if np.isnan(windowing.gather(train_windows, idx)["inputs"]).any():
                 return epoch * steps_per_epoch + i + 1
     return None
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import functools
 import time
 
-from quadtcn import ensemble, flying, metrics, windows
+from quadtcn import ensemble, flying, metrics, windowing
 from quadtcn.evaluate import predict_windows
 
 from . import common, configs
@@ -39,16 +39,16 @@ def training_courses(setup: common.Setup, count: int, round_: int, samples: int)
     """Round ``round_``'s (1, 2, ...) ``count`` training references, new ones each round."""
     train = sorted(flight_indices(setup.split.train))
     pick = [train[((round_ - 1) * count + i) % len(train)] for i in range(count)]
-    return [flying.course(setup.sim_config, i, samples, setup.spec.future_steps) for i in pick]
+    return [flying.course(setup.sim_config, i, samples, setup.window.future_steps) for i in pick]
 
 
-def with_flown(setup: common.Setup, flights) -> tuple[windows.Windows, int]:
+def with_flown(setup: common.Setup, flights) -> tuple[windowing.Windows, int]:
     """(training windows plus the flown flights' windows repeated to ``AGGREGATE_SHARE``, repeats)."""
     if not flights:  # every flown course crashed before a window's length
         return setup.train, 0
-    flown = windows.make_windows(flights, setup.spec, part="aggregated flights")
+    flown = windowing.make_windows(flights, setup.window, part="aggregated flights")
     repeat = max(1, round(AGGREGATE_SHARE / (1 - AGGREGATE_SHARE) * len(setup.train) / len(flown)))
-    return windows.concatenate([setup.train] + [flown] * repeat), repeat
+    return windowing.concatenate([setup.train] + [flown] * repeat), repeat
 
 
 def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int, fly, score) -> tuple[dict, list[dict]]:
@@ -62,11 +62,11 @@ def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int
     traces = fly(variables, None)
     history = [{"round": 0, "entry": score(variables, traces), "traces": traces, "flights_added": 0,
                 "train_windows": len(setup.train), "refit_steps": 0, "refit_seconds": 0.0}]
-    flights, long_enough = [], max(samples, setup.spec.window_steps)
+    flights, long_enough = [], max(samples, setup.window.window_steps)
     for r in range(1, rounds + 1):
         flown = fly(variables, training_courses(setup, budget.courses, r, long_enough), long_enough)
         flights += [flying.to_flight(t, f"mpc_round{r}_{i}", setup.dt) for i, t in enumerate(flown)
-                    if len(t["measured"]) >= setup.spec.window_steps]
+                    if len(t["measured"]) >= setup.window.window_steps]
         train, repeat = with_flown(setup, flights)
         train_config = configs.train_config("end2end_tcn", setup.budget, setup.args.seed + r, steps=budget.refit_steps)
         start = time.perf_counter()

@@ -85,9 +85,9 @@ def main(argv=None) -> int:
     config = setup.sim_config
     samples = min(int(round(budget.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
     test = aggregation.flight_indices(setup.split.test)[: budget.flights]
-    loop = {"samples": samples, "courses": [flying.course(config, i, samples, setup.spec.future_steps) for i in test]}
+    loop = {"samples": samples, "courses": [flying.course(config, i, samples, setup.window.future_steps) for i in test]}
     hold = max(1, int(round(0.02 / setup.dt)))
-    mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.spec.future_steps, hold=hold,
+    mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.window.future_steps, hold=hold,
                                      **overrides)
     traces, entries, rounds = {}, {}, None
     for name in names:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -12,7 +13,8 @@ import sys
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from quadtcn import identify, io, recipes, sim, vehicles, windows, workflows
+from quadtcn import identify, io, recipes, runspec, sim, vehicles, windowing
+from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
 from quadtcn.cli import read_flags, read_options, run_main  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
 
@@ -24,31 +26,32 @@ class Setup(NamedTuple):
 
     args: argparse.Namespace
     budget: recipes.Recipe  # the recipe --budget names
+    run: RunSpec  # what the flags asked for (``run_spec``)
     source: str
     dt: float
-    spec: windows.WindowSpec
-    split: windows.Split
-    train: windows.Windows
-    val: windows.Windows
-    test: windows.Windows
+    window: windowing.WindowSpec
+    split: windowing.Split
+    train: windowing.Windows
+    val: windowing.Windows
+    test: windowing.Windows
     norm: dict
     out_dir: Path
-    truth_test: windows.Windows | None  # noise-free test windows (built-in flights only)
+    truth_test: windowing.Windows | None  # noise-free test windows (built-in flights only)
     sim_config: sim.SimConfig | None = None  # the built-in flights' simulator settings (None with --data)
     plant: dict | None = None  # built-in flights: name -> sim.PlantTrace, the hidden plant states
     groups: dict | None = None  # flight name -> group; the split holds out whole groups
     vehicle: vehicles.Vehicle = vehicles.PELICAN  # the vehicle named by --vehicle (nominal physics)
-    fit: identify.Fit | None = None  # stage-1 identification from it on the training flights
+    identified: identify.Fit | None = None  # stage-1 identification from it on the training flights
     started: float | None = None  # time.time() when the experiment started
     git_at_start: tuple[str, bool] | None = None  # (commit, dirty) when it started: the code it imported
     prior: vehicles.Vehicle | None = None  # the run's trained physics_sysid: what every hybrid corrects
 
     def vehicle_for(self, model_name: str) -> vehicles.Vehicle | None:
-        """The vehicle ``model_name`` integrates (``workflows.vehicle_for``): a hybrid the run's
+        """The vehicle ``model_name`` integrates (``runspec.vehicle_for``): a hybrid the run's
         trained ``physics_sysid`` once it is there (``prior``), else the least-squares fit."""
-        if self.prior is not None and model_name in workflows.HYBRIDS:
+        if self.prior is not None and model_name in HYBRIDS:
             return self.prior
-        return workflows.vehicle_for(model_name, self.vehicle, self.fit.vehicle if self.fit else self.vehicle)
+        return vehicle_for(model_name, self.vehicle, self.identified.vehicle if self.identified else self.vehicle)
 
 
 def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
@@ -88,48 +91,49 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     return p
 
 
-def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print, *,
-            fit_vehicle: bool = True) -> Setup:
-    """Load the data, split by flight, build windows and the output folder; with ``fit_vehicle``
-    (experiments with physics-based models) also the least-squares fit of --vehicle on the training flights."""
-    started, git_at_start = time.time(), git_state()
-    budget = recipes.recipe(args.budget)
+def run_spec(args: argparse.Namespace, experiment: str, *, fit_vehicle: bool = True) -> RunSpec:
+    """The RunSpec of an experiment's flags: the --budget recipe's, with the data, split, window,
+    vehicle, seeds and steps the flags give."""
     if args.data and args.command_excitation:
         raise ConfigError(f"{experiment}: --command-excitation shapes the built-in flights; drop it with --data")
-    given = vehicles.resolve(args.vehicle or workflows.default_vehicle(args.data))  # a bad file fails before any work
-    sim_config = sim.SimConfig(n_flights=budget.sim_flights, seconds=budget.sim_seconds, seed=args.split_seed,
-                               command_excitation=args.command_excitation)
+    split = SplitSpec(seed=args.split_seed, split_by=args.split_by,
+                      test_names=tuple(args.test_flights.split(",")) if args.test_flights else None)
+    spec = RunSpec.from_recipe(args.budget, split=split, seed=args.seed, train={"steps": args.steps} if args.steps else None,
+                               data=args.data, read=read_options(args), skip_bad=args.skip_bad, past=args.past,
+                               future=args.future, vehicle=args.vehicle, identify=fit_vehicle, members=args.seeds)
+    return dataclasses.replace(spec, sim=dataclasses.replace(spec.sim, command_excitation=args.command_excitation))
+
+
+def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print, *,
+            fit_vehicle: bool = True) -> Setup:
+    """``runspec.prepare`` of the flags' ``run_spec`` and the output folder; with ``fit_vehicle``
+    (experiments with physics-based models) the least-squares fit of --vehicle on the training flights."""
+    started, git_at_start = time.time(), git_state()
+    spec = run_spec(args, experiment, fit_vehicle=fit_vehicle)
+    spec.given_vehicle()  # a bad file fails before any work
     if not args.data:
-        log(f"data: built-in synthetic flights ({sim_config.n_flights} x {sim_config.seconds:.0f} s, "
-            f"seed {sim_config.seed}; cached after the first run)")
-    dataset = workflows.load_dataset(args.data, seed=args.split_seed, sim_config=sim_config, skip_bad=args.skip_bad,
-                                     read=read_options(args))
-    for name, reason in dataset.skipped:
+        log(f"data: built-in synthetic flights ({spec.sim.n_flights} x {spec.sim.seconds:.0f} s, "
+            f"seed {spec.sim.seed}; cached after the first run)")
+    data = runspec.prepare(spec)
+    for name, reason in data.dataset.skipped:
         log(f"skipped {name}: {reason}")
-    for note in dataset.notes:
-        log(f"note: {note}")
-    spec = workflows.window_spec(args.past, args.future, dataset.dt)
-    test_names = args.test_flights.split(",") if args.test_flights else None
-    data = workflows.prepare(dataset, spec, seed=args.split_seed, test_names=test_names,
-                             train_stride=budget.train_stride, eval_stride=budget.test_stride,
-                             max_train_windows=budget.max_train_windows, max_val_windows=budget.max_val_windows,
-                             split_by=args.split_by)
     for note in data.notes:
         log(f"note: {note}")
-    fit = workflows.identify_vehicle(dataset, data.split, given) if fit_vehicle else None
+    fit = data.identified
     if fit is not None:
-        log(f"vehicle: {given.name}; least squares on the training flights: R^2 "
+        log(f"vehicle: {data.vehicle.name}; least squares on the training flights: R^2 "
             + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items())
             + f", motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
     out_dir = Path(args.out or f"runs/{experiment}-{_dt.datetime.now():%Y%m%d-%H%M%S}")
     out_dir.mkdir(parents=True, exist_ok=True)
+    window, dataset, budget = data.window, data.dataset, recipes.recipe(args.budget)
     log(f"data: {dataset.source}: {len(dataset.flights)} flights at {1 / dataset.dt:.0f} Hz; "
-        f"P={spec.past_steps}, F={spec.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
+        f"P={window.past_steps}, F={window.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
         f"val {len(data.split.val)} ({len(data.val)} windows), test {len(data.split.test)} ({len(data.test)} windows, "
         f"stride {budget.test_stride})")
-    return Setup(args, budget, dataset.source, dataset.dt, spec, data.split, data.train, data.val, data.test,
-                 data.norm, out_dir, data.truth_test, None if args.data else sim_config, dataset.plant, data.groups,
-                 given, fit, started, git_at_start)
+    return Setup(args, budget, spec, dataset.source, dataset.dt, window, data.split, data.train, data.val, data.test,
+                 data.norm, out_dir, data.truth_test, None if args.data else spec.sim, dataset.plant, data.groups,
+                 data.vehicle, fit, started, git_at_start)
 
 
 def eval_batch_size(setup: Setup, most: int = 512) -> int:
@@ -159,7 +163,7 @@ def _group_record(setup: Setup) -> dict:
         return {}
     parts = {part: list(dict.fromkeys(setup.groups[n] for n in getattr(setup.split, part)))
              for part in ("train", "val", "test")}
-    return {"groups": windows.groups_listing(setup.groups), "group_split": parts}
+    return {"groups": windowing.groups_listing(setup.groups), "group_split": parts}
 
 
 def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
@@ -169,12 +173,12 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
         "machine": machine(),
         "provenance": provenance(setup.started, setup.git_at_start),
         "dataset": dataset_record(setup),
-        "past_steps": setup.spec.past_steps,
-        "future_steps": setup.spec.future_steps,
+        "past_steps": setup.window.past_steps,
+        "future_steps": setup.window.future_steps,
         "vehicle": vehicles.to_dict(setup.vehicle),
-        "identified_vehicle": vehicles.to_dict(setup.fit.vehicle) if setup.fit else None,
-        "identification": {"r2": setup.fit.r2, "delay_steps": setup.fit.delay_steps, "tau_s": setup.fit.tau_s,
-                           "samples": setup.fit.samples} if setup.fit else None,
+        "identified_vehicle": vehicles.to_dict(setup.identified.vehicle) if setup.identified else None,
+        "identification": {"r2": setup.identified.r2, "delay_steps": setup.identified.delay_steps, "tau_s": setup.identified.tau_s,
+                           "samples": setup.identified.samples} if setup.identified else None,
         "seeds": {"seed": setup.args.seed, "split_seed": setup.args.split_seed, "members": setup.args.seeds},
         "prior_vehicle": vehicles.to_dict(setup.prior) if setup.prior else None,
         "models": entries,

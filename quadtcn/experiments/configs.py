@@ -23,6 +23,5 @@ def train_config(name: str, budget: Recipe, seed: int, steps: int | None = None)
 
 
 def for_model(name: str, setup: Setup):
-    """(model config, TrainConfig) of ``name`` in an experiment's setup."""
-    return (model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)),
-            train_config(name, setup.budget, setup.args.seed, getattr(setup.args, "steps", None)))
+    """(model config, TrainConfig) of ``name`` in an experiment's setup: the run spec's training."""
+    return model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)), setup.run.train

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from quadtcn import metrics, sim
-from quadtcn.windows import gather
+from quadtcn.windowing import gather
 
 from . import common
 

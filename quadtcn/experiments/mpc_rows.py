@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, flying, identify, models, saving, sim, windows, workflows
+from quadtcn import control, flying, identify, models, runspec, saving, sim, windowing
 from quadtcn.errors import ConfigError
 
 from . import aggregation, common, configs
@@ -45,7 +45,7 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
         return loaded.model, loaded.variables, loaded.members
     if name in UNTRAINED:
         model = models.build(name, configs.model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)))
-        example = windows.gather(setup.test, np.arange(2))
+        example = windowing.gather(setup.test, np.arange(2))
         variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
         return model, jax.tree.map(lambda x: jnp.asarray(x)[None], variables), 1
     if models_from is not None:
@@ -61,7 +61,7 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
 
 def with_prior(setup: common.Setup, names, models_from: Path | None, test_errors: dict) -> common.Setup:
     """The setup whose hybrids correct the run's physics_sysid (trained first), as Table I's do."""
-    if models_from is not None or not set(names) & set(workflows.HYBRIDS):
+    if models_from is not None or not set(names) & set(runspec.HYBRIDS):
         return setup
     model, variables, _ = predictor_for(setup, "physics_sysid", None, test_errors=test_errors)
     return setup._replace(prior=identify.vehicle_from_variables(model.config.physics.vehicle, variables, member=0))
@@ -73,7 +73,7 @@ def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, see
     vehicle = sim.sim_vehicle(setup.sim_config)
     mppi = control.make_mppi(control.predictor_fn(model, members), mppi_config, vehicle, setup.dt)
     hover = np.full(4, control.command_bounds(vehicle)[2], np.float32)
-    past, future = setup.spec.past_steps, setup.spec.future_steps
+    past, future = setup.window.past_steps, setup.window.future_steps
 
     def fly(variables, courses=None, samples=None):
         courses = loop["courses"] if courses is None else courses

@@ -15,8 +15,8 @@ import jax
 import numpy as np
 
 from quadtcn import metrics, models
-from quadtcn.evaluate import predict_windows, summarize
-from quadtcn.windows import gather
+from quadtcn.evaluate import score
+from quadtcn.windowing import gather
 
 from . import common, configs
 
@@ -30,10 +30,9 @@ def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
     predict = functools.partial(jax.jit(model.predict), variables)  # variables an argument, not constants
     start = time.perf_counter()
-    pred, target, _ = predict_windows(predict, setup.test, batch_size=common.eval_batch_size(setup))
-    entry = {"params": 0, "train_seconds": 0.0, "train_steps": 0, "eval_seconds": time.perf_counter() - start}
-    entry.update(summarize(pred, target))
-    return entry
+    scored = score(predict, setup.test, batch_size=common.eval_batch_size(setup))
+    return {"params": 0, "train_seconds": 0.0, "train_steps": 0, "eval_seconds": time.perf_counter() - start,
+            **scored.entry}
 
 
 def main(argv=None) -> int:

@@ -9,8 +9,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from quadtcn import ensemble, metrics, models, train, vehicles, workflows
-from quadtcn.evaluate import predict_windows, summarize
+from quadtcn import ensemble, models, train, vehicles, workflows
+from quadtcn.evaluate import score
 
 from .common import Setup, eval_batch_size
 
@@ -53,28 +53,15 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     # once per model and batch shape, the variables an argument (not constants)
     predict = functools.partial(ensemble.member_predictions, model, result.variables)
     start = time.perf_counter()
-    batch = eval_batch_size(setup)
-    preds, target, _ = predict_windows(predict, setup.test, batch_size=batch)  # [N, K, F, 6]
-    pred, std = preds.mean(axis=1), preds.std(axis=1)
-    eval_seconds = time.perf_counter() - start
+    scored = score(predict, setup.test, val=setup.val, batch_size=eval_batch_size(setup))
     entry = {"params": count_params(result.variables, members), "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
-             "batch_size": train_config.batch_size, "eval_seconds": eval_seconds, "members": members,
+             "batch_size": train_config.batch_size, "eval_seconds": time.perf_counter() - start, "members": members,
              "best_epoch": list(result.best_epoch), "initial_val_loss": result.initial_val_loss,
-             "best_val_loss": _best_val(result)}
-    calibrated = None
-    if members > 1:
-        entry.update(member_errors(preds, target))
-        val_preds, val_target, _ = predict_windows(predict, setup.val, batch_size=batch)
-        val_pred, val_std = val_preds.mean(axis=1), val_preds.std(axis=1)
-        scale = metrics.fit_spread_scale(val_pred, val_std, val_target)
-        calibrated = std * scale[None]
-        entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})
-        entry["spread_scale"] = scale.tolist()
-    entry.update(summarize(pred, target, calibrated))
+             "best_val_loss": _best_val(result), **scored.entry}
     log(f"{tag}: {entry['params']:,} params, trained in {entry['train_seconds']:.0f} s; "
-        f"MSE at {setup.spec.future_steps * setup.dt:.2f} s: vel {entry['mse_velocity'][-1]:.4g}, rate {entry['mse_body_rate'][-1]:.4g}")
-    return Outcome(entry, pred, calibrated, target, result.variables)
+        f"MSE at {setup.window.future_steps * setup.dt:.2f} s: vel {entry['mse_velocity'][-1]:.4g}, rate {entry['mse_body_rate'][-1]:.4g}")
+    return Outcome(entry, scored.pred, scored.std, scored.target, result.variables)
 
 
 def _best_val(result) -> list[float] | None:
@@ -84,11 +71,3 @@ def _best_val(result) -> list[float] | None:
         return None
     scores = [result.initial_val_loss] + [h["val_loss_members"] for h in result.history if h["val_loss_members"]]
     return np.min(np.asarray(scores, np.float64), axis=0).tolist()
-
-
-def member_errors(preds: np.ndarray, target: np.ndarray) -> dict:
-    """Every member scored on its own (preds [N, K, F, 6]): {"members_mse_velocity",
-    "members_mse_body_rate": [K][F]}, so a table can give the mean and spread over members as
-    seeds, not only the ensemble mean's error."""
-    per_member = [metrics.mse_per_step(preds[:, k], target) for k in range(preds.shape[1])]
-    return {f"members_mse_{q}": [m[q].tolist() for m in per_member] for q in ("velocity", "body_rate")}

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from quadtcn import identify, metrics, workflows
+from quadtcn import identify, metrics, runspec
 from quadtcn.models import hybrid
 
 from . import common, configs, floors, seeds, table1_figures
@@ -74,7 +74,7 @@ def training_order(names: tuple[str, ...]) -> tuple[str, ...]:
     """``names`` with physics_sysid first whenever a hybrid is among them (added if missing): the
     hybrids are built on its fit. Its members are alike (its start and data order do not depend on
     the member seed), so member 0 is the fit."""
-    if not set(names) & set(workflows.HYBRIDS):
+    if not set(names) & set(runspec.HYBRIDS):
         return names
     return ("physics_sysid",) + tuple(n for n in names if n != "physics_sysid")
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from quadtcn import analysis, metrics, plots
-from quadtcn.windows import gather
+from quadtcn.windowing import gather
 
 from . import common
 

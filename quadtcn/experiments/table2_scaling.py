@@ -20,7 +20,7 @@ import numpy as np
 
 from quadtcn import metrics, models
 from quadtcn.recipes import Recipe
-from quadtcn.windows import gather
+from quadtcn.windowing import gather
 
 from . import common, configs
 from .runner import run_model
@@ -78,7 +78,7 @@ def main(argv=None) -> int:
 
 
 def scaling_table(rows: list[dict], setup: common.Setup) -> str:
-    steps = metrics.horizon_steps(setup.dt, (0.45, 0.90), setup.spec.future_steps)
+    steps = metrics.horizon_steps(setup.dt, (0.45, 0.90), setup.window.future_steps)
     head = ("| layers | params (paper width) | forward Hz, batch 1 | params trained | "
             + " | ".join(f"{q} {(k + 1) * setup.dt:.2f} s" for k in steps for q in ("vel", "rate")) + " |")
     lines = [head, "|" + "---|" * (4 + 2 * len(steps))]

@@ -12,7 +12,7 @@ import jax.numpy as jnp
 from .. import io, physics, vehicles
 from ..errors import ConfigError, DataError
 from ..flight import BODY_RATE, VEL
-from ..windows import channel_norm
+from ..windowing import channel_norm
 
 NORM_KEYS = ("state_mean", "state_std", "command_mean", "command_std", "target_mean", "target_std")
 NORM_SHAPES = {"state": 12, "command": 4, "target": 6}

@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from .. import windows
+from .. import windowing
 from ..tcn import TCN, TCNConfig
 from ..errors import ConfigError
 from . import common, frames
@@ -283,7 +283,7 @@ def shared_past_apply(config: End2EndConfig | None = None):
         k = future_commands.shape[0]
         # the cheap elementwise parts (frame, normalisation, linear head, anchoring) run on the K
         # windows through the model's own code; only the networks' past positions are shared
-        batch = windows.make_batch(jnp.broadcast_to(past_states, (k,) + past_states.shape),
+        batch = windowing.make_batch(jnp.broadcast_to(past_states, (k,) + past_states.shape),
                                    jnp.broadcast_to(past_commands, (k,) + past_commands.shape), future_commands)
         x, norm, framed, world_last = _prepare(config, variables, batch)
         out = _networks_shared(config, nets, variables, x, future_commands.shape[1])

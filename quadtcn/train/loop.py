@@ -27,7 +27,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import distributed
-from .. import windows as windows_lib
+from .. import windowing
 from ..errors import ConfigError, DataError, DivergenceError
 from ..fitting import FitData, FitResult, TrainConfig
 from ..models.base import Model, Variables
@@ -152,7 +152,7 @@ def warm_start(fresh: Variables, given: Variables) -> Variables:
     return jax.tree.map(lambda a, b: jnp.asarray(b, a.dtype), fresh, given)
 
 
-def _inputs(data: FitData, train_config: TrainConfig) -> tuple[dict, windows_lib.Windows | None, dict]:
+def _inputs(data: FitData, train_config: TrainConfig) -> tuple[dict, windowing.Windows | None, dict]:
     """(float32 norm, validation windows or None, an example batch of up to batch_size windows)."""
     norm = {k: np.asarray(v, np.float32) for k, v in data.norm.items()}
     if "target_std" not in norm:
@@ -160,7 +160,7 @@ def _inputs(data: FitData, train_config: TrainConfig) -> tuple[dict, windows_lib
     if len(data.train) == 0:
         raise DataError("fit: no training windows")
     val = data.val if data.val is not None and len(data.val) > 0 else None
-    example = windows_lib.gather(data.train, np.arange(min(train_config.batch_size, len(data.train))))
+    example = windowing.gather(data.train, np.arange(min(train_config.batch_size, len(data.train))))
     return norm, val, example
 
 
@@ -177,7 +177,7 @@ def _result(state, run: checkpoint.Run, validated: bool, placement, notes: tuple
                      train_seconds=run.train_seconds, stopped_early=run.stopped_early, notes=notes, **common)
 
 
-def _window_info(train: windows_lib.Windows) -> dict[str, Any]:
+def _window_info(train: windowing.Windows) -> dict[str, Any]:
     spec = getattr(train, "spec", None)
     return {
         "past_steps": getattr(spec, "past_steps", None),
@@ -252,14 +252,14 @@ def _loop(state, run: checkpoint.Run, train, val, steps: _Steps, train_config: T
     started, seconds_before = time.perf_counter(), run.train_seconds
     while not run.done:
         epoch = run.epoch
-        batches = windows_lib.iterate_batches(train, train_config.batch_size, seed=train_config.seed, epoch=epoch)
+        batches = windowing.iterate_batches(train, train_config.batch_size, seed=train_config.seed, epoch=epoch)
         batches = itertools.islice(batches, run.step_in_epoch, steps_per_epoch)
         loss_sum = np.asarray(run.epoch_loss_sum, np.float64)
         rate = _Rate(train_config.batch_size)
         with _Progress(progress, epoch, train_config.epochs, steps_per_epoch, run.step_in_epoch) as bar:
             for idx in batches:
                 step = int(state["step"])
-                state, loss = steps.train(state, steps.load(lambda rows: windows_lib.gather(train, idx[rows]), len(idx)))
+                state, loss = steps.train(state, steps.load(lambda rows: windowing.gather(train, idx[rows]), len(idx)))
                 loss = np.asarray(loss, np.float64)
                 _check_finite(loss, step + 1, epoch + 1, saver.mgr)
                 loss_sum += loss
@@ -339,7 +339,7 @@ def _end_epoch(state, run: checkpoint.Run, val, steps: _Steps, train_config: Tra
     )
 
 
-def _validate(steps: _Steps, variables, val: windows_lib.Windows, batch_size: int) -> np.ndarray:
+def _validate(steps: _Steps, variables, val: windowing.Windows, batch_size: int) -> np.ndarray:
     """[K] mean loss over all validation windows (last batch padded and masked: one compile)."""
     n, total = len(val), None
     for begin in range(0, n, batch_size):
@@ -347,7 +347,7 @@ def _validate(steps: _Steps, variables, val: windows_lib.Windows, batch_size: in
         mask = np.zeros(batch_size, np.float32)
         mask[: len(idx)] = 1.0
         idx = np.concatenate([idx, np.full(batch_size - len(idx), idx[0])])
-        batch, batch_mask = steps.load(lambda rows: (windows_lib.gather(val, idx[rows]), mask[rows]), batch_size)
+        batch, batch_mask = steps.load(lambda rows: (windowing.gather(val, idx[rows]), mask[rows]), batch_size)
         part = np.asarray(steps.eval(variables, batch, batch_mask), np.float64)
         total = part if total is None else total + part
     return total / n

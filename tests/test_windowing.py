@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from quadtcn.errors import ConfigError, DataError
-from quadtcn.windows import (
+from quadtcn.windowing import (
     Split,
     WindowSpec,
     epoch_permutation,
@@ -283,15 +283,15 @@ def test_fit_normalization(flights, make_flight):
 
 
 def test_concatenate_keeps_every_window_and_its_flight(flights):
-    from quadtcn import windows as windows_lib
+    from quadtcn import windowing
 
     spec = WindowSpec(8, 5)
     a, b = make_windows(flights[:1], spec), make_windows(flights[1:], spec)
-    both = windows_lib.concatenate([a, b, b])
+    both = windowing.concatenate([a, b, b])
     assert len(both) == len(a) + 2 * len(b) and both.names == a.names + b.names + b.names
     idx = np.arange(len(both))
     joined = gather(both, idx)
     for key, value in gather(make_windows(list(flights) + list(flights[1:]), spec), idx).items():
         np.testing.assert_array_equal(joined[key], value)
     with pytest.raises(ConfigError, match="concatenate"):
-        windows_lib.concatenate([a, make_windows(flights[:1], WindowSpec(9, 4))])
+        windowing.concatenate([a, make_windows(flights[:1], WindowSpec(9, 4))])
