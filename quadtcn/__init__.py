@@ -39,6 +39,10 @@ _EXPORTS = {
     "load": "saving",
     "Predictor": "predictor",
     "Vehicle": "vehicles",
+    "RunSpec": "runspec",
+    "prepare": "runspec",
+    "train_run": "workflows",
+    "score": "evaluate",
 }
 __all__ = sorted(_EXPORTS)
 

@@ -30,7 +30,7 @@ RATE_HELP = ("resample every flight to this rate, Hz: attitude by slerp, command
              "time steps jitter)")
 TOPICS_HELP = ("TOML stream map for logs of streams (ROS bags and MCAP need one; ULog, DataFlash and Crazyflie "
                "logs have defaults it overrides): which topic or message becomes which channel")
-EXPERIMENTS = ("reference", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report", "closed_loop")
+EXPERIMENTS = ("baselines", "table1_comparison", "table2_scaling", "table3_ablation", "figures", "report", "closed_loop")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -273,7 +273,7 @@ def _identify(args) -> int:
                    vehicle=args.vehicle, seed=args.seed)
     report = identify_run(spec, args.out, steps=args.steps, progress=not args.no_progress)
     _notes(report.notes)
-    fit = report.fit
+    fit = report.identified
     print(f"least squares on {fit.samples} samples: R^2 " + ", ".join(f"{k} {v:.3f}" for k, v in fit.r2.items())
           + f"; motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
     v = report.vehicle

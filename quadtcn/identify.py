@@ -14,7 +14,7 @@ the fit. Only these ratios are identifiable from motion: the start vehicle's mas
 are kept and the inertia follows from the gains.
 
 Stage 2 (``refine``) is the gradient fit through the diffrax rollout (``physics_sysid`` trained
-on the multi-step loss with bounded log-scale parameters, ``quadtcn.models.reference``).
+on the multi-step loss with bounded log-scale parameters, ``quadtcn.models.baselines``).
 """
 
 from __future__ import annotations
@@ -46,7 +46,7 @@ EDGE = 10
 SMOOTH_WINDOW, SMOOTH_ORDER = 9, 2
 
 
-class Fit(NamedTuple):
+class Identified(NamedTuple):
     """Stage 1's result: the vehicle and how well each equation fits (R^2 on the training flights)."""
 
     vehicle: Vehicle
@@ -66,7 +66,7 @@ class _Signals(NamedTuple):
     basis: np.ndarray  # [N, 4, 3] per rotor (u^2, u, 1) after the motor dynamics
 
 
-def least_squares(flights: list[Flight], start: Vehicle, dt: float) -> Fit:
+def least_squares(flights: list[Flight], start: Vehicle, dt: float) -> Identified:
     """Stage 1 on ``flights`` (training flights only), starting from ``start`` (mass, arm kept)."""
     _check_flights(flights)
     unknown = start.command_unit == "unknown"
@@ -88,7 +88,7 @@ def least_squares(flights: list[Flight], start: Vehicle, dt: float) -> Fit:
     _, delay, tau, thrust, torque, r2_z, samples = best
     vehicle = _to_vehicle(start, thrust, torque, command_range, delay * dt, tau)
     r2 = {"vertical": r2_z, **{f"{axis}": torque["r2"][i] for i, axis in enumerate(("roll", "pitch", "yaw"))}}
-    return Fit(vehicle, r2, delay, tau, samples)
+    return Identified(vehicle, r2, delay, tau, samples)
 
 
 # ----------------------------------------------------------------------------- regression data
@@ -235,7 +235,7 @@ def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int
     """
     from . import models, train
     from .models.common import PhysicsPrior
-    from .models.reference import PhysicsConfig
+    from .models.baselines import PhysicsConfig
 
     config = PhysicsConfig(PhysicsPrior(vehicle=start, dt_s=dt))
     train_config = train.TrainConfig(steps=steps, batch_size=batch_size, learning_rate=learning_rate,
@@ -247,7 +247,7 @@ def refine(start: Vehicle, data, *, dt: float, steps: int = 300, batch_size: int
 
 def vehicle_from_variables(start: Vehicle, variables: dict, member: int | None = None) -> Vehicle:
     """The Vehicle a trained ``physics_sysid`` model holds (``member`` of stacked ensemble variables)."""
-    from .models.reference import THRUST_TERMS, identified_params
+    from .models.baselines import THRUST_TERMS, identified_params
 
     pick = (lambda x: np.asarray(x)[member]) if member is not None else np.asarray
     params = {k: pick(v) for k, v in variables["params"]["log_scale"].items()}

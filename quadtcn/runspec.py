@@ -108,7 +108,7 @@ class Prepared(NamedTuple):
     notes: tuple[str, ...] = ()  # flights left out for being shorter than one window
     dataset: Dataset | None = None
     vehicle: vehicles.Vehicle | None = None  # the vehicle given (nominal physics integrates it)
-    identified: "identify.Fit | None" = None  # its least-squares fit on the training flights
+    identified: "identify.Identified | None" = None  # its least-squares fit on the training flights
 
     @property
     def dt(self) -> float:
@@ -213,7 +213,7 @@ def default_vehicle(path: str | None) -> str:
     return "generic" if path else "pelican"
 
 
-def identify_vehicle(dataset: Dataset, split: windowing.Split, given) -> "identify.Fit":
+def identify_vehicle(dataset: Dataset, split: windowing.Split, given) -> "identify.Identified":
     """Stage 1 of identification (``identify.least_squares``) on the training flights of ``split``,
     starting from ``given`` (a Vehicle, preset name or TOML path)."""
     from . import identify

@@ -24,7 +24,7 @@ class Identification(NamedTuple):
     test windows {stage: {quantity: (step-1 MSE, hold's, last-step MSE, hold's)}}, F, and notes."""
 
     vehicle: vehicles.Vehicle
-    fit: "identify.Fit"
+    identified: "identify.Identified"
     errors: dict[str, dict[str, tuple[float, float, float, float]]]
     future_steps: int
     notes: tuple[str, ...]

@@ -10,7 +10,7 @@ from conftest import shared_sim_cache
 import quadtcn
 from quadtcn import recipes
 from quadtcn.cli import run_main
-from quadtcn.experiments import common, configs, figures, reference, report, table1_comparison, table2_scaling, table3_ablation
+from quadtcn.experiments import baselines, common, configs, figures, report, table1_comparison, table2_scaling, table3_ablation
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
 # Table I end to end: one model per code path (motor_hybrid and accel_error_hybrid are
@@ -44,8 +44,8 @@ def _check_schema(out, experiment, models):
 
 def test_reference(tmp_path):
     out = tmp_path / "ref"
-    assert reference.main(["--budget", "test", "--out", str(out), "--no-progress"]) == 0
-    _check_schema(out, "reference", reference.MODELS)
+    assert baselines.main(["--budget", "test", "--out", str(out), "--no-progress"]) == 0
+    _check_schema(out, "baselines", baselines.MODELS)
 
 
 def test_table1_every_code_path_figures_and_saved_models(tmp_path):

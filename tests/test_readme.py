@@ -36,3 +36,20 @@ def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
     # the reloaded model predicts what the in-memory one did
     again = scope["predictor"].predict(scope["quadtcn"].gather(scope["test"], np.arange(8)))
     np.testing.assert_allclose(np.asarray(again), pred, rtol=1e-5, atol=1e-6)
+
+
+def test_readme_run_spec_snippet_runs_as_written(tmp_path, monkeypatch):
+    section = README.read_text().split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    blocks = re.findall(r"```python\n(.*?)```", section, re.S)
+    assert len(blocks) == 2, "README.md: the quickstart and the run-spec block under '## Quickstart'"
+    code = blocks[1]
+    assert '"quick"' in code, "README run-spec block no longer names the quick recipe; update this test"
+    code = code.replace('"quick"', '"test"')  # the only edit: the recipe of seconds
+    flights = sim.simulate_flights(sim.SimConfig(n_flights=5, seconds=3.0, seed=0)).flights
+    readers.write_csv(flights, tmp_path / "my_logs")
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    exec(compile("import quadtcn\n" + code, str(README), "exec"), scope)
+    entry, prepared = scope["entry"], scope["prepared"]
+    assert len(entry["mse_velocity"]) == prepared.window.future_steps == 90 and np.isfinite(entry["mse_velocity"]).all()
+    assert (tmp_path / "run" / "model" / "model.json").exists() and (tmp_path / "run" / "checkpoints").is_dir()

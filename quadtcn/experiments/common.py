@@ -41,7 +41,7 @@ class Setup(NamedTuple):
     plant: dict | None = None  # built-in flights: name -> sim.PlantTrace, the hidden plant states
     groups: dict | None = None  # flight name -> group; the split holds out whole groups
     vehicle: vehicles.Vehicle = vehicles.PELICAN  # the vehicle named by --vehicle (nominal physics)
-    identified: identify.Fit | None = None  # stage-1 identification from it on the training flights
+    identified: identify.Identified | None = None  # stage-1 identification from it on the training flights
     started: float | None = None  # time.time() when the experiment started
     git_at_start: tuple[str, bool] | None = None  # (commit, dirty) when it started: the code it imported
     prior: vehicles.Vehicle | None = None  # the run's trained physics_sysid: what every hybrid corrects

@@ -16,7 +16,7 @@ from quadtcn import identify, metrics, runspec
 from quadtcn.models import hybrid
 
 from . import common, configs, floors, seeds, table1_figures
-from .reference import evaluate_untrained
+from .baselines import evaluate_untrained
 from .runner import run_model
 
 MODELS = ("end2end_tcn", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid",

@@ -12,7 +12,7 @@ integrates a rigid body keeps it in ``physics``, a ``PhysicsPrior`` (vehicle, dt
 from __future__ import annotations
 
 from ..errors import ConfigError
-from . import common, end2end, hybrid, lstm, reference
+from . import baselines, common, end2end, hybrid, lstm
 from .base import Model
 from .common import PhysicsPrior, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle
 
@@ -22,9 +22,9 @@ MODEL_NAMES = ("hold", "physics", "physics_sysid", "end2end_tcn", "motor_hybrid"
 SIZES = tuple(end2end.SIZE_WIDTHS)
 HYBRID_KINDS = {"motor_hybrid": "motor", "accel_error_hybrid": "accel_error", "combined_hybrid": "combined"}
 CONFIG_CLASSES = {
-    "hold": reference.HoldConfig,
-    "physics": reference.PhysicsConfig,
-    "physics_sysid": reference.PhysicsConfig,
+    "hold": baselines.HoldConfig,
+    "physics": baselines.PhysicsConfig,
+    "physics_sysid": baselines.PhysicsConfig,
     "end2end_tcn": end2end.End2EndConfig,
     "motor_hybrid": hybrid.HybridConfig,
     "accel_error_hybrid": hybrid.HybridConfig,
@@ -63,7 +63,7 @@ def default_config(name: str, size: str | None = None, *, dt_s: float | None = N
 def _sized_config(name: str, size: str | None):
     _check_name(name)
     cls = CONFIG_CLASSES[name]
-    if size is None or cls in (reference.HoldConfig, reference.PhysicsConfig):
+    if size is None or cls in (baselines.HoldConfig, baselines.PhysicsConfig):
         return cls()
     if size not in SIZES:
         raise ConfigError(f"unknown size '{size}' for {name}; allowed: {', '.join(SIZES)}")
@@ -97,11 +97,11 @@ def build(name: str, config=None) -> Model:
     elif not isinstance(config, cls):
         raise ConfigError(f"{name}: config must be a {cls.__name__}, got {type(config).__name__}")
     if name == "hold":
-        return reference.make_hold(config)
+        return baselines.make_hold(config)
     if name == "physics":
-        return reference.make_physics(config)
+        return baselines.make_physics(config)
     if name == "physics_sysid":
-        return reference.make_physics_sysid(config)
+        return baselines.make_physics_sysid(config)
     if name == "end2end_tcn":
         return end2end.make_model(config)
     if name in HYBRID_KINDS:

@@ -1,6 +1,6 @@
 """Reference predictors: hold-last-state and the nominal physics model, on the built-in flights.
 
-    python -m quadtcn.experiments.reference [--data PATH] [--out DIR]
+    python -m quadtcn.experiments.baselines [--data PATH] [--out DIR]
 
 Prints a Table-I-shaped markdown table (MSE of velocity and body rate at 0.01 s, 0.45 s, 0.90 s)
 and writes results.json and table.md into --out.
@@ -36,10 +36,10 @@ def evaluate_untrained(setup: common.Setup, name: str) -> dict:
 
 
 def main(argv=None) -> int:
-    args = common.parser("reference", __doc__).parse_args(argv)
-    setup = common.prepare(args, "reference")
+    args = common.parser("baselines", __doc__).parse_args(argv)
+    setup = common.prepare(args, "baselines")
     entries = {name: evaluate_untrained(setup, name) for name in MODELS}
-    common.write_outputs(setup, common.results_record(setup, "reference", entries),
+    common.write_outputs(setup, common.results_record(setup, "baselines", entries),
                          metrics.markdown_table(entries, dt=setup.dt))
     return 0
 
