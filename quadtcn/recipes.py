@@ -70,11 +70,6 @@ class Recipe:
     end2end_size: str = "quick"
     past: str = PAST
     future: str = FUTURE
-    # Experiments: Table II divides each size's widths by this and trains it this many steps
-    # (None: the recipe's); Table III trains each row this many steps (None: the recipe's).
-    scaling_width_divisor: int = 1
-    scaling_steps: int | None = None
-    ablation_steps: int | None = None
     # Built-in synthetic flights generated when no dataset is given.
     sim_flights: int = 54
     sim_seconds: float = 60.0
@@ -82,13 +77,12 @@ class Recipe:
 
 RECIPES = {
     "quick": Recipe("quick", epochs=5, batch_size=32, learning_rate=3e-3, steps=steps_within(QUICK_TRAIN_SECONDS),
-                    max_val_windows=512, eval_batch_size=256, train_stride=5, test_stride=10, end2end_size="quick",
-                    scaling_width_divisor=8, scaling_steps=400, ablation_steps=600),
+                    max_val_windows=512, eval_batch_size=256, train_stride=5, test_stride=10, end2end_size="quick"),
     "paper": Recipe("paper", epochs=50, batch_size=64, learning_rate=1e-3, train_stride=1, test_stride=1,
                     end2end_size="5"),
     "test": Recipe("test", epochs=1, batch_size=16, learning_rate=3e-3, steps=4, validations=1, max_val_windows=64,
-                   train_stride=20, max_train_windows=256, test_stride=40, end2end_size="tiny", scaling_width_divisor=32,
-                   scaling_steps=2, sim_flights=6, sim_seconds=8.0),
+                   train_stride=20, max_train_windows=256, test_stride=40, end2end_size="tiny", sim_flights=6,
+                   sim_seconds=8.0),
 }
 NAMES = tuple(RECIPES)
 DEFAULT = RECIPES["quick"]

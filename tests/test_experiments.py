@@ -112,7 +112,9 @@ def test_provenance_names_the_commit_a_run_started_from(tmp_path):
 
 def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time():
     quick = recipes.RECIPES["quick"]
-    steps = {name: configs.train_config(name, quick, 0).steps for name in recipes.STEP_SECONDS}
+    spec = common.run_spec(common.parser("table1_comparison", "").parse_args(["--budget", "quick"]), "table1_comparison")
+    setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
+    steps = {name: configs.for_model(name, setup)[1].steps for name in recipes.STEP_SECONDS}
     assert set(steps.values()) == {quick.steps}  # equal steps and batch: the same training windows
     assert quick.steps * sum(recipes.STEP_SECONDS.values()) <= recipes.QUICK_TRAIN_SECONDS
     assert (quick.steps + 100) * sum(recipes.STEP_SECONDS.values()) > recipes.QUICK_TRAIN_SECONDS  # no slack left
@@ -122,7 +124,7 @@ def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time(
     spec = common.run_spec(args, "table1_comparison")
     setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
     assert configs.for_model("motor_hybrid", setup)[1].steps == 7  # --steps reaches every model
-    assert spec.train == configs.train_config("motor_hybrid", quick, 0, steps=7)
+    assert spec.train == quadtcn.TrainConfig.from_recipe(quick, seed=0, steps=7)
 
 
 def test_table2_scaling(tmp_path, capsys):
@@ -161,7 +163,7 @@ def test_table3_every_row_makes_a_model_and_a_train_config():
     from conftest import build_flight
 
     test = recipes.RECIPES["test"]
-    base_model, base_train = configs.model_config("end2end_tcn", test, 0.01), configs.train_config("end2end_tcn", test, 0)
+    base_model, base_train = configs.model_config("end2end_tcn", test, 0.01), quadtcn.TrainConfig.from_recipe(test, seed=0)
     flight = build_flight(60)
     batch = windowing.gather(windowing.make_windows([flight], windowing.WindowSpec(16, 8, stride=10)), np.arange(3))
     norm = windowing.fit_normalization([flight])

@@ -10,13 +10,14 @@ windows: a few seconds of flight among hours would otherwise barely reach a batc
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 
 from quadtcn import ensemble, flying, metrics, windowing
 from quadtcn.evaluate import predict_windows
 
-from . import common, configs
+from . import common
 from .runner import run_model
 
 AGGREGATE_SHARE = 0.25  # of the training windows, the flown flights' (repeated)
@@ -68,7 +69,7 @@ def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int
         flights += [flying.to_flight(t, f"mpc_round{r}_{i}", setup.dt) for i, t in enumerate(flown)
                     if len(t["measured"]) >= setup.window.window_steps]
         train, repeat = with_flown(setup, flights)
-        train_config = configs.train_config("end2end_tcn", setup.budget, setup.args.seed + r, steps=budget.refit_steps)
+        train_config = dataclasses.replace(setup.run.train, seed=setup.args.seed + r, steps=budget.refit_steps)
         start = time.perf_counter()
         outcome = run_model(setup._replace(train=train), "end2end_tcn", model.config, train_config,
                             tag=f"end2end_tcn_round{r}", members=1, init_variables=variables)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from quadtcn import models
 from quadtcn.recipes import Recipe
-from quadtcn.train import TrainConfig
 
 from .common import Setup
 
@@ -12,14 +11,6 @@ from .common import Setup
 def model_config(name: str, budget: Recipe, dt: float, vehicle=None):
     """The config of ``name`` for a budget, integrating ``vehicle`` at the dataset's sample interval."""
     return models.default_config(name, size=budget.end2end_size, dt_s=dt, vehicle=vehicle)
-
-
-def train_config(name: str, budget: Recipe, seed: int, steps: int | None = None) -> TrainConfig:
-    """The recipe's training (AdamW, its schedule and loss, its steps) for every learned model alike,
-    with ``steps`` when given. ``name`` is accepted so a per-model setting has one place to go;
-    none is needed: every model gets the same steps and batch, so the same training windows."""
-    del name
-    return TrainConfig.from_recipe(budget, seed=seed, **({} if steps is None else {"steps": steps}))
 
 
 def for_model(name: str, setup: Setup):

@@ -4,9 +4,9 @@
 
 For each size: parameters and batch-1 forward-pass rate (Hz, median after warm-up, on this
 machine's device) at the paper's full width, and MSE at 0.45 s and 0.90 s after training.
-The quick budget trains each depth with its widths divided by ``scaling_width_divisor``
-(a 2-core CPU cannot train 18.5 M parameters in minutes) and says so in the table; the paper
-budget trains the full sizes.
+The quick budget trains each depth with its widths divided by ``WIDTH_DIVISOR`` (a 2-core CPU
+cannot train 18.5 M parameters in minutes), ``STEPS`` steps each, and says so in the table; the
+paper budget trains the full sizes.
 """
 
 from __future__ import annotations
@@ -22,10 +22,14 @@ from quadtcn import metrics, models
 from quadtcn.recipes import Recipe
 from quadtcn.windowing import gather
 
-from . import common, configs
+from . import common
 from .runner import run_model
 
 SIZES = ("5", "8", "10", "12")
+# Per budget: each size's widths divided by this for training (1: the paper's), and its steps
+# (absent: the budget's; --steps overrides both).
+WIDTH_DIVISOR = {"quick": 8, "test": 32}
+STEPS = {"quick": 400, "test": 2}
 
 
 def forward_rate_hz(name: str, config, setup: common.Setup, *, calls: int = 50) -> float:
@@ -45,7 +49,7 @@ def forward_rate_hz(name: str, config, setup: common.Setup, *, calls: int = 50) 
 
 def trained_config(size: str, budget: Recipe):
     full = models.default_config("end2end_tcn", size=size)
-    d = budget.scaling_width_divisor
+    d = WIDTH_DIVISOR.get(budget.name, 1)
     return models.with_tcn(full, widths=tuple(max(4, w // d) for w in full.tcn.widths))
 
 
@@ -62,10 +66,9 @@ def main(argv=None) -> int:
         calls = 50 if budget.name != "test" else 3
         hz = forward_rate_hz("end2end_tcn", full, setup, calls=calls)
         config = trained_config(size, budget)
-        tc = configs.train_config("end2end_tcn", budget, args.seed, args.steps)
-        if budget.scaling_steps and not args.steps:
-            tc = dataclasses.replace(tc, steps=budget.scaling_steps)
-        outcome = run_model(setup, "end2end_tcn", config, tc, tag=f"end2end_tcn_{size}")
+        steps = args.steps or STEPS.get(budget.name, setup.run.train.steps)
+        outcome = run_model(setup, "end2end_tcn", config, dataclasses.replace(setup.run.train, steps=steps),
+                            tag=f"end2end_tcn_{size}")
         entry = dict(outcome.entry)
         entry.update({"layers": int(size), "params_full_size": models.param_count("end2end_tcn", full),
                       "forward_hz_batch1_full_size": hz, "params_trained": entry["params"]})
@@ -87,7 +90,7 @@ def scaling_table(rows: list[dict], setup: common.Setup) -> str:
         cells += [f"{r[f'mse_{q}'][k]:.4g}" for k in steps for q in ("velocity", "body_rate")]
         lines.append("| " + " | ".join(cells) + " |")
     note = (f"\nForward rate on {jax.devices()[0].platform}; training budget '{setup.budget.name}'"
-            + (f" (widths divided by {setup.budget.scaling_width_divisor})" if setup.budget.scaling_width_divisor > 1 else ""))
+            + (f" (widths divided by {WIDTH_DIVISOR[setup.budget.name]})" if setup.budget.name in WIDTH_DIVISOR else ""))
     return "\n".join(lines) + "\n" + note
 
 

@@ -30,6 +30,8 @@ from . import common, configs
 from .runner import run_model
 
 WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
+# Steps of every row per budget (absent: the budget's; --steps overrides).
+STEPS = {"quick": 600}
 # What every row starts from: the paper's End2End-TCN (quadtcn's additions off).
 PAPER_MODEL = dict(anchored=False, frame="world", linear_head=False)
 ROWS = {
@@ -56,7 +58,7 @@ def main(argv=None) -> int:
     rows = common.parse_models(args.rows, tuple(ROWS))
     setup = common.prepare(args, "table3_ablation", fit_vehicle=False)  # End2End-TCN only: no physics
     base_model, base_train = configs.for_model("end2end_tcn", setup)
-    base_train = dataclasses.replace(base_train, steps=args.steps or setup.budget.ablation_steps or base_train.steps)
+    base_train = dataclasses.replace(base_train, steps=args.steps or STEPS.get(setup.budget.name, base_train.steps))
     entries = {}
     for row in rows:
         change = ROWS[row]
