@@ -28,7 +28,7 @@ from quadtcn.models import build, default_config  # noqa: E402
 
 def run(*, models=tuple(recipes.STEP_SECONDS), steps: int = 8, batch_size: int | None = None,
         past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS, quick: bool = False,
-        train_mode: str | None = None, members: int = 1) -> dict:
+        train_mode: str | None = None, members: int = 1, size: str | None = None) -> dict:
     """{"rows": [{"model", "step_s", "recipe_step_s", "ratio"}], "steps_within": ...} as the JSON document."""
     out = common.window_header(past, future, quick)
     quick_recipe = recipes.recipe("quick")
@@ -37,7 +37,7 @@ def run(*, models=tuple(recipes.STEP_SECONDS), steps: int = 8, batch_size: int |
     train_config = train.TrainConfig.from_recipe(quick_recipe, batch_size=batch_size)
     rows = []
     for name in models:
-        config = default_config(name, size=quick_recipe.end2end_size, dt_s=0.01, vehicle="pelican")
+        config = default_config(name, size=size or quick_recipe.end2end_size, dt_s=0.01, vehicle="pelican")
         if train_mode and hasattr(config, "train_mode"):
             config = dataclasses.replace(config, train_mode=train_mode)
         step, state, _ = member_program(build(name, config), train_config, members, batch)
@@ -46,9 +46,9 @@ def run(*, models=tuple(recipes.STEP_SECONDS), steps: int = 8, batch_size: int |
         reference = recipes.STEP_SECONDS.get(name)
         rows.append({"model": name, "step_s": measured, "recipe_step_s": reference,
                      "ratio": measured / reference if reference else None})
-    out.update(batch_size=batch_size, steps=steps, members=members, hybrid_train_mode=train_mode, rows=rows, quick_train_seconds=recipes.QUICK_TRAIN_SECONDS,
+    out.update(batch_size=batch_size, size=size or quick_recipe.end2end_size, steps=steps, members=members, hybrid_train_mode=train_mode, rows=rows, quick_train_seconds=recipes.QUICK_TRAIN_SECONDS,
                recipe_steps=quick_recipe.steps)
-    if set(models) == set(recipes.STEP_SECONDS) and members == 1 and not train_mode:
+    if set(models) == set(recipes.STEP_SECONDS) and members == 1 and not train_mode and size in (None, quick_recipe.end2end_size):
         out["steps_within"] = recipes.steps_within(recipes.QUICK_TRAIN_SECONDS, {r["model"]: r["step_s"] for r in rows})
     return out
 
@@ -59,7 +59,7 @@ COLUMNS = [("model", "model", "s"), ("step_s", "s per step", ".4f"), ("recipe_st
 
 def report(out: dict) -> str:
     mode = f", hybrids {out['hybrid_train_mode']}" if out.get("hybrid_train_mode") else ""
-    lines = [common.title(out), f"batch {out['batch_size']}, median of {out['steps']} steps, "
+    lines = [common.title(out), f"size {out.get('size')}, batch {out['batch_size']}, median of {out['steps']} steps, "
              f"{out.get('members', 1)} member(s){mode}", "",
              common.markdown_table(out["rows"], COLUMNS)]
     if "steps_within" in out:
@@ -76,10 +76,12 @@ def main(argv=None) -> dict:
     parser.add_argument("--hybrid-train-mode", choices=("single_step", "multi_step"),
                         help="the TCN hybrids' training mode (default: their config's)")
     parser.add_argument("--members", type=int, default=1, help="ensemble members trained together (default 1)")
+    parser.add_argument("--size", help="named size of every model (default: the quick recipe's, which "
+                        "recipes.STEP_SECONDS was measured at)")
     args = parser.parse_args(argv)
     out = run(models=common.comma_list(args.models), steps=args.steps or (2 if args.quick else 8),
               batch_size=args.batch, past=args.past, future=args.future, quick=args.quick,
-              train_mode=args.hybrid_train_mode, members=args.members)
+              train_mode=args.hybrid_train_mode, members=args.members, size=args.size)
     return common.finish(out, report, "step_cost", argv, args.json)
 
 

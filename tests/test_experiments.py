@@ -129,15 +129,16 @@ def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time(
 
 def test_table2_scaling(tmp_path, capsys):
     out = tmp_path / "t2"
-    sizes = ("5", "8")  # every size runs the same code; two show the rows' order and growth
+    # every size runs the same code, so the smallest; the paper's sizes grow as its Table II
     assert table2_scaling.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
-                                "--sizes", ",".join(sizes)]) == 0
-    record = _check_schema(out, "table2_scaling", [f"end2end_tcn_{s}" for s in sizes])
-    rows = list(record["models"].values())
-    assert [r["layers"] for r in rows] == [5, 8]
-    assert all(r["forward_hz_batch1_full_size"] > 0 for r in rows)
-    params = [r["params_full_size"] for r in rows]
-    assert params == sorted(params) and params[0] < params[1]
+                                "--sizes", "5"]) == 0
+    record = _check_schema(out, "table2_scaling", ["end2end_tcn_5"])
+    row = record["models"]["end2end_tcn_5"]
+    assert row["layers"] == 5 and row["forward_hz_batch1_full_size"] > 0
+    assert row["params_full_size"] == quadtcn.models.param_count("end2end_tcn", quadtcn.default_config("end2end_tcn", "5"))
+    assert row["params_trained"] < row["params_full_size"]  # the test budget divides the widths
+    params = [quadtcn.models.param_count("end2end_tcn", quadtcn.default_config("end2end_tcn", s)) for s in table2_scaling.SIZES]
+    assert params == sorted(params) and len(set(params)) == 4
     assert run_main(table2_scaling.main, ["--budget", "test", "--out", str(out), "--sizes", "5,7"]) == 2
     assert "--sizes: unknown 7" in capsys.readouterr().err
 
