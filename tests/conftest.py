@@ -3,10 +3,11 @@
 import os
 
 # The tests' tiny configs spend most of their time compiling. XLA's CPU fusion emitters roughly
-# double the backend's compile time (the other two passes take about a tenth more); set before jax
-# starts its backend (subprocesses inherit it).
+# double the backend's compile time (the other two passes take about a tenth more), and splitting
+# each module's code generation over threads costs a third more backend time where every core
+# already runs a test worker; set before jax starts its backend (subprocesses inherit it).
 QUICK_XLA_FLAGS = ("--xla_cpu_use_fusion_emitters=false --xla_cpu_enable_concurrency_optimized_scheduler=false "
-                   "--xla_cpu_copy_insertion_use_region_analysis=false")
+                   "--xla_cpu_copy_insertion_use_region_analysis=false --xla_cpu_parallel_codegen_split_count=1")
 if os.environ.get("QUADTCN_TEST_COMPILER") != "default":
     os.environ["XLA_FLAGS"] = " ".join(filter(None, [os.environ.get("XLA_FLAGS"), QUICK_XLA_FLAGS]))
 # Python tracebacks in every MLIR op's location cost about a tenth of lowering and compiling.

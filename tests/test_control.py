@@ -173,7 +173,9 @@ def test_shared_past_equals_the_batched_prediction(sg, quick_compiles):
         mppi = control.make_mppi(predict, mppi_config, VEHICLE, DT)
         u, _, _ = mppi.step(variables, mppi.init(jax.random.PRNGKey(2)), window[0], window[1], climb_reference(0.5))
         commands.append(np.asarray(u))
-    np.testing.assert_allclose(commands[1], commands[0], rtol=1e-5)
+    # the costs agree to float rounding, which MPPI's exponential weights amplify about tenfold (how
+    # the compiler orders the sums moves the fifth digit of the command, a bug moves the first)
+    np.testing.assert_allclose(commands[1], commands[0], rtol=1e-4)
     toy = toy_model()  # other models fall back to the copied past
     assert not control.has_shared_past(toy)
     toy_variables = toy.init(None, None)
