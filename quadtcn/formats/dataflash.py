@@ -149,7 +149,7 @@ def _layout(reader, path: Path, skip_bad: bool) -> tuple[dict[int, np.ndarray], 
         first, count = bad[0][0], sum(b - a for a, b in bad)
         if not skip_bad:
             raise DataError(f"{path}: truncated or corrupted at byte {first} of {reader.data_len} "
-                            f"({count} bad bytes in {len(bad)} place(s); skip_bad reads around them)")
+                            f"({count} bad bytes in {len(bad)} place(s); --skip-bad (skip_bad=True) reads around them)")
         notes.append(f"{path}: truncated or corrupted: skipped {count} bad bytes in {len(bad)} place(s), "
                      f"the first at byte {first}; read the whole messages around them")
     return {int(k): starts[types == k] for k in np.unique(types)}, notes

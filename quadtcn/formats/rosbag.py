@@ -222,7 +222,7 @@ def _messages(bag: _Bag, topics: set, path: Path, skip_bad: bool, logged: dict):
             where = (f"after {sum(map(len, logged.values()))} messages of the mapped topics "
                      f"({max(times) - min(times):.3f} s)")
             if not skip_bad:
-                raise DataError(f"{path}: the bag is damaged {where} ({_why(error)}); skip_bad reads what "
+                raise DataError(f"{path}: the bag is damaged {where} ({_why(error)}); --skip-bad (skip_bad=True) reads what "
                                 "comes before it") from None
             bag.notes.append(f"{path}: the bag is damaged {where} ({_why(error)}); read up to there")
             return
@@ -310,7 +310,7 @@ def _open(path: Path, skip_bad: bool, wanted: set) -> _Bag:
         reader = kind(path)
         reader.open()
     except Exception as error:  # rosbags and its storage (apsw, zstd, lz4, yaml) raise many kinds for damage
-        hint = "; rosbag reindex rebuilds a ROS 1 bag's index" if kind is Reader1 else "; skip_bad reads what it can"
+        hint = "; rosbag reindex rebuilds a ROS 1 bag's index" if kind is Reader1 else "; --skip-bad (skip_bad=True) reads what it can"
         if not skip_bad or kind is Reader1:
             raise DataError(f"{path}: cannot open the bag ({_why(error)}): it is cut short, damaged or in a layout "
                             f"rosbags does not read{hint}") from None

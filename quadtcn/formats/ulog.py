@@ -127,7 +127,7 @@ def _load(path: Path, skip_bad: bool):
         offset, what = damage
         said = f"truncated or corrupted at byte {offset} of {len(blob)} ({what})"
         if not skip_bad:
-            raise DataError(f"{path}: {said}; skip_bad reads the data before it")
+            raise DataError(f"{path}: {said}; --skip-bad (skip_bad=True) reads the data before it")
         notes.append(f"{path}: {said}: read the data before it")
         blob = blob[:offset]
     out, err = io.StringIO(), io.StringIO()
@@ -140,7 +140,7 @@ def _load(path: Path, skip_bad: bool):
         said = _one_line(out.getvalue() + err.getvalue()) or "damaged messages"
         if not skip_bad:
             raise DataError(f"{path}: corrupted inside: pyulog skipped damaged messages ({said}); "
-                            "skip_bad reads the rest")
+                            "--skip-bad (skip_bad=True) reads the rest")
         notes.append(f"{path}: corrupted inside: pyulog skipped damaged messages ({said})")
     return log, notes
 
