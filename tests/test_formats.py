@@ -71,7 +71,7 @@ def test_a_bad_log_is_one_line_and_exit_2(logs, tmp_path, capsys):
     (tmp_path / "log01").write_bytes(data[: len(data) * 2 // 3])
     assert cli.main(["inspect", str(tmp_path / "log01")]) == 2
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "log01: truncated at byte" in err
+    assert err.count("\n") == 1 and "log01: truncated at byte" in err and "--skip-bad" in err  # the flag to try
     assert cli.main(["inspect", str(tmp_path / "log01"), "--skip-bad"]) == 0
     assert "truncated at byte" in capsys.readouterr().out
 

@@ -139,7 +139,7 @@ def decode(path, *, skip_bad: bool = False) -> Log:
     notes = ()
     if problem:
         if not skip_bad:
-            raise DataError(f"{source}: {problem}")
+            raise DataError(f"{source}: {problem}; --skip-bad (skip_bad=True) keeps the events before it")
         notes = (f"{source}: {problem}; kept the {count} whole events read up to there",)
     events = tuple(_events(eid, name, variables, dtype, chunks[eid], stamp, tick_s)
                    for eid, (name, variables, dtype) in types.items())
