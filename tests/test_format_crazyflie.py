@@ -160,7 +160,7 @@ def test_skip_bad_keeps_the_events_before(tmp_path, flight):
     log = written(tmp_path, flight, truncate_at=cut)
     message = one_line_error(formats.read, log.path)
     assert message == (f"{log.path}: truncated at byte {full.starts[300]} (event 301): "
-                       "the last event is incomplete (7 bytes)")
+                       "the last event is incomplete (7 bytes); --skip-bad (skip_bad=True) keeps the events before it")
     out, found = resampled(log.path, skip_bad=True)
     assert len(found.channels["position"].t) == 300 and "truncated" in found.notes[0]
     assert_matches(out, flight, full.fixed_t[:300])
