@@ -14,8 +14,8 @@ import dataclasses
 import functools
 import time
 
-from quadtcn import ensemble, flying, metrics, windowing
-from quadtcn.evaluate import predict_windows
+from quadtcn import ensemble, flying, windowing
+from quadtcn.evaluate import score
 
 from . import common
 from .runner import run_model
@@ -26,9 +26,7 @@ AGGREGATE_SHARE = 0.25  # of the training windows, the flown flights' (repeated)
 def test_mse(setup: common.Setup, model, variables) -> list[float]:
     """[F] velocity MSE, (m/s)^2, of the members' mean on the test windows (the cascade's flights)."""
     predict = functools.partial(ensemble.member_predictions, model, variables)
-    pred, target, _ = predict_windows(lambda batch: predict(batch).mean(axis=1), setup.test,
-                                      batch_size=common.eval_batch_size(setup))
-    return metrics.mse_per_step(pred, target)["velocity"].tolist()
+    return score(predict, setup.test, batch_size=common.eval_batch_size(setup)).entry["mse_velocity"]
 
 
 def flight_indices(names) -> list[int]:
