@@ -224,6 +224,10 @@ def test_reading_a_csv_loads_no_log_library(tmp_path):
 
 def test_help_is_light():
     assert "simulate" in _light("--help") and "--recipe" in _light("train", "--help")
+    # python -m quadtcn is the same command
+    result = subprocess.run([sys.executable, "-m", "quadtcn", "train", "--help"], capture_output=True, text=True,
+                            timeout=120, cwd=ROOT)
+    assert result.returncode == 0 and "--recipe" in result.stdout, result.stderr[-2000:]
 
 
 def test_inspect_is_light(tmp_path):
