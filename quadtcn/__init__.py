@@ -20,7 +20,7 @@ attribute too, imported on first use (``quadtcn.physics``, ``quadtcn.models``, `
 import functools
 import importlib
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 # public name -> the module that defines it
 _EXPORTS = {
