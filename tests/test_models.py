@@ -384,8 +384,7 @@ def test_configs_saved_flat_by_earlier_versions_read_as_composed():
     motor = {"target_params": 3270, "blocks": 2, "widths": [], **trunk, "train_mode": "single_step",
              "physics": prior, "frame": "world"}
     read = config_from_dict("motor_hybrid", motor, complete=True)
-    assert hybrid.component_widths(read, "motor", "motor") == hybrid.component_widths(
-        with_dt(default_config("motor_hybrid", "tiny"), 0.02), "motor", "motor")
+    assert read == with_dt(default_config("motor_hybrid", "tiny"), 0.02)  # configs of the same networks are equal
     explicit = config_from_dict("motor_hybrid", {**motor, "widths": [3, 5]}, complete=True)
     assert hybrid.component_widths(explicit, "motor", "motor") == (3, 5)
     flat = {k: prior[k] for k in ("vehicle", "dt_s", "solver", "substeps")}

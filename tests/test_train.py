@@ -16,7 +16,7 @@ from conftest import build_flight
 from quadtcn import ensemble, io, recipes, train, windowing
 from quadtcn.train import loop
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
-from quadtcn.models import end2end, with_tcn
+from quadtcn.models import default_config, end2end, with_tcn
 from quadtcn.tcn import TCNConfig
 from quadtcn.models.base import Model
 
@@ -505,3 +505,11 @@ def test_a_checkpoint_from_before_a_renamed_option_still_resumes(tmp_path):
     checkpoint._check_identity(old, ident, 1, mgr)
     with pytest.raises(ConfigError, match="different config"):
         checkpoint._check_identity(dict(ident, config=dict(ident["config"], anchor_form="ramp")), ident, 1, mgr)
+    # a hybrid's checkpoint from before the configs held a TCNConfig: its fields flat, "blocks" for the count
+    hybrid = build("motor_hybrid", with_tcn(default_config("motor_hybrid", "tiny"), dilations=(1,)))
+    now = checkpoint.identity(hybrid, train.TrainConfig(steps=2), [0], 1, 10)
+    trunk = {k: v for k, v in now["config"]["tcn"].items() if k not in ("widths", "bn_momentum", "bn_epsilon")}
+    flat = {**{k: v for k, v in now["config"].items() if k != "tcn"}, **trunk, "blocks": 2, "widths": []}
+    checkpoint._check_identity(dict(now, config=flat), now, 1, mgr)
+    with pytest.raises(ConfigError, match="different config"):
+        checkpoint._check_identity(dict(now, config=dict(flat, blocks=3)), now, 1, mgr)

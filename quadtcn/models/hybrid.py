@@ -38,10 +38,10 @@ class HybridConfig:
 
     # Each TCN component: its blocks (``len(tcn.widths)``), taps, dilations, batch norm, dropout,
     # skips. With ``target_params`` > 0 the blocks take one constant width chosen so the
-    # components' parameters total ``target_params`` (the listed widths then only count the
-    # blocks); with 0 they are ``tcn.widths`` as given. Default: the budget and 8 blocks of the
-    # Table II End2End-TCN.
-    tcn: tcn.TCNConfig = tcn.TCNConfig(widths=(86,) * 8)
+    # components' parameters total ``target_params``, and the widths given only count the blocks
+    # (kept as 1s, so configs that build the same networks are equal); with 0 they are
+    # ``tcn.widths`` as given. Default: the budget and 8 blocks of the Table II End2End-TCN.
+    tcn: tcn.TCNConfig = tcn.TCNConfig(widths=(1,) * 8)
     target_params: int = 1_166_794
     # "single_step": teacher forcing from true states (parallel); "multi_step": through the free rollout.
     train_mode: str = "single_step"
@@ -60,6 +60,8 @@ class HybridConfig:
         common.check_type(self.physics, common.PhysicsPrior, "HybridConfig.physics")
         if self.target_params < 0:
             raise ConfigError(f"HybridConfig.target_params: must be >= 0 (0: tcn.widths as given), got {self.target_params}")
+        if self.target_params:  # the widths are derived: only their count is the config's
+            object.__setattr__(self, "tcn", dataclasses.replace(self.tcn, widths=(1,) * len(self.tcn.widths)))
 
     @classmethod
     def upgrade(cls, data: dict) -> dict:
