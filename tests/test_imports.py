@@ -9,6 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from conftest import build_flight
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -224,10 +226,16 @@ def test_reading_a_csv_loads_no_log_library(tmp_path):
 
 def test_help_is_light():
     assert "simulate" in _light("--help") and "--recipe" in _light("train", "--help")
-    # python -m quadtcn is the same command
-    result = subprocess.run([sys.executable, "-m", "quadtcn", "train", "--help"], capture_output=True, text=True,
-                            timeout=120, cwd=ROOT)
-    assert result.returncode == 0 and "--recipe" in result.stdout, result.stderr[-2000:]
+
+
+
+def test_python_m_quadtcn_is_the_command(monkeypatch, capsys):
+    import runpy
+
+    monkeypatch.setattr(sys, "argv", ["quadtcn", "train", "--help"])
+    with pytest.raises(SystemExit) as stop:
+        runpy.run_module("quadtcn", run_name="__main__")
+    assert stop.value.code == 0 and "--recipe" in capsys.readouterr().out
 
 
 def test_inspect_is_light(tmp_path):
