@@ -1,6 +1,8 @@
 """Shared fixtures: small synthetic flights."""
 
 import os
+import shutil
+import tempfile
 
 # The tests' tiny configs spend most of their time compiling. XLA's CPU fusion emitters roughly
 # double the backend's compile time (the other two passes take about a tenth more), and splitting
@@ -13,6 +15,16 @@ if os.environ.get("QUADTCN_TEST_COMPILER") != "default":
 # Python tracebacks in every MLIR op's location cost about a tenth of lowering and compiling.
 os.environ.setdefault("JAX_INCLUDE_FULL_TRACEBACKS_IN_LOCATIONS", "false")
 os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
+# Many tests compile the same programs (the same tiny models, in both workers and in the CLI's
+# subprocesses): one persistent compilation cache for the run lets the second compile of a program
+# read the first's executable. The process that loads this file first (the xdist controller, or a
+# plain pytest) makes the folder and removes it at the end; workers and subprocesses inherit it.
+_OWN_COMPILE_CACHE = "QUADTCN_TEST_COMPILE_CACHE" not in os.environ
+if _OWN_COMPILE_CACHE:
+    os.environ["QUADTCN_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="quadtcn-test-compile-cache-")
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["QUADTCN_TEST_COMPILE_CACHE"])
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.05")  # below that, reading costs as much
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 
 import numpy as np  # noqa: E402
 import pytest
@@ -54,6 +66,17 @@ def shared_sim_cache(tmp_path_factory) -> str:
     folders share a parent, so one worker's flights serve the others (the cache writes atomically)."""
     base = tmp_path_factory.getbasetemp()
     return str((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "sim-cache")
+
+
+def pytest_unconfigure(config):
+    if _OWN_COMPILE_CACHE:
+        shutil.rmtree(os.environ["QUADTCN_TEST_COMPILE_CACHE"], ignore_errors=True)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked ``heavy`` (whole experiments, tens of seconds each) go first, so that the two
+    workers do not end with one of them still running a long test while the other waits."""
+    items.sort(key=lambda item: item.get_closest_marker("heavy") is None)  # stable: the rest keep their order
 
 
 @pytest.fixture

@@ -110,6 +110,7 @@ def test_train_rate_json(tmp_path):
     assert 1.5 < ratio < 2.5
 
 
+@pytest.mark.heavy
 def test_step_cost_json(tmp_path, capsys):
     path = tmp_path / "cost.json"
     step_cost.main(["--models", "end2end_tcn,motor_hybrid", "--steps", "1", "--batch", "2", "--size", "tiny",
@@ -134,6 +135,7 @@ def test_timing_helpers():
     assert table.splitlines()[-1] == "| 1.5 | - |"
 
 
+@pytest.mark.heavy
 def test_mpc_rate_json(tmp_path, capsys):
     from benchmarks import mpc_rate
 

@@ -200,6 +200,7 @@ def test_correlated_noise_has_unit_variance_and_the_asked_correlation():
     np.testing.assert_allclose(np.asarray(control.noise_filter(4, 0.0)), np.eye(4))
 
 
+@pytest.mark.heavy
 def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_compiles):
     # the test budget's built-in flights, shared with tests/test_experiments.py's cache in one session
     monkeypatch.setenv("QUADTCN_CACHE", shared_sim_cache(tmp_path_factory))

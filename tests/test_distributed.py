@@ -34,7 +34,8 @@ BATCH_SEEDS, MEMBER_SEEDS = (0, 1), (0, 1, 2, 3)
 INTERRUPT_AT = 5  # the interrupted 4-device run stops after this step (last checkpoint: step 4)
 TIMEOUT_S = 120  # a hung subprocess fails the test instead of blocking CI
 # Tiny fits: compiling, not running, takes the time; the workers compile the same way (see _main).
-pytestmark = pytest.mark.usefixtures("quick_compiles")
+# One worker runs the whole module (its subprocesses start once), and first (they take the longest).
+pytestmark = [pytest.mark.usefixtures("quick_compiles"), pytest.mark.xdist_group("distributed"), pytest.mark.heavy]
 
 
 class Interrupt(Exception):

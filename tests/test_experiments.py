@@ -48,6 +48,7 @@ def test_reference(tmp_path):
     _check_schema(out, "baselines", baselines.MODELS)
 
 
+@pytest.mark.heavy
 def test_table1_every_code_path_figures_and_saved_models(tmp_path):
     out = tmp_path / "t1"
     assert set(TABLE1_MODELS) < set(table1_comparison.MODELS)
@@ -127,6 +128,7 @@ def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time(
     assert spec.train == quadtcn.TrainConfig.from_recipe(quick, seed=0, steps=7)
 
 
+@pytest.mark.heavy
 def test_table2_scaling(tmp_path, capsys):
     out = tmp_path / "t2"
     # every size runs the same code, so the smallest; the paper's sizes grow as its Table II

@@ -34,6 +34,7 @@ def arrays(data):
     return batch, [np.asarray(batch[k]) for k in export.INPUT_NAMES]
 
 
+@pytest.mark.heavy
 def test_end2end_round_trips_through_jax_export_and_onnx(tmp_path, data):
     path = saved(tmp_path, data, "end2end_tcn", members=2)
     result = export.export(path, tmp_path / "out", batch=B)

@@ -84,6 +84,7 @@ def test_too_little_data_is_one_line():
         identify.least_squares([], vehicles.PELICAN, 0.01)
 
 
+@pytest.mark.heavy
 def test_cli_identify_writes_a_vehicle_that_loads(simulated, tmp_path, capsys):
     from quadtcn import cli, readers
 

@@ -201,6 +201,7 @@ def test_gradient_matches_finite_differences_float64():
         np.testing.assert_allclose(np.asarray(grads[2])[[0, 1, 6, 7, 8, 11]], np.asarray(fd_start), rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.heavy
 def test_forward_and_reverse_jacobians_agree_and_hessians_exist():
     """MPC linearises the rollout in the commands: jacfwd == jacrev, and second derivatives run."""
     with jax.enable_x64(True):

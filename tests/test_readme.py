@@ -4,6 +4,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from quadtcn import readers, sim
 
@@ -18,6 +19,7 @@ def quickstart() -> str:
     return match.group(1)
 
 
+@pytest.mark.heavy
 def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
     code = quickstart()
     assert len(code.strip().splitlines()) <= 8 and "from quadtcn" not in code  # quadtcn alone, 8 lines
@@ -38,6 +40,7 @@ def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
     np.testing.assert_allclose(np.asarray(again), pred, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.heavy
 def test_readme_run_spec_snippet_runs_as_written(tmp_path, monkeypatch):
     section = README.read_text().split("## Quickstart", 1)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)

@@ -302,6 +302,7 @@ def assert_params_match(a, b, learning_rate: float):
     assert np.mean(diff > 1e-6) < 0.01 and diff.max() < 0.1 * learning_rate
 
 
+@pytest.mark.heavy
 @pytest.mark.usefixtures("production_compiles")  # checked as users compile it
 def test_real_tcn_vmapped_members_equal_separate_runs(data):
     """End2End-TCN (batch norm, dropout) trained as a vmapped pair equals each seed trained alone,
