@@ -83,3 +83,10 @@ def test_compare_marks_what_the_seeds_separate():
     lines = seeds.compare_lines(a, b, "A", "B")
     assert lines[2].startswith("| motor_hybrid | 0.5 (resolved)") and "resolved" not in lines[3]
     assert len(lines) == 4  # only the models both runs have
+
+
+def test_a_horizon_shorter_than_both_checks_is_one_column_per_quantity():
+    short = {"models": {"m": {"mse_velocity": [1.0] * 30, "mse_body_rate": [1.0] * 30}}, "dataset": {"dt": 0.01}}
+    assert [label for *_, label in seeds.checks(short)] == ["vel 0.30 s", "rate 0.30 s"]
+    assert [label for *_, label in seeds.checks(record({"m": entry([1.0])}))] == [
+        "vel 0.45 s", "rate 0.45 s", "vel 0.90 s", "rate 0.90 s"]

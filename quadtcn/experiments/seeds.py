@@ -53,7 +53,8 @@ def checks(record: dict) -> list[tuple[str, int, str]]:
     models, dt = record["models"], record["dataset"]["dt"]
     future = len(next(iter(models.values()))["mse_velocity"])
     return [(q, k, f"{'vel' if q == 'velocity' else 'rate'} {(k + 1) * dt:.2f} s")
-            for k in metrics.horizon_steps(dt, CHECK_SECONDS, future) for q in QUANTITIES]
+            for k in dict.fromkeys(metrics.horizon_steps(dt, CHECK_SECONDS, future))  # a short F: once
+            for q in QUANTITIES]
 
 
 def has_members(record: dict) -> bool:
@@ -115,7 +116,7 @@ def compare_lines(a: dict, b: dict, label_a: str, label_b: str) -> list[str]:
     horizons, marked resolved where the seeds separate them (``resolved``)."""
     common = [n for n in a["models"] if n in b["models"]]
     cols = checks(a)
-    lines = [f"| model | " + " | ".join(f"{label} {label_b} / {label_a}" for *_, label in cols) + " |",
+    lines = ["| model | " + " | ".join(f"{label} {label_b} / {label_a}" for *_, label in cols) + " |",
              "|" + "---|" * (len(cols) + 1)]
     for name in common:
         cells = []
