@@ -1,5 +1,6 @@
 """Shared fixtures: small synthetic flights."""
 
+import atexit
 import os
 import shutil
 import tempfile
@@ -18,10 +19,11 @@ os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
 # Many tests compile the same programs (the same tiny models, in both workers and in the CLI's
 # subprocesses): one persistent compilation cache for the run lets the second compile of a program
 # read the first's executable. The process that loads this file first (the xdist controller, or a
-# plain pytest) makes the folder and removes it at the end; workers and subprocesses inherit it.
-_OWN_COMPILE_CACHE = "QUADTCN_TEST_COMPILE_CACHE" not in os.environ
-if _OWN_COMPILE_CACHE:
+# plain pytest, or a script that imports it) makes the folder and removes it when it exits;
+# workers and subprocesses inherit it.
+if "QUADTCN_TEST_COMPILE_CACHE" not in os.environ:
     os.environ["QUADTCN_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="quadtcn-test-compile-cache-")
+    atexit.register(shutil.rmtree, os.environ["QUADTCN_TEST_COMPILE_CACHE"], ignore_errors=True)
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["QUADTCN_TEST_COMPILE_CACHE"])
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.05")  # below that, reading costs as much
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
@@ -66,11 +68,6 @@ def shared_sim_cache(tmp_path_factory) -> str:
     folders share a parent, so one worker's flights serve the others (the cache writes atomically)."""
     base = tmp_path_factory.getbasetemp()
     return str((base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "sim-cache")
-
-
-def pytest_unconfigure(config):
-    if _OWN_COMPILE_CACHE:
-        shutil.rmtree(os.environ["QUADTCN_TEST_COMPILE_CACHE"], ignore_errors=True)
 
 
 def pytest_collection_modifyitems(config, items):
