@@ -120,7 +120,7 @@ def ratio_to(entry: dict, reference: dict, *, dt: float, seconds=(0.01, 0.45, 0.
     """{"vel 0.45 s": MSE ratio, ...}: ``entry``'s error over ``reference``'s at each horizon."""
     future = len(entry["mse_velocity"])
     out = {}
-    for k in dict.fromkeys(metrics.horizon_steps(dt, seconds, future)):
+    for k in metrics.horizon_steps(dt, seconds, future, distinct=True):
         for quantity, label in (("velocity", "vel"), ("body_rate", "rate")):
             base = reference[f"mse_{quantity}"][k]
             out[f"{label} {(k + 1) * dt:.2f} s"] = float(entry[f"mse_{quantity}"][k] / base) if base > 0 else float("inf")

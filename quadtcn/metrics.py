@@ -74,9 +74,11 @@ def fit_spread_scale(mean, std, target, *, floor: float = 1e-9) -> np.ndarray:
     return np.sqrt(z2.mean(axis=0))
 
 
-def horizon_steps(dt: float, seconds: Sequence[float], future_steps: int) -> list[int]:
-    """0-based horizon indices for times ahead in seconds (0.01 s at 100 Hz -> index 0), clipped to F."""
-    return [min(max(int(round(s / dt)) - 1, 0), future_steps - 1) for s in seconds]
+def horizon_steps(dt: float, seconds: Sequence[float], future_steps: int, *, distinct: bool = False) -> list[int]:
+    """0-based horizon indices for times ahead in seconds (0.01 s at 100 Hz -> index 0), clipped to F;
+    ``distinct``: each index once, in order (times past the horizon clip to the same last step)."""
+    steps = [min(max(int(round(s / dt)) - 1, 0), future_steps - 1) for s in seconds]
+    return list(dict.fromkeys(steps)) if distinct else steps
 
 
 def markdown_table(models: Mapping[str, Mapping], *, dt: float, seconds: Sequence[float] = (0.01, 0.45, 0.90),
@@ -88,7 +90,7 @@ def markdown_table(models: Mapping[str, Mapping], *, dt: float, seconds: Sequenc
     if not models:
         raise ConfigError("markdown_table: no models to tabulate")
     future = len(next(iter(models.values()))["mse_velocity"])
-    steps = list(dict.fromkeys(horizon_steps(dt, seconds, future)))  # times past the horizon clip to it once
+    steps = horizon_steps(dt, seconds, future, distinct=True)
     cols = [(q, k) for k in steps for q in ("velocity", "body_rate")]
     values = {name: [m[f"mse_{q}"][k] for q, k in cols] for name, m in models.items()}
     best = [min(v[i] for v in values.values()) for i in range(len(cols))]

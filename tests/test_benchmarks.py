@@ -114,13 +114,13 @@ def test_train_rate_json(tmp_path):
 def test_step_cost_json(tmp_path, capsys):
     path = tmp_path / "cost.json"
     step_cost.main(["--models", "end2end_tcn,motor_hybrid", "--steps", "1", "--batch", "2", "--size", "tiny",
-                    "--hybrid-train-mode", "single_step", "--json", str(path), *TINY_WINDOW])
+                    "--hybrid-train-mode", "multi_step", "--json", str(path), *TINY_WINDOW])
     out = read(path)
     assert out["size"] == "tiny"
     assert [r["model"] for r in out["rows"]] == ["end2end_tcn", "motor_hybrid"]
     assert all(positive(r["step_s"]) and r["ratio"] == pytest.approx(r["step_s"] / r["recipe_step_s"])
                for r in out["rows"])
-    assert out["hybrid_train_mode"] == "single_step" and "steps_within" not in out  # a subset: no budget
+    assert out["hybrid_train_mode"] == "multi_step" and "steps_within" not in out  # a subset: no budget
     assert "motor_hybrid" in capsys.readouterr().out
 
 

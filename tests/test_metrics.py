@@ -73,6 +73,8 @@ def test_horizon_steps_and_table_bold_best():
     assert metrics.horizon_steps(0.01, (0.01, 0.45, 0.90), 90) == [0, 44, 89]
     steps = metrics.horizon_steps(0.02, (0.01, 0.45, 0.90), 45)
     assert steps[0] == 0 and steps[2] == 44 and abs((steps[1] + 1) * 0.02 - 0.45) <= 0.01 + 1e-9
+    assert metrics.horizon_steps(0.01, (0.01, 0.45, 0.90), 30) == [0, 29, 29]  # past F: clipped
+    assert metrics.horizon_steps(0.01, (0.01, 0.45, 0.90), 30, distinct=True) == [0, 29]
     f = 90
     models = {
         "a": {"mse_velocity": [1.0] * f, "mse_body_rate": [0.5] * f, "params": 10, "train_seconds": 1.0},

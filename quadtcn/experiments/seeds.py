@@ -53,8 +53,7 @@ def checks(record: dict) -> list[tuple[str, int, str]]:
     models, dt = record["models"], record["dataset"]["dt"]
     future = len(next(iter(models.values()))["mse_velocity"])
     return [(q, k, f"{'vel' if q == 'velocity' else 'rate'} {(k + 1) * dt:.2f} s")
-            for k in dict.fromkeys(metrics.horizon_steps(dt, CHECK_SECONDS, future))  # a short F: once
-            for q in QUANTITIES]
+            for k in metrics.horizon_steps(dt, CHECK_SECONDS, future, distinct=True) for q in QUANTITIES]
 
 
 def has_members(record: dict) -> bool:
