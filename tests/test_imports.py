@@ -5,6 +5,7 @@ options such as jax_num_cpu_devices after importing it.
 """
 
 import ast
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -171,30 +172,44 @@ def test_import_leaves_the_backend_unstarted():
 
 
 LIGHT = """
-import sys
+import contextlib, io, json, sys
 import quadtcn
 from quadtcn import cli
-argv = sys.argv[1:]
-if argv:
-    try:
-        code = cli.main(argv)
-    except SystemExit as exit:
-        code = exit.code
-    assert code == 0, code
+outputs = []
+for argv in json.loads(sys.argv[1]):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        try:
+            code = cli.main(argv)
+        except SystemExit as exit:
+            code = exit.code
+    assert code == 0, (argv, code)
+    outputs.append(out.getvalue())
 heavy = [m for m in HEAVY if m in sys.modules]
 assert not heavy, heavy
 assert callable(quadtcn.load_flights) and quadtcn.WindowSpec(4, 2).future_steps == 2
+print(json.dumps(outputs))
 """.replace("HEAVY", repr(HEAVY))
+LIGHT_COMMANDS = {"help": ["--help"], "train help": ["train", "--help"], "inspect": ["inspect", "CSV"]}
 
 
-def _light(*argv):
-    result = subprocess.run([sys.executable, "-c", LIGHT, *argv], capture_output=True, text=True, timeout=120, cwd=ROOT)
+@pytest.fixture(scope="module")
+def light(tmp_path_factory) -> dict[str, str]:
+    """{command: its stdout} of the light commands, run one after another in one fresh interpreter
+    (which then holds none of the heavy libraries): one start for all of them."""
+    from quadtcn import readers
+
+    csv = tmp_path_factory.mktemp("light") / "csv"
+    readers.write_csv([build_flight(120, 0.01, seed, f"f{seed}") for seed in range(2)], csv)
+    commands = [[str(csv) if a == "CSV" else a for a in argv] for argv in LIGHT_COMMANDS.values()]
+    result = subprocess.run([sys.executable, "-c", LIGHT, json.dumps(commands)], capture_output=True, text=True,
+                            timeout=120, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-2000:]
-    return result.stdout
+    return dict(zip(LIGHT_COMMANDS, json.loads(result.stdout.splitlines()[-1])))
 
 
-def test_import_quadtcn_is_light_and_the_front_door_resolves():
-    _light()
+def test_import_quadtcn_is_light_and_the_front_door_resolves(light):
+    assert set(light) == set(LIGHT_COMMANDS)  # the interpreter that ran them loaded no heavy library
 
 
 def test_every_module_of_the_package_resolves_from_the_front_door():
@@ -224,8 +239,8 @@ def test_reading_a_csv_loads_no_log_library(tmp_path):
     assert result.returncode == 0, result.stderr[-2000:]
 
 
-def test_help_is_light():
-    assert "simulate" in _light("--help") and "--recipe" in _light("train", "--help")
+def test_help_is_light(light):
+    assert "simulate" in light["help"] and "--recipe" in light["train help"]
 
 
 
@@ -238,12 +253,8 @@ def test_python_m_quadtcn_is_the_command(monkeypatch, capsys):
     assert stop.value.code == 0 and "--recipe" in capsys.readouterr().out
 
 
-def test_inspect_is_light(tmp_path):
-    from quadtcn import readers
-
-    readers.write_csv([build_flight(120, 0.01, seed, f"f{seed}") for seed in range(2)], tmp_path / "csv")
-    out = _light("inspect", str(tmp_path / "csv"))
-    assert "2 flights at 100 Hz" in out and "f1: 120 samples" in out
+def test_inspect_is_light(light):
+    assert "2 flights at 100 Hz" in light["inspect"] and "f1: 120 samples" in light["inspect"]
 
 
 def test_the_wheel_installs_no_top_level_experiments_package():

@@ -303,12 +303,19 @@ def assert_params_match(a, b, learning_rate: float):
 
 
 @pytest.mark.heavy
-@pytest.mark.usefixtures("production_compiles")  # checked as users compile it
-def test_real_tcn_vmapped_members_equal_separate_runs(data):
+@pytest.mark.parametrize("compiler, dropout", [("production", 0.0), ("quick", 0.1)])
+def test_real_tcn_vmapped_members_equal_separate_runs(data, compiler, dropout, request):
     """End2End-TCN (batch norm, dropout) trained as a vmapped pair equals each seed trained alone,
     batch statistics included: nothing but float rounding differs (the biases batch norm cancels
-    get no gradient, so Adam cannot blow their rounding noise up)."""
-    fit = lambda seeds: train.fit("end2end_tcn", REAL_TCN, data, REAL_OPTIONS, seeds, progress=False)  # noqa: E731
+    get no gradient, so Adam cannot blow their rounding noise up).
+
+    The float arithmetic is checked as users compile it; the dropout masks, integer hashes of
+    fold_in(member key, step) that no compiler setting changes, under the quick settings (with
+    optimisation on, XLA spends about 7 s more per program on the mask generator's loops)."""
+    if compiler == "production":
+        request.getfixturevalue("production_compiles")
+    config = with_tcn(REAL_TCN, dropout=dropout)
+    fit = lambda seeds: train.fit("end2end_tcn", config, data, REAL_OPTIONS, seeds, progress=False)  # noqa: E731
     together = fit((0, 1))
     for k in (0, 1):
         member = ensemble.member(together.variables, k)
