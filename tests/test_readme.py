@@ -1,6 +1,7 @@
 """The README's Python quickstart runs as written, on a tiny config."""
 
 import re
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -19,16 +20,27 @@ def quickstart() -> str:
     return match.group(1)
 
 
+# Both snippets read the same folder of logs: simulated once, on the worker that runs both.
+pytestmark = pytest.mark.xdist_group("readme")
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory) -> Path:
+    """A folder of five 4 s simulated flights as CSV files (the user's "my_logs")."""
+    folder = tmp_path_factory.mktemp("readme") / "my_logs"
+    readers.write_csv(sim.simulate_flights(sim.SimConfig(n_flights=5, seconds=4.0, seed=0)).flights, folder)
+    return folder
+
+
 @pytest.mark.heavy
-def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
+def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch, logs):
     code = quickstart()
     assert len(code.strip().splitlines()) <= 8 and "from quadtcn" not in code  # quadtcn alone, 8 lines
     # the only edits: a tiny dataset, the tiny size and a few steps (the calls stay as written)
     for old, new in (('size="quick"', 'size="tiny"'), ("epochs=5", "epochs=1, max_steps_per_epoch=2")):
         assert old in code, f"README quickstart no longer contains {old!r}; update this test"
         code = code.replace(old, new)
-    flights = sim.simulate_flights(sim.SimConfig(n_flights=5, seconds=4.0, seed=0)).flights
-    readers.write_csv(flights, tmp_path / "my_logs")
+    shutil.copytree(logs, tmp_path / "my_logs")
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     exec(compile(code, str(README), "exec"), scope)
@@ -41,15 +53,14 @@ def test_readme_quickstart_runs_as_written(tmp_path, monkeypatch):
 
 
 @pytest.mark.heavy
-def test_readme_run_spec_snippet_runs_as_written(tmp_path, monkeypatch):
+def test_readme_run_spec_snippet_runs_as_written(tmp_path, monkeypatch, logs):
     section = README.read_text().split("## Quickstart", 1)[1].split("\n## ", 1)[0]
     blocks = re.findall(r"```python\n(.*?)```", section, re.S)
     assert len(blocks) == 2, "README.md: the quickstart and the run-spec block under '## Quickstart'"
     code = blocks[1]
     assert '"quick"' in code, "README run-spec block no longer names the quick recipe; update this test"
     code = code.replace('"quick"', '"test"')  # the only edit: the recipe of seconds
-    flights = sim.simulate_flights(sim.SimConfig(n_flights=5, seconds=3.0, seed=0)).flights
-    readers.write_csv(flights, tmp_path / "my_logs")
+    shutil.copytree(logs, tmp_path / "my_logs")
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     exec(compile("import quadtcn\n" + code, str(README), "exec"), scope)
