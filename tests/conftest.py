@@ -1,6 +1,7 @@
 """Shared fixtures: small synthetic flights."""
 
 import atexit
+import contextlib
 import os
 import shutil
 import tempfile
@@ -99,19 +100,29 @@ def terminal_sigint():
     signal.signal(signal.SIGINT, previous)
 
 
-@pytest.fixture
-def production_compiles(quick_compiles):
-    """The compiler settings users run, optimisation on, for one test: the numerical-equivalence
+@contextlib.contextmanager
+def production_settings():
+    """The compiler settings users run, optimisation on, inside the block: the numerical-equivalence
     tests (vmapped members against separate runs, stepped against full evaluation, vmap against a
     loop, the unrolled solvers against diffrax) check the code as it ships, not as the quick
     settings compile it. (The XLA_FLAGS above are process-wide: ``QUADTCN_TEST_COMPILER=default``
-    leaves them off for a whole run.)"""
+    leaves them off for a whole run.) The setting is read when a program compiles, and jit's
+    in-memory cache does not key on it: use it for programs not compiled before in the process."""
     import jax
 
     previous = jax.config.read("jax_disable_most_optimizations")
     jax.config.update("jax_disable_most_optimizations", False)
-    yield
-    jax.config.update("jax_disable_most_optimizations", previous)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_disable_most_optimizations", previous)
+
+
+@pytest.fixture
+def production_compiles(quick_compiles):
+    """``production_settings`` for one whole test."""
+    with production_settings():
+        yield
 
 
 @pytest.fixture(scope="session", autouse=True)

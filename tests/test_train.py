@@ -12,7 +12,7 @@ import orbax.checkpoint as ocp
 import pytest
 from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpointHandler
 
-from conftest import build_flight
+from conftest import build_flight, production_settings
 from quadtcn import ensemble, io, recipes, train, windowing
 from quadtcn.train import loop
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
@@ -303,25 +303,48 @@ def assert_params_match(a, b, learning_rate: float):
 
 
 @pytest.mark.heavy
-@pytest.mark.parametrize("compiler, dropout", [("production", 0.0), ("quick", 0.1)])
-def test_real_tcn_vmapped_members_equal_separate_runs(data, compiler, dropout, request):
+def test_real_tcn_vmapped_members_equal_separate_runs(data):
     """End2End-TCN (batch norm, dropout) trained as a vmapped pair equals each seed trained alone,
     batch statistics included: nothing but float rounding differs (the biases batch norm cancels
-    get no gradient, so Adam cannot blow their rounding noise up).
-
-    The float arithmetic is checked as users compile it; the dropout masks, integer hashes of
-    fold_in(member key, step) that no compiler setting changes, under the quick settings (with
-    optimisation on, XLA spends about 7 s more per program on the mask generator's loops)."""
-    if compiler == "production":
-        request.getfixturevalue("production_compiles")
-    config = with_tcn(REAL_TCN, dropout=dropout)
-    fit = lambda seeds: train.fit("end2end_tcn", config, data, REAL_OPTIONS, seeds, progress=False)  # noqa: E731
+    get no gradient, so Adam cannot blow their rounding noise up). The dropout masks are integer
+    hashes of fold_in(member key, step), which no compiler setting changes; the float arithmetic
+    is checked as users compile it below."""
+    fit = lambda seeds: train.fit("end2end_tcn", REAL_TCN, data, REAL_OPTIONS, seeds, progress=False)  # noqa: E731
     together = fit((0, 1))
     for k in (0, 1):
         member = ensemble.member(together.variables, k)
         alone = ensemble.member(fit((k,)).variables, 0)
         assert_params_match(member["params"], alone["params"], REAL_OPTIONS.learning_rate)
         assert_trees_close(member["batch_stats"], alone["batch_stats"], atol=1e-6)
+
+
+@pytest.mark.heavy
+def test_real_tcn_vmapped_step_equals_separate_steps_as_users_compile_it(data):
+    """fit's compiled train step for End2End-TCN with batch norm, compiled with optimisation on:
+    a vmapped pair of members stepped on the same batches equals each member stepped alone. The
+    states are made under the quick settings (their init runs op by op, each op compiled on its
+    own); only the steps are compiled as users compile them. Without dropout: with optimisation
+    on, XLA spends about 7 s more per program on the mask generator's loops, and the masks are
+    integers (checked above)."""
+    config = with_tcn(REAL_TCN, dropout=0.0)
+    norm = {k: np.asarray(v, np.float32) for k, v in data.norm.items()}
+    order = windowing.iterate_batches(data.train, 16, seed=0, epoch=0)
+    batches = [windowing.gather(data.train, idx) for _, idx in zip(range(4), order)]
+    programs = {seeds: train.step_program("end2end_tcn", config, REAL_OPTIONS, seeds, batches[0], norm, 12)
+                for seeds in ((0, 1), (0,), (1,))}
+    final = {}
+    with production_settings():
+        for seeds, program in programs.items():
+            state = program.state
+            for batch in batches:
+                state, _ = program.step(state, batch, program.target_std, program.weights)
+            final[seeds] = {"params": state["params"], "batch_stats": state["batch_stats"]}
+    for k in (0, 1):
+        member, alone = ensemble.member(final[(0, 1)], k), ensemble.member(final[(k,)], 0)
+        assert_params_match(member["params"], alone["params"], REAL_OPTIONS.learning_rate)
+        assert_trees_close(member["batch_stats"], alone["batch_stats"], atol=1e-6)
+    moved = jax.tree.map(lambda a, b: not np.allclose(a, b), final[(0, 1)]["params"], programs[(0, 1)].state["params"])
+    assert all(jax.tree.leaves(moved))  # the steps trained every parameter
 
 
 def test_real_tcn_with_dropout_resumes_exactly(data, tmp_path):
