@@ -157,20 +157,6 @@ def test_the_library_neither_prints_nor_reads_argparse():
     assert list(_library_calls(ROOT / "quadtcn" / "cli.py"))  # the check sees what the CLI does
 
 
-BACKEND = """
-import jax
-import quadtcn, quadtcn.models, quadtcn.models.frames, quadtcn.sim, quadtcn.train, quadtcn.cli
-import quadtcn.experiments.table1_comparison, quadtcn.experiments.table3_ablation, quadtcn.experiments.floors
-jax.config.update("jax_num_cpu_devices", 2)
-assert len(jax.devices()) == 2, jax.devices()
-"""
-
-
-def test_import_leaves_the_backend_unstarted():
-    result = subprocess.run([sys.executable, "-c", BACKEND], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 0, result.stderr[-2000:]
-
-
 LIGHT = """
 import contextlib, io, json, sys
 import quadtcn
@@ -212,15 +198,27 @@ def test_import_quadtcn_is_light_and_the_front_door_resolves(light):
     assert set(light) == set(LIGHT_COMMANDS)  # the interpreter that ran them loaded no heavy library
 
 
-def test_every_module_of_the_package_resolves_from_the_front_door():
-    """``quadtcn.models``, ``quadtcn.train`` ... on a fresh interpreter, with nothing imported first."""
+# After every import below, a device option still takes effect: nothing started the backend.
+BACKEND = """
+import quadtcn.experiments.table1_comparison, quadtcn.experiments.table3_ablation, quadtcn.experiments.floors
+import jax
+jax.config.update("jax_num_cpu_devices", 2)
+assert len(jax.devices()) == 2, jax.devices()
+"""
+
+
+def test_every_module_resolves_from_the_front_door_and_the_backend_stays_unstarted():
+    """``quadtcn.models``, ``quadtcn.train`` ... on a fresh interpreter, with nothing imported first;
+    then, with the experiments imported too, jax still takes a device option (one interpreter for
+    both checks: each needs a fresh one, and the second holds after the first)."""
     names = sorted({m.split(".")[1] for m in module_files() if m.count(".") >= 1 and m.startswith("quadtcn.")
                     and not m.split(".")[1].startswith("_")})
     assert {"models", "train", "metrics", "readers", "formats", "streams"} <= set(names)
     # every module is listed and, importing a light one and the issue's four, resolves on first use
     code = (f"import quadtcn; names = {names!r}; assert set(names) <= set(dir(quadtcn)), set(names) - set(dir(quadtcn)); "
             "quadtcn.models, quadtcn.train, quadtcn.metrics, quadtcn.readers, quadtcn.streams.resample; "
-            "assert callable(quadtcn.gather) and callable(quadtcn.fit_normalization)")
+            "assert callable(quadtcn.gather) and callable(quadtcn.fit_normalization)\n"
+            "quadtcn.models.frames, quadtcn.sim, quadtcn.cli" + BACKEND)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-2000:]
 
