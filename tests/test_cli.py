@@ -16,21 +16,22 @@ pytestmark = pytest.mark.usefixtures("quick_compiles")  # tiny models trained a 
 @pytest.fixture(scope="module")
 def sim_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "flights"
-    assert cli.main(["simulate", "--out", str(out), "--flights", "3", "--seconds", "4", "--seed", "1"]) == 0
+    # the test budget's flight count and length: the simulator compiled for it serves here too
+    assert cli.main(["simulate", "--out", str(out), "--flights", "6", "--seconds", "8", "--seed", "1"]) == 0
     return out
 
 
 def test_simulate_writes_a_csv_folder_the_reader_reads(sim_dir):
     result = readers.load_flights(sim_dir)
-    assert [f.name for f in result.flights] == ["sim_00", "sim_01", "sim_02"]
+    assert [f.name for f in result.flights] == [f"sim_{i:02d}" for i in range(6)]
     assert result.dt == pytest.approx(0.01)
-    assert len(result.flights[0]) == 400
+    assert len(result.flights[0]) == 800
 
 
 def test_inspect_lists_flights_and_ranges(sim_dir, capsys):
     assert cli.main(["inspect", str(sim_dir)]) == 0
     out = capsys.readouterr().out
-    assert "3 flights at 100 Hz" in out and "sim_01: 400 samples, 4.00 s" in out
+    assert "6 flights at 100 Hz" in out and "sim_01: 800 samples, 8.00 s" in out
     assert "vx:" in out and "u4:" in out
 
 
@@ -46,7 +47,7 @@ def test_inspect_names_the_corrupted_file(sim_dir, tmp_path, capsys):
     (folder / "sim_01.csv").write_text("\n".join(lines) + "\n")
     assert cli.main(["inspect", str(folder)]) == 2
     out = capsys.readouterr().out
-    assert "2 flights" in out
+    assert "5 flights" in out
     problem = [line for line in out.splitlines() if line.startswith("problem:")]
     assert len(problem) == 1 and "sim_01.csv" in problem[0] and "garbage" in problem[0] and "line 6" in problem[0]
 
@@ -54,7 +55,7 @@ def test_inspect_names_the_corrupted_file(sim_dir, tmp_path, capsys):
 def test_inspect_rate_resamples_and_a_bad_rate_is_exit_2(sim_dir, capsys):
     assert cli.main(["inspect", str(sim_dir), "--rate", "50"]) == 0
     out = capsys.readouterr().out
-    assert "3 flights at 50 Hz" in out and "resampled to 50 Hz (given) from rows at 100 Hz" in out
+    assert "6 flights at 50 Hz" in out and "resampled to 50 Hz (given) from rows at 100 Hz" in out
     assert cli.main(["inspect", str(sim_dir), "--rate", "-5"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "sample rate must be a positive number of Hz, got -5" in err
@@ -100,7 +101,7 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys, monkeypatch):
     record = json.loads(report.read_text())
     assert record["model"] == "end2end_tcn" and record["future_steps"] == 20 and record["past_steps"] == 16
     assert len(record["mse_velocity"]) == 20 and len(record["mse_body_rate"]) == 20
-    assert record["n_windows"] > 0 and record["flights"] == ["sim_00", "sim_01", "sim_02"]
+    assert record["n_windows"] > 0 and record["flights"] == [f"sim_{i:02d}" for i in range(6)]
     assert table.splitlines()[0].count("0.20 s") == 2  # 0.45 s and 0.90 s are past F = 20: one column pair
     # hold-last-state beside it, on the same windows, and the ratio a user reads the model by
     assert "| hold |" in table and "end2end_tcn / hold (MSE ratio" in table
@@ -154,10 +155,10 @@ def test_train_takes_its_defaults_from_the_recipe():
 def test_a_dataset_too_short_for_the_window_names_its_flights(sim_dir, tmp_path, capsys):
     """Every flight too short: each named with its samples, and the window; too few long ones: which are usable."""
     base = ["train", "--model", "hold", "--data", str(sim_dir), "--out", str(tmp_path / "run")]
-    assert cli.main(base + ["--past", "300", "--future", "150"]) == 2
+    assert cli.main(base + ["--past", "600", "--future", "300"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and err.count("\n") == 1
-    assert "300 past + 150 future = 450 samples" in err and all(f"sim_0{i} (400)" in err for i in range(3))
+    assert "600 past + 300 future = 900 samples" in err and all(f"sim_0{i} (800)" in err for i in range(6))
     folder = tmp_path / "mixed"
     folder.mkdir()
     for name in ("sim_00.csv", "sim_01.csv"):

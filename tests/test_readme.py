@@ -26,9 +26,10 @@ pytestmark = pytest.mark.xdist_group("readme")
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> Path:
-    """A folder of five 4 s simulated flights as CSV files (the user's "my_logs")."""
+    """A folder of six 8 s simulated flights as CSV files (the user's "my_logs"; the test budget's
+    flight count and length, so the simulator compiled for it serves here too)."""
     folder = tmp_path_factory.mktemp("readme") / "my_logs"
-    readers.write_csv(sim.simulate_flights(sim.SimConfig(n_flights=5, seconds=4.0, seed=0)).flights, folder)
+    readers.write_csv(sim.simulate_flights(sim.SimConfig(n_flights=6, seconds=8.0, seed=0)).flights, folder)
     return folder
 
 

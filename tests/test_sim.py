@@ -5,12 +5,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadtcn import physics, sim
+from quadtcn import physics, recipes, sim
 from quadtcn.errors import ConfigError
 from quadtcn.physics import vehicle_params
 from quadtcn.vehicles import PELICAN
 
-SMALL = sim.SimConfig(n_flights=3, seconds=8.0)
+SMALL = sim.SimConfig(n_flights=6, seconds=8.0)  # the test budget's flights: one simulator program for both
 # Every truth effect off: the truth plant is then the nominal model (checks u and its timing).
 IDEAL = dataclasses.replace(
     SMALL,
@@ -46,8 +46,10 @@ def stacked(flights, field):
 
 
 def test_names_shapes_and_time(small):
-    assert [f.name for f in small.flights] == ["sim_00", "sim_01", "sim_02"]
-    assert [f.name for f in small.truth] == ["sim_00", "sim_01", "sim_02"]
+    test = recipes.recipe("test")  # SMALL is the test budget's built-in flights (up to the seed)
+    assert SMALL == sim.SimConfig(n_flights=test.sim_flights, seconds=test.sim_seconds)
+    assert [f.name for f in small.flights] == [f"sim_{i:02d}" for i in range(6)]
+    assert [f.name for f in small.truth] == [f"sim_{i:02d}" for i in range(6)]
     for noisy, truth in zip(small.flights, small.truth):
         assert len(noisy) == 800 and noisy.dt == pytest.approx(0.01)
         np.testing.assert_allclose(noisy.t, 0.01 * np.arange(800))
