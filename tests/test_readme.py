@@ -6,8 +6,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import shared_sim_cache
 
-from quadtcn import readers, sim
+from quadtcn import readers, recipes, sim
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 
@@ -20,16 +21,18 @@ def quickstart() -> str:
     return match.group(1)
 
 
-# Both snippets read the same folder of logs: simulated once, on the worker that runs both.
+# Both snippets read the same folder of logs: written once, on the worker that runs both.
 pytestmark = pytest.mark.xdist_group("readme")
 
 
 @pytest.fixture(scope="module")
 def logs(tmp_path_factory) -> Path:
-    """A folder of six 8 s simulated flights as CSV files (the user's "my_logs"; the test budget's
-    flight count and length, so the simulator compiled for it serves here too)."""
+    """A folder of six 8 s simulated flights as CSV files (the user's "my_logs"): the test budget's
+    built-in flights, read from the session's flight cache when an experiment test made them first."""
+    test = recipes.recipe("test")
+    config = sim.SimConfig(n_flights=test.sim_flights, seconds=test.sim_seconds, seed=0)
     folder = tmp_path_factory.mktemp("readme") / "my_logs"
-    readers.write_csv(sim.simulate_flights(sim.SimConfig(n_flights=6, seconds=8.0, seed=0)).flights, folder)
+    readers.write_csv(sim.builtin_flights(config, cache_dir=shared_sim_cache(tmp_path_factory)).flights, folder)
     return folder
 
 

@@ -327,10 +327,9 @@ def test_real_tcn_vmapped_step_equals_separate_steps_as_users_compile_it(data):
     on, XLA spends about 7 s more per program on the mask generator's loops, and the masks are
     integers (checked above)."""
     config = with_tcn(REAL_TCN, dropout=0.0)
-    norm = {k: np.asarray(v, np.float32) for k, v in data.norm.items()}
     order = windowing.iterate_batches(data.train, 16, seed=0, epoch=0)
     batches = [windowing.gather(data.train, idx) for _, idx in zip(range(4), order)]
-    programs = {seeds: train.step_program("end2end_tcn", config, REAL_OPTIONS, seeds, batches[0], norm, 12)
+    programs = {seeds: train.step_program("end2end_tcn", config, REAL_OPTIONS, seeds, batches[0], data.norm, 12)
                 for seeds in ((0, 1), (0,), (1,))}
     final = {}
     with production_settings():
