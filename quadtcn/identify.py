@@ -25,7 +25,6 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from scipy.signal import lfilter, savgol_filter
 
 from .columns import euler_to_matrix
 from .errors import DataError
@@ -123,6 +122,8 @@ def _signals(static: list[tuple], dt: float, delay: int, tau: float) -> _Signals
 
 def _static_signals(f: Flight, command_range, dt):
     """(specific force, body velocity, angular accel, body rates, (u^2, u, 1) basis) of one flight."""
+    from scipy.signal import savgol_filter  # imported here: a second to import, and most runs never identify
+
     rot = euler_to_matrix(f.euler)
     dv = savgol_filter(f.vel, SMOOTH_WINDOW, SMOOTH_ORDER, deriv=1, delta=dt, axis=0)
     alpha = savgol_filter(f.body_rate, SMOOTH_WINDOW, SMOOTH_ORDER, deriv=1, delta=dt, axis=0)
@@ -142,6 +143,8 @@ def _actuated(basis: np.ndarray, delay: int, tau: float, dt: float) -> np.ndarra
         return basis
     alpha = math.exp(-dt / tau)
     # y_k = alpha y_{k-1} + (1 - alpha) x_k from y_0 = x_0 (a steady start, as physics.actuator_thrusts)
+    from scipy.signal import lfilter
+
     return lfilter([1.0 - alpha], [1.0, -alpha], basis, axis=0, zi=alpha * basis[:1])[0]
 
 

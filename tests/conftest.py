@@ -1,10 +1,8 @@
 """Shared fixtures: small synthetic flights."""
 
-import atexit
 import contextlib
+import gc
 import os
-import shutil
-import tempfile
 
 # The tests' tiny configs spend most of their time compiling. XLA's CPU fusion emitters roughly
 # double the backend's compile time (the other two passes take about a tenth more), and splitting
@@ -17,17 +15,11 @@ if os.environ.get("QUADTCN_TEST_COMPILER") != "default":
 # Python tracebacks in every MLIR op's location cost about a tenth of lowering and compiling.
 os.environ.setdefault("JAX_INCLUDE_FULL_TRACEBACKS_IN_LOCATIONS", "false")
 os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
-# Many tests compile the same programs (the same tiny models, in both workers and in the CLI's
-# subprocesses): one persistent compilation cache for the run lets the second compile of a program
-# read the first's executable. The process that loads this file first (the xdist controller, or a
-# plain pytest, or a script that imports it) makes the folder and removes it when it exits;
-# workers and subprocesses inherit it.
-if "QUADTCN_TEST_COMPILE_CACHE" not in os.environ:
-    os.environ["QUADTCN_TEST_COMPILE_CACHE"] = tempfile.mkdtemp(prefix="quadtcn-test-compile-cache-")
-    atexit.register(shutil.rmtree, os.environ["QUADTCN_TEST_COMPILE_CACHE"], ignore_errors=True)
-os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ["QUADTCN_TEST_COMPILE_CACHE"])
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.05")  # below that, reading costs as much
-os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
+# Tracing keeps hundreds of thousands of objects alive (jaxprs, the jit caches), and Python's
+# default thresholds then run a full collection every few hundred thousand allocations: about a
+# tenth of a worker's time went to the collector. Rarer young collections keep cycles collected.
+gc.set_threshold(10_000, 20, 100)
 
 import numpy as np  # noqa: E402
 import pytest
@@ -75,6 +67,18 @@ def pytest_collection_modifyitems(config, items):
     """Tests marked ``heavy`` (whole experiments, tens of seconds each) go first, so that the two
     workers do not end with one of them still running a long test while the other waits."""
     items.sort(key=lambda item: item.get_closest_marker("heavy") is None)  # stable: the rest keep their order
+
+
+def pytest_collection_finish(session):
+    """The imported libraries and the collected tests live to the end: out of the collector's sight."""
+    gc.collect()
+    gc.freeze()
+
+
+def pytest_sessionfinish(session):
+    """pytest's last full collection would walk every object the run made, seconds per worker at
+    the very end: what is left is freed when the process exits."""
+    gc.freeze()
 
 
 @pytest.fixture
