@@ -64,9 +64,11 @@ def shared_sim_cache(tmp_path_factory) -> str:
 
 
 def pytest_collection_modifyitems(config, items):
-    """Tests marked ``heavy`` (whole experiments, tens of seconds each) go first, so that the two
-    workers do not end with one of them still running a long test while the other waits."""
-    items.sort(key=lambda item: item.get_closest_marker("heavy") is None)  # stable: the rest keep their order
+    """Tests marked ``heavy`` (whole experiments, tens of seconds each) go first, then the modules
+    that one worker runs whole (``xdist_group``: their module fixtures are made once), so that the
+    two workers do not end with one of them still running a long unit while the other waits."""
+    items.sort(key=lambda item: (item.get_closest_marker("heavy") is None,
+                                 item.get_closest_marker("xdist_group") is None))  # stable: the rest keep their order
 
 
 def pytest_collection_finish(session):

@@ -10,7 +10,8 @@ import pytest
 
 from quadtcn import cli, readers, recipes
 
-pytestmark = pytest.mark.usefixtures("quick_compiles")  # tiny models trained a few steps
+# tiny models trained a few steps; one worker runs the module, so its module fixture is made once
+pytestmark = [pytest.mark.usefixtures("quick_compiles"), pytest.mark.xdist_group("cli")]
 
 
 @pytest.fixture(scope="module")

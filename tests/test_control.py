@@ -130,10 +130,10 @@ def random_variables(variables, seed=0):
     """``variables`` with every parameter and batch-norm statistic randomised (the linear head and
     anchor gates away from their zero start, running variances positive)."""
     leaves, tree = jax.tree.flatten({"params": variables["params"], "batch_stats": variables["batch_stats"]})
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
-    noisy = [x + 0.3 * jax.random.normal(k, x.shape) for x, k in zip(leaves, keys)]
+    rng = np.random.default_rng(seed)  # numpy: an eager jax op per leaf shape would compile a program each
+    noisy = [(np.asarray(x) + 0.3 * rng.normal(size=x.shape)).astype(x.dtype) for x in leaves]
     out = jax.tree.unflatten(tree, noisy)
-    out["batch_stats"] = jax.tree.map(jnp.abs, out["batch_stats"])  # means may be negative; abs keeps var > 0
+    out["batch_stats"] = jax.tree.map(np.abs, out["batch_stats"])  # means may be negative; abs keeps var > 0
     return dict(variables, **out)
 
 
@@ -160,6 +160,8 @@ def test_shared_past_equals_the_batched_prediction(sg, quick_compiles):
     assert none is None and spread is None and shared.shape == (8, F, 6)
     assert float(jnp.std(plain[:, :, 3:])) > 1e-2  # the candidates' predictions differ: a real comparison
     np.testing.assert_allclose(shared, plain, rtol=1e-5, atol=1e-5 * float(jnp.max(jnp.abs(plain))))
+    if not sg:  # the members' vmap and the MPPI step wrap either form alike: checked once, on the split one
+        return
     # ensembles: members vmapped, same mean and spread
     stacked = ensemble.stack([variables, random_variables(variables, seed=3)])
     plain2 = jax.jit(control.predictor_fn(model, 2, shared=False))(stacked, *window)

@@ -62,8 +62,8 @@ def _nonzero_heads(variables):
     """Every all-zero parameter (the hybrids' output heads start at zero) made random, so the
     networks change the prediction."""
     leaves, tree = jax.tree.flatten(variables["params"])
-    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
-    leaves = [0.3 * jax.random.normal(k, v.shape) if not np.any(np.asarray(v)) else v for k, v in zip(keys, leaves)]
+    rng = np.random.default_rng(7)  # numpy: an eager jax op per leaf shape would compile a program each
+    leaves = [(0.3 * rng.normal(size=v.shape)).astype(v.dtype) if not np.any(np.asarray(v)) else v for v in leaves]
     return {**variables, "params": jax.tree.unflatten(tree, leaves)}
 
 

@@ -13,7 +13,8 @@ QUAD250 = dataclasses.replace(
     vehicles.PELICAN, name="quad250", mass_kg=0.9, inertia_kg_m2=(0.006, 0.007, 0.011), arm_length_m=0.17,
     command_unit="pwm_us", command_range=(1000.0, 2000.0), thrust_coeffs=(1.2e-5, -0.02, 8.5),
     torque_per_thrust_m=0.012)
-pytestmark = pytest.mark.usefixtures("quick_compiles")  # a few gradient steps: compiling takes the time
+# a few gradient steps: compiling takes the time; one worker runs the module, so its module fixture is made once
+pytestmark = [pytest.mark.usefixtures("quick_compiles"), pytest.mark.xdist_group("identify")]
 
 
 @pytest.fixture(scope="module")

@@ -18,6 +18,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("quadtcn", "benchmarks")
 EXPERIMENTS = "quadtcn.experiments"  # the layer above the library, inside the package
 HEAVY = ("optax", "orbax", "orbax.checkpoint", "diffrax", "flax")
+pytestmark = pytest.mark.xdist_group("imports")  # one worker: the light commands' interpreter starts once
 
 
 def module_files(root: Path = ROOT, packages=PACKAGES) -> dict[str, Path]:

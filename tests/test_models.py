@@ -198,7 +198,8 @@ def test_hybrid_teacher_forcing_agrees_with_rollout_first_step(batch):
     np.testing.assert_allclose(rollout(variables, batch)[0], nominal, rtol=1e-5, atol=1e-6)
     # perturb the heads so both learned components matter
     variables = {**variables, "params": jax.tree_util.tree_map(
-        lambda a: a + 0.05 * jnp.sin(jnp.arange(a.size).reshape(a.shape)), variables["params"])}
+        lambda a: (np.asarray(a) + 0.05 * np.sin(np.arange(a.size).reshape(a.shape))).astype(a.dtype),
+        variables["params"])}  # in numpy: an eager jnp op per leaf shape would compile a program each
     one_step, _ = teacher(variables, batch)
     free, _ = rollout(variables, batch)
     np.testing.assert_allclose(one_step[:, 0], free[:, 0], rtol=1e-4, atol=1e-5)

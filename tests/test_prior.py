@@ -3,7 +3,6 @@
 import dataclasses
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -15,6 +14,7 @@ from conftest import tiny_fit_data
 from test_models import make_batch
 
 HYBRIDS = ("motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid")
+pytestmark = pytest.mark.xdist_group("prior")  # one worker: trained_sysid is made once
 
 
 def euler(name, vehicle=PELICAN):
@@ -29,8 +29,10 @@ def trained_sysid():
     batch = make_batch(batch=3, past=6, future=5)
     model = build("physics_sysid", euler("physics_sysid"))
     variables = model.init(jax.random.PRNGKey(0), batch)
-    moved = jax.tree_util.tree_map(lambda a: a + 0.03 * jnp.cos(jnp.arange(a.size).reshape(a.shape) + a.ndim),
-                                   variables["params"])
+    # in numpy: an eager jnp op per leaf shape would compile a program each
+    moved = jax.tree_util.tree_map(
+        lambda a: (np.asarray(a) + 0.03 * np.cos(np.arange(a.size).reshape(a.shape) + a.ndim)).astype(a.dtype),
+        variables["params"])
     return batch, model, {**variables, "params": moved}
 
 
