@@ -10,6 +10,7 @@ from typing import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .errors import ConfigError
 from .models.base import Batch, Model, Variables
@@ -21,7 +22,15 @@ def stack(variables: Sequence[Variables]) -> Variables:
     """Stack K same-structured variable pytrees into one with a leading member axis K."""
     if len(variables) == 0:
         raise ConfigError("ensemble.stack: need at least one member, got an empty list")
-    return jax.tree.map(lambda *leaves: jnp.stack([jnp.asarray(x) for x in leaves]), *variables)
+    return jax.tree.map(_stack_leaves, *variables)
+
+
+def _stack_leaves(*leaves) -> jax.Array:
+    """[K, ...] from K same-shaped leaves: on the host when they are concrete, since an eager
+    ``jnp.stack`` compiles one program per leaf shape and member count (tens per model)."""
+    if all(not isinstance(x, jax.core.Tracer) and getattr(x, "is_fully_addressable", True) for x in leaves):
+        return jnp.asarray(np.stack([np.asarray(x) for x in leaves]))
+    return jnp.stack([jnp.asarray(x) for x in leaves])  # traced, or spread over processes
 
 
 def member(stacked: Variables, i: int) -> Variables:
