@@ -8,7 +8,6 @@ import pytest
 import scipy.io
 
 from conftest import random_table
-from quadtcn import readers
 from quadtcn.formats import pelican as pelican_format
 from quadtcn.errors import DataError
 from quadtcn.flight import COLUMNS, from_table
