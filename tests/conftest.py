@@ -16,9 +16,9 @@ if os.environ.get("QUADTCN_TEST_COMPILER") != "default":
 os.environ.setdefault("JAX_INCLUDE_FULL_TRACEBACKS_IN_LOCATIONS", "false")
 os.environ.setdefault("JAX_TRACEBACK_IN_LOCATIONS_LIMIT", "0")
 
-# Tracing keeps hundreds of thousands of objects alive (jaxprs, the jit caches), and Python's
-# default thresholds then run a full collection every few hundred thousand allocations: about a
-# tenth of a worker's time went to the collector. Rarer young collections keep cycles collected.
+# Tracing keeps hundreds of thousands of objects alive (jaxprs, the jit caches), and every full
+# collection walks them all; Python's default thresholds run one every few hundred thousand
+# allocations. Rarer collections still collect the cycles, at a fraction of the walks.
 gc.set_threshold(10_000, 20, 100)
 
 import numpy as np  # noqa: E402
@@ -78,8 +78,8 @@ def pytest_collection_finish(session):
 
 
 def pytest_sessionfinish(session):
-    """pytest's last full collection would walk every object the run made, seconds per worker at
-    the very end: what is left is freed when the process exits."""
+    """pytest's last full collection would walk every object the run made, on each worker at the
+    very end, where nothing else runs: what is left is freed when the process exits."""
     gc.freeze()
 
 
