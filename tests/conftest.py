@@ -1,8 +1,10 @@
 """Shared fixtures: small synthetic flights."""
 
+import atexit
 import contextlib
 import gc
 import os
+import sys
 
 # The tests' tiny configs spend most of their time compiling. XLA's CPU fusion emitters roughly
 # double the backend's compile time (the other two passes take about a tenth more), and splitting
@@ -83,6 +85,22 @@ def pytest_sessionfinish(session):
     gc.freeze()
 
 
+def pytest_unconfigure(config):
+    """An xdist worker has sent every result by the time its interpreter exits; JAX's exit hook
+    would then clear every cache and free every compiled program one by one, seconds of a
+    worker's time at the very end of the run. The worker ends at once instead. (The exit hooks
+    registered before this one, JAX's among them, are skipped; a run without workers exits as usual,
+    with pytest's exit status.)"""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        atexit.register(_end_worker)
+
+
+def _end_worker():
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(0)
+
+
 @pytest.fixture
 def make_flight():
     """Factory fixture: ``make_flight(n=200, dt=0.01, seed=0, name="flight") -> Flight``."""
@@ -141,3 +159,4 @@ def quick_compiles():
     jax.config.update("jax_disable_most_optimizations", os.environ.get("QUADTCN_TEST_COMPILER") != "default")
     yield
     jax.config.update("jax_disable_most_optimizations", previous)
+

@@ -79,9 +79,13 @@ def test_table1_every_code_path_figures_and_saved_models(tmp_path):
     assert predictor.members == 2
     assert quadtcn.load(out / "models" / "lstm_hybrid").config.frame == "heading"
     assert quadtcn.load(out / "models" / "combined_hybrid").config.frame == "heading"
-    # figures regenerate from the run directory alone
-    (out / "fig5_error_vs_horizon.png").unlink()
-    assert figures.main(["--run", str(out)]) == 0
+    # figures regenerate from the run directory alone, only those asked for
+    for fig in ("fig5_error_vs_horizon.png", "fig_coverage.png"):
+        (out / fig).unlink()
+    assert figures.main(["--run", str(out), "--only", "fig5"]) == 0
+    assert (out / "fig5_error_vs_horizon.png").stat().st_size > 1000 and not (out / "fig_coverage.png").exists()
+    with pytest.raises(quadtcn.errors.ConfigError, match="matches 3 figures"):
+        figures.main(["--run", str(out), "--only", "fig_"])
     # the report is generated from results.json: provenance, the vehicle, the hold checks, the rank
     prov = record["provenance"]
     assert prov["git_commit"] is not None and prov["cores"] >= 1 and prov["wall_seconds"] > 0
@@ -217,3 +221,14 @@ def test_figures_from_a_missing_run_is_a_clear_error(tmp_path, capsys):
     assert run_main(figures.main, ["--run", str(tmp_path / "nothing")]) == 2
     err = capsys.readouterr().err
     assert "results.json" in err and "nothing" in err
+
+
+def test_figures_are_named_by_unique_prefixes():
+    from quadtcn.experiments import table1_figures
+
+    assert table1_figures.select(None) == table1_figures.FIGURES
+    assert table1_figures.select("fig7, coverage,fig7") == ("fig7_sample_predictions", "fig_coverage")
+    with pytest.raises(quadtcn.errors.ConfigError, match="'nope' names no figure"):
+        table1_figures.select("fig5,nope")
+    with pytest.raises(quadtcn.errors.ConfigError, match="names no figure"):
+        table1_figures.select(",")
