@@ -2,6 +2,7 @@
 
 import atexit
 import contextlib
+import functools
 import gc
 import os
 import sys
@@ -71,6 +72,24 @@ def pytest_collection_modifyitems(config, items):
     two workers do not end with one of them still running a long unit while the other waits."""
     items.sort(key=lambda item: (item.get_closest_marker("heavy") is None,
                                  item.get_closest_marker("xdist_group") is None))  # stable: the rest keep their order
+
+
+def pytest_configure(config):
+    """One MLIR context for every lowering of the run (see ``_one_mlir_context``)."""
+    _one_mlir_context()
+
+
+def _one_mlir_context() -> None:
+    """JAX makes a fresh MLIR context, every dialect loaded, for each program it lowers (a few
+    milliseconds each, thousands of programs in a run, and each context's memory held as long as
+    its lowering is cached); the tests lower everything into one. The programs are the same: a
+    context only owns the types and attributes it interns. JAX's function is private, so a JAX
+    without it leaves the run as it is."""
+    from jax._src.interpreters import mlir
+
+    make = getattr(mlir, "make_ir_context", None)
+    if callable(make) and not hasattr(make, "cache_info"):
+        mlir.make_ir_context = functools.cache(make)
 
 
 def pytest_collection_finish(session):
