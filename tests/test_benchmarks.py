@@ -6,6 +6,7 @@ These check the programs and their output format, not the speed (see benchmarks/
 import json
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -14,6 +15,16 @@ from benchmarks import common, forward_rate, jacobian_rate, rollout_rate, step_c
 TINY_WINDOW = ["--past", "8", "--future", "4"]
 # tiny settings: compiling, not running, takes the time (the tests check the programs, not the speed)
 pytestmark = pytest.mark.usefixtures("quick_compiles")
+
+
+@pytest.fixture(autouse=True)
+def _matmul_precision_restored():
+    """Each program's main sets the process's matmul precision (``common.configure``), as a program
+    may; here the worker goes on with other tests, whose compiled programs are keyed on the setting
+    (left changed, every program compiled before would compile again, at other numerics)."""
+    previous = jax.config.jax_default_matmul_precision
+    yield
+    jax.config.update("jax_default_matmul_precision", previous)
 
 
 def positive(x) -> bool:

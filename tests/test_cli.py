@@ -184,7 +184,8 @@ def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, mon
     monkeypatch.setattr(train, "fit", fit_then_ctrl_c)
     out = tmp_path / "run"
     args = ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(sim_dir), "--out", str(out),
-            "--past", "16", "--future", "0.2s", "--epochs", "2", "--batch-size", "8", "--stride", "20", "--no-progress"]
+            "--past", "16", "--future", "0.2s", "--recipe", "test", "--epochs", "1", "--batch-size", "8", "--stride", "20",
+            "--no-progress"]  # test_train_then_evaluate's run (4 steps): its compiled programs serve this one
     assert cli.main(args) == 130
     err = capsys.readouterr().err
     assert err.startswith("interrupted: training stopped by SIGINT at step 2 of ") and err.count("\n") == 1
