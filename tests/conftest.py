@@ -178,4 +178,3 @@ def quick_compiles():
     jax.config.update("jax_disable_most_optimizations", os.environ.get("QUADTCN_TEST_COMPILER") != "default")
     yield
     jax.config.update("jax_disable_most_optimizations", previous)
-

@@ -22,6 +22,13 @@ def sim_dir(tmp_path_factory):
     return out
 
 
+def train_args(data, out) -> list[str]:
+    """A tiny End2End-TCN trained 4 steps on ``data`` into ``out``, the flags over the test recipe."""
+    return ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(data), "--out", str(out),
+            "--past", "16", "--future", "0.2s", "--recipe", "test", "--epochs", "1", "--batch-size", "8",
+            "--stride", "20", "--no-progress"]
+
+
 def test_simulate_writes_a_csv_folder_the_reader_reads(sim_dir):
     result = readers.load_flights(sim_dir)
     assert [f.name for f in result.flights] == [f"sim_{i:02d}" for i in range(6)]
@@ -85,9 +92,7 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys, monkeypatch):
     monkeypatch.setattr(evaluate, "predict_windows",
                         lambda *a, progress=None, **k: bars.append(progress) or real_predict_windows(*a, **k))
     out = tmp_path / "run"
-    args = ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(sim_dir), "--out", str(out),
-            "--past", "16", "--future", "0.2s", "--recipe", "test", "--epochs", "1", "--batch-size", "8",
-            "--stride", "20", "--no-progress"]
+    args = train_args(sim_dir, out)
     assert cli.main(args) == 0
     saved_config = json.loads((out / "model" / "model.json").read_text())["train_config"]
     test = recipes.RECIPES["test"]
@@ -183,9 +188,7 @@ def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, mon
 
     monkeypatch.setattr(train, "fit", fit_then_ctrl_c)
     out = tmp_path / "run"
-    args = ["train", "--model", "end2end_tcn", "--size", "tiny", "--data", str(sim_dir), "--out", str(out),
-            "--past", "16", "--future", "0.2s", "--recipe", "test", "--epochs", "1", "--batch-size", "8", "--stride", "20",
-            "--no-progress"]  # test_train_then_evaluate's run (4 steps): its compiled programs serve this one
+    args = train_args(sim_dir, out)  # test_train_then_evaluate's run (4 steps): its compiled programs serve here
     assert cli.main(args) == 130
     err = capsys.readouterr().err
     assert err.startswith("interrupted: training stopped by SIGINT at step 2 of ") and err.count("\n") == 1

@@ -48,5 +48,6 @@ def main(argv=None) -> int:
         print(f"wrote {path}")
     return 0
 
+
 if __name__ == "__main__":
     raise SystemExit(common.run_main(main))

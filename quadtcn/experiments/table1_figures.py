@@ -45,9 +45,10 @@ def select(names: str | None) -> tuple[str, ...]:
     for name in filter(None, (n.strip() for n in names.split(","))):
         matches = [f for f in FIGURES if f.startswith(name) or f.removeprefix("fig_").startswith(name)]
         if len(matches) != 1:
-            found = f"matches {len(matches)} figures: " + ", ".join(matches) if matches else "names no figure"
+            found = f"matches {len(matches)} figures: {', '.join(matches)}" if matches else "names no figure"
             raise ConfigError(f"figures: --only {name!r} {found} (the figures: {', '.join(FIGURES)})")
-        chosen += [m for m in matches if m not in chosen]
+        if matches[0] not in chosen:
+            chosen.append(matches[0])
     if not chosen:
         raise ConfigError("figures: --only names no figure")
     return tuple(chosen)
