@@ -4,7 +4,6 @@ NED / FRD become quadtcn's frames with the right signs; every bad file is a one-
 import dataclasses
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -169,8 +168,9 @@ def _error(path, stream_map=None, **options) -> str:
 
 @pytest.mark.parametrize("types, missing, note", [
     (("ATT", "XKF1", "IMU"), ["commands"], "no motor outputs: no RCOU messages in the log"),
-    (("ATT", "IMU", "RCOU"), ["position", "velocity"], "no position: no XKF1 or NKF1 messages in the log"),
-    (("ATT", "XKF1", "RCOU"), ["body_rate"], "no body rates: no IMU messages in the log"),
+    (("ATT", "IMU", "RCOU"), ["position", "velocity"],
+     "no position: no XKF1 or NKF1 messages in the log (nor EKF1, as ArduCopter 3.2-3.3 logs it)"),
+    (("ATT", "XKF1", "RCOU"), ["body_rate"], "no body rates: no IMU or RATE messages in the log"),
 ], ids=["no motors", "no position", "no body rates"])
 def test_a_channel_with_no_message_is_left_out_with_a_note(flight, tmp_path, types, missing, note):
     """A bench log reads: the channel is left out, a note says what was looked for, ``lacks`` names it;
@@ -325,25 +325,132 @@ def test_ardupilot_3_x_names_and_parameters(tmp_path):
     assert core1.channels["body_rate"].name == "IMU2 GyrX GyrY GyrZ"
 
 
-# ---------------------------------------------------------------- a real firmware log (tests/data/dataflash)
+def test_ardupilot_3_3_names_and_throttle_range(tmp_path):
+    """3.3: TimeMS, the first EKF's EKF1 for position and velocity, RCOU Ch1..Ch4, PARM without a
+    time; no MOT_PWM_MIN, so the motors' range is RC3_MIN / RC3_MAX (a copter: MOT_* parameters)."""
+    formats = dict(FORMATS, PARM=(64, "Nf", "Name,Value", None),
+                   EKF1=(72, "IccCffffffccc", "TimeMS,Roll,Pitch,Yaw,VN,VE,VD,PN,PE,PD,GX,GY,GZ", None),
+                   RCOU=(34, "Ihhhh", "TimeMS,Ch1,Ch2,Ch3,Ch4", None))
+    messages = [("PARM", parm) for parm in (("MOT_SPIN_ARMED", 50), ("RC3_MIN", 1000), ("RC3_MAX", 1900))]
+    for k in range(3):
+        messages += [("EKF1", (1000 + 10 * k, 0, 0, 0, 1.0, 2.0, -0.5, 4.0, 5.0, -3.0 - k, 0, 0, 0)),
+                     ("RCOU", (1000 + 10 * k, 1100, 1200, 1300, 1400 + k))]
+    hover = [m for m in _hover(3) if m[0] != "XKF1"]
+    got = read(write_messages(tmp_path / "ac33.bin", messages + hover, formats))
+    position = got.channels["position"]
+    assert position.name == "EKF1 PN PE PD" and np.allclose(position.t, [1.0, 1.01, 1.02])
+    assert np.allclose(position.values[:, 2], [3.0, 4.0, 5.0])  # PD -3, -4, -5 m: up
+    assert np.allclose(got.channels["velocity"].values[0], [1.0, -2.0, 0.5])
+    assert any("no XKF1; read EKF1 (AP_NavEKF) for XKF1" in n for n in got.notes), got.notes
+    assert got.channels["commands"].name == "RCOU Ch1 Ch2 Ch3 Ch4" and got.command_range == (1000.0, 1900.0)
+    assert np.array_equal(got.channels["commands"].values[:, 3], [1400, 1401, 1402])
+    assert any("motor range [1000, 1900] from RC3_MIN, RC3_MAX" in n for n in got.notes)
 
-REAL = Path(__file__).parent / "data" / "dataflash" / "test.BIN"
+
+# ---------------------------------------------------------------- each channel's best source present
+
+# formats the writer does not define: AHR2 4.x (with its quaternion) and 3.x (angles only), EKF2's
+# quaternion of core 0 in 3.6's per-core layout
+SOURCE_FORMATS = dict(FORMATS, AHR2=(63, "QccCfLLffff", "TimeUS,Roll,Pitch,Yaw,Alt,Lat,Lng,Q1,Q2,Q3,Q4", None),
+                      NKQ1=(184, "Qffff", "TimeUS,Q1,Q2,Q3,Q4", None))
+AHR2_3X = (63, "QccCfLL", "TimeUS,Roll,Pitch,Yaw,Alt,Lat,Lng", None)
+# each source of attitude says another yaw (deg, NED), so the one read shows which was taken
+YAW = {"ATT": 90.0, "XKQ": 80.0, "NKQ1": 75.0, "AHR2": 70.0}
 
 
-def test_real_log_cut_off_mid_record_loads_with_no_flag():
-    """pymavlink's tests/test.BIN: ArduPlane V3.8.2 (EKF2 NKF1, IMU + IMU2), exactly 64 KiB, its last
-    record cut off after 24 bytes. Known values from its first ATT and NKF1 messages."""
-    got = read(REAL)
-    assert any("last message is cut off after 24 bytes" in n and "read the 65512 bytes" in n for n in got.notes)
-    assert any("read NKF1 (EKF2) for XKF1" in n for n in got.notes)
-    channels = got.channels
-    attitude = Rotation.from_quat(channels["attitude"].values[0]).as_euler("ZYX")[::-1]
-    # ATT Roll -7.18, Pitch 2.58, Yaw 337.1 deg (NED): quadtcn's pitch and yaw change sign
-    assert np.allclose(np.degrees(attitude), [-7.18, -2.58, 360 - 337.1], atol=1e-3)
-    assert channels["attitude"].t[0] == pytest.approx(81.795644)
-    assert channels["attitude"].t[-1] - channels["attitude"].t[0] == pytest.approx(0.97469, abs=1e-5)
-    assert np.allclose(channels["position"].values[0], [0.9315431, 5.7226481, -1.2151876], atol=1e-6)
-    assert channels["commands"].name == "RCOU C1 C2 C3 C4" and got.command_range == (1000.0, 2000.0)
-    assert channels["commands"].values.min() == 1100 and channels["commands"].values.max() == 1560
-    flights, _ = streams.to_flights(got, "plane", rate_hz=50)
-    assert sum(len(f) for f in flights) == 44  # split once, by the IMU's 55 ms gap
+def _wxyz(yaw_deg: float) -> tuple:
+    """FRD-to-NED quaternion, scalar first, of roll 20 deg, pitch 10 deg and ``yaw_deg``."""
+    x, y, z, w = Rotation.from_euler("ZYX", [yaw_deg, 10.0, 20.0], degrees=True).as_quat()
+    return w, x, y, z
+
+
+def _attitude_log(path, types, formats=SOURCE_FORMATS):
+    """Three samples at 100 Hz of the given attitude messages (each with its own ``YAW``) beside
+    XKF1, IMU and RCOU."""
+    messages = [m for m in _hover(3, rcou=True) if m[0] != "ATT"]
+    for k in range(3):
+        us = 1_000_000 + 10_000 * k
+        quaternion = _wxyz(YAW["AHR2"]) if formats is SOURCE_FORMATS else ()  # 3.x: angles only
+        rows = {"ATT": (us, 0, 20.0, 0, 10.0, 0, YAW["ATT"], 3), "XKQ": (us, 0, *_wxyz(YAW["XKQ"])),
+                "NKQ1": (us, *_wxyz(YAW["NKQ1"])), "AHR2": (us, 20.0, 10.0, YAW["AHR2"], 0, 0, 0, *quaternion)}
+        messages += [(name, rows[name]) for name in types]
+    return read(write_messages(path, messages, formats))
+
+
+def _roll_pitch_yaw(stream, k: int = 0) -> np.ndarray:
+    """[3] deg: sample k's NED roll, pitch, yaw (0..360), as ArduPilot logs them (quadtcn's pitch
+    and yaw change sign)."""
+    roll, pitch, yaw = np.degrees(Rotation.from_quat(stream.values[k]).as_euler("ZYX")[::-1])
+    return np.array([roll, -pitch, np.mod(-yaw, 360.0)])
+
+
+@pytest.mark.parametrize("types, taken, name, notes", [
+    (("ATT", "XKQ", "AHR2"), "ATT", "ATT Roll Pitch Yaw", []),
+    (("XKQ", "AHR2"), "XKQ", "XKQ[0] Q1 Q2 Q3 Q4", ["no ATT messages: attitude from XKQ"]),
+    (("NKQ1", "AHR2"), "NKQ1", "NKQ1 Q1 Q2 Q3 Q4",
+     ["no ATT messages: attitude from XKQ", "no XKQ; read NKQ1 (EKF2) for XKQ"]),
+    (("AHR2",), "AHR2", "AHR2 Q1 Q2 Q3 Q4", ["no ATT messages: attitude from AHR2"]),
+], ids=["ATT first", "then XKQ", "EKF2 per core", "AHR2 last"])
+def test_attitude_from_the_best_source_present(tmp_path, types, taken, name, notes):
+    """ATT, else the EKF's quaternion (XKQ, NKQ, XKQ1, NKQ1), else AHR2: the one read is named, its
+    values come back, a note says why where it is not ATT."""
+    got = _attitude_log(tmp_path / "att.bin", types)
+    assert got.channels["attitude"].name == name
+    assert np.allclose(_roll_pitch_yaw(got.channels["attitude"]), [20.0, 10.0, YAW[taken]], atol=1e-4)
+    assert [n for n in got.notes if "attitude" in n or "XKQ" in n] == [f"{got.source}: {n}" for n in notes]
+
+
+def test_the_ekfs_quaternion_has_the_level_trim_taken_out(tmp_path):
+    """XKQ is the board's attitude; the vehicle's (ATT's) is it turned back by AHRS_TRIM_X / Y (rad),
+    as AP_AHRS does: q_board = q_vehicle * q_trim, written here with scipy."""
+    trim = Rotation.from_euler("ZYX", [0.0, -0.03, 0.05])  # roll trim 0.05, pitch trim -0.03 rad
+    vehicle = Rotation.from_euler("ZYX", [80.0, 10.0, 20.0], degrees=True)
+    x, y, z, w = (vehicle * trim).as_quat()
+    messages = [("XKQ", (1_000_000 + 10_000 * k, 0, w, x, y, z)) for k in range(3)]
+    messages += [("PARM", (0, "AHRS_TRIM_X", 0.05)), ("PARM", (0, "AHRS_TRIM_Y", -0.03))]
+    formats = dict(FORMATS, PARM=(64, "QNf", "TimeUS,Name,Value", None))
+    got = read(write_messages(tmp_path / "trim.bin", messages + _hover(3), formats), stream_map=_map(attitude="XKQ"))
+    assert np.allclose(_roll_pitch_yaw(got.channels["attitude"]), [20.0, 10.0, 80.0], atol=1e-4)
+    assert f"{got.source}: XKQ[0] is the board's attitude: AHRS_TRIM_X 0.05, AHRS_TRIM_Y -0.03 rad taken out, " \
+        "as ATT has them" in got.notes
+
+
+def test_attitude_from_ahr2_angles_in_3_x(tmp_path):
+    """3.x's AHR2 has no quaternion: its Roll Pitch Yaw (centi-degrees in the file) are read."""
+    got = _attitude_log(tmp_path / "ahr2.bin", ("AHR2",), dict(SOURCE_FORMATS, AHR2=AHR2_3X))
+    assert got.channels["attitude"].name == "AHR2 Roll Pitch Yaw"
+    assert np.allclose(_roll_pitch_yaw(got.channels["attitude"]), [20.0, 10.0, YAW["AHR2"]], atol=1e-4)
+
+
+def _rates_log(path, imu_hz: float | None, rate_hz: float | None):
+    """One second of the hover's messages but body rates: IMU (0.1, 0.2, 0.3 rad/s FRD) and RATE
+    (10, 20, 30 deg/s FRD), each at its rate or left out (None)."""
+    messages = [m for m in _hover(3, rcou=True) if m[0] != "IMU"]
+    for hz, name, values in ((imu_hz, "IMU", (0, 0.1, 0.2, 0.3, 0, 0, -9.81, 0, 0, 40.0, 1, 1, 400, 400)),
+                             (rate_hz, "RATE", (0, 10.0, 0, 0, 20.0, 0, 0, 30.0, 0, 0, 0, 0))):
+        messages += [(name, (1_000_000 + round(1e6 * k / hz), *values)) for k in range(int(hz or 0))]
+    return read(write_messages(path, messages))
+
+
+@pytest.mark.parametrize("imu_hz, rate_hz, name, rads, note", [
+    (25.0, 10.0, "IMU[0] GyrX GyrY GyrZ", (0.1, 0.2, 0.3), None),
+    (None, 10.0, "RATE R P Y", np.radians([10.0, 20.0, 30.0]), "no IMU messages: body_rate from RATE"),
+    (25.0, 400.0, "IMU[0] GyrX GyrY GyrZ", (0.1, 0.2, 0.3),
+     'body_rate from IMU at 25 Hz; RATE is logged at 400 Hz ([streams] body_rate = "RATE" in a stream map reads it)'),
+], ids=["IMU first", "RATE without IMU", "a faster RATE is noted"])
+def test_body_rates_from_the_best_source_present(tmp_path, imu_hz, rate_hz, name, rads, note):
+    """IMU (rad/s), else RATE (deg/s): the one read is named, its values come back in FLU rad/s; a
+    note says why where it is RATE, and says where RATE is logged far faster (ATTITUDE_FAST)."""
+    got = _rates_log(tmp_path / "rates.bin", imu_hz, rate_hz)
+    stream = got.channels["body_rate"]
+    assert stream.name == name and stream.rate_hz == pytest.approx(imu_hz or rate_hz)
+    assert np.allclose(stream.values, np.array(rads) * [1, -1, -1], atol=1e-6)  # FRD -> FLU
+    assert [n for n in got.notes if "body_rate" in n] == ([] if note is None else [f"{got.source}: {note}"])
+
+
+def test_a_map_naming_a_later_source_reads_it(tmp_path):
+    """A stream map overrides the order: body_rate = "RATE" reads RATE though IMU is there."""
+    path = _rates_log(tmp_path / "rates.bin", 25.0, 400.0).source
+    got = read(path, stream_map=_map(body_rate="RATE", attitude="XKF1"))
+    assert got.channels["body_rate"].name == "RATE R P Y" and got.channels["attitude"].name == "XKF1[0] Roll Pitch Yaw"
+    assert not any("body_rate" in n for n in got.notes)

@@ -3,30 +3,37 @@
 Each channel comes from one message type, named in the stream map (``DEFAULT`` below):
 
     attitude   ATT: Roll Pitch Yaw (deg, ZYX, FRD to NED); or a message with Q1..Q4 (XKQ, NKQ,
-               AHR2: FRD-to-NED quaternion, scalar first); any message with Roll Pitch Yaw works
-    position   XKF1 (NKF1 in EKF2 logs): PN PE PD (m, NED from the EKF origin)
-    velocity   XKF1 (NKF1): VN VE VD (m/s, NED)
+               AHR2: FRD-to-NED quaternion, scalar first; the EKF's with the board's level trim
+               AHRS_TRIM_X / Y taken out, as ATT); any message with Roll Pitch Yaw works
+    position   XKF1 (NKF1 in EKF2 logs, EKF1 in 3.2-3.3): PN PE PD (m, NED from the EKF origin)
+    velocity   XKF1 (NKF1, EKF1): VN VE VD (m/s, NED)
     body_rate  IMU: GyrX GyrY GyrZ (rad/s, FRD); or RATE: R P Y (deg/s)
-    commands   RCOU: C1..C14 (PWM us); ``[commands] motors`` picks u1..u4 (0 is C1)
+    commands   RCOU: C1..C14 (PWM us; Ch1.. in 3.3, Chan1.. in 3.1-3.2); ``[commands] motors``
+               picks u1..u4 (0 is C1)
 
-Time is each message's TimeUS (us since boot; TimeMS in old logs). A message with several
-instances (XKF1 and XKQ per EKF core ``C``, IMU per sensor ``I``) gives its instance 0; ``XKF1[1]``
-in the map picks core 1. ArduCopter 3.4 to 4.x named them otherwise (``_names``): EKF3 XKF1 with a
-core column (4.0+) or one message per core (3.6: XKF1 core 0, XKF6 core 1; XKQ1, XKQ2), the EKF2
-NKF1 / NKQ the same two ways (3.4-4.0), IMU with I (4.0+) or IMU, IMU2, IMU3; the first present is
-read, with a note. Where both EKFs log, the default map reads the one AHRS_EKF_TYPE makes active.
+Where the default map's message is missing, the first of ``SOURCES`` present is read, with a note:
+attitude from ATT, else the EKF's quaternion (XKQ / NKQ, XKQ1 / NKQ1), else AHR2; body rates from
+IMU, else RATE. A note says where a later one is logged ``FASTER`` (RATE at the loop rate under
+ATTITUDE_FAST, IMU at 25 Hz): a map naming it reads that one. Time is each message's TimeUS (us
+since boot; TimeMS in old logs). A message with several instances (XKF1 and XKQ per EKF core
+``C``, IMU per sensor ``I``) gives its instance 0; ``XKF1[1]`` in the map picks core 1.
+ArduCopter 3.2 to 4.x named them otherwise (``_names``): EKF3 XKF1 with a core column (4.0+) or
+one message per core (3.6: XKF1 core 0, XKF6 core 1; XKQ1, XKQ2), the EKF2 NKF1 / NKQ the same two
+ways (3.4-4.0), EKF1 (3.2-3.3), IMU with I (4.0+) or IMU, IMU2, IMU3; the first present is read,
+with a note. Where both EKFs log, the default map reads the one AHRS_EKF_TYPE makes active.
 Motors and range, where the map leaves them at the default: the outputs whose SERVOn_FUNCTION is
 motor 1..4 (33..36), range MOT_PWM_MIN / MOT_PWM_MAX (Q_M_PWM_* on a QuadPlane; RC3_MIN / RC3_MAX
-where MOT_PWM_* are 0, as ArduCopter does), else [1000, 2000]; each with a note.
-Everything is converted from NED / FRD once, by ``streams.from_ned_frd`` and
-``streams.quaternion_from_ned_frd``; ``[frames] world`` must stay ``ned`` and ``[time] clock`` is unused.
+on a copter (``COPTER_PARAMETERS``) where MOT_PWM_* are 0 or absent, as ArduCopter does and
+3.3 did), else [1000, 2000]; each with a note. Everything is converted from NED / FRD once, by
+``streams.from_ned_frd`` and ``streams.quaternion_from_ned_frd``; ``[frames] world`` must stay
+``ned`` and ``[time] clock`` is unused.
 
 A default message the log lacks (a bench log: no RCOU, no XKF1) leaves its channel out, with a note.
-A file is checked end to end: each message must start where the one before it ends. pymavlink skips
-bad bytes and stops at a cut-off message silently; here that is an error naming the byte, or with
-``skip_bad`` the bad bytes are skipped, what lies around them is read and a note says so. A last
-message cut off (logging stops mid-write at disarm or power-off) is not damage: the log is read up
-to it, with a note.
+A file is checked end to end (``dflayout``): each message must start where the one before it ends.
+pymavlink skips bad bytes and stops at a cut-off message silently; here that is an error naming the
+byte, or with ``skip_bad`` the bad bytes are skipped, what lies around them is read and a note says
+so. A last message cut off (logging stops mid-write at disarm or power-off) is not damage: the log
+is read up to it, with a note.
 """
 
 from __future__ import annotations
@@ -43,7 +50,8 @@ import numpy as np
 from .. import streams
 from ..errors import ConfigError, DataError
 from ..logs import one_line
-from . import DATAFLASH_MAGIC, LACKING, require
+from . import LACKING, require
+from .dflayout import layout
 from .streammap import StreamMap, resolve
 
 DEFAULT = StreamMap(
@@ -57,20 +65,28 @@ FIELDS = {
     "velocity": ((("VN", "VE", "VD"), "ned_frd"),),
     "body_rate": ((("GyrX", "GyrY", "GyrZ"), "ned_frd"), (("R", "P", "Y"), "ned_frd_deg")),
 }
+# channel -> the messages the default map reads, best first. ATT is the AHRS the controllers use,
+# the active EKF's quaternion where there is one; AHR2 is the backup (DCM), so last. IMU is the gyro
+# (25-50 Hz by default); RATE, the AHRS's rates, comes with ATT: 10 Hz under ATTITUDE_MED.
+SOURCES = {"attitude": ("ATT", "XKQ", "AHR2"), "body_rate": ("IMU", "RATE")}
+FASTER = 2.0  # a later source logged this many times as fast as the one read gets a note
+# the EKF's quaternion is the board's attitude; ATT, XKF1's angles and AHR2 are the vehicle's,
+# which differs by the level trim AHRS_TRIM_X / Y (``_untrimmed``)
+BOARD_FRAME = ("XKQ", "NKQ")
 # EKF message -> (its family, the family of the other EKF, number in the family, messages per core
 # in the per-core layout); XKQ1 / NKQ1 are core 0's quaternion there
 EKF_FAMILIES = {"XKF1": ("XKF", "NKF", 1, 5), "NKF1": ("NKF", "XKF", 1, 5),
                 "XKQ": ("XKQ", "NKQ", 0, 1), "NKQ": ("NKQ", "XKQ", 0, 1)}
-EKF_NAMES = {"XKF": "EKF3", "XKQ": "EKF3", "NKF": "EKF2", "NKQ": "EKF2"}
+EKF_NAMES = {"XKF": "EKF3", "XKQ": "EKF3", "NKF": "EKF2", "NKQ": "EKF2", "EKF": "AP_NavEKF"}
+LEGACY_EKF = {"XKF1": "EKF1", "NKF1": "EKF1"}  # 3.2-3.3: the first EKF (one core), read last
+RCOU_PREFIXES = ("C", "Ch", "Chan")  # RCOU's columns: C1.. (3.4+), Ch1.. (3.3), Chan1.. (3.1-3.2)
+# parameters only ArduCopter has (3.3: MOT_SPIN_ARMED; 3.4+: MOT_PWM_MIN): RC3 is its motors' range
+COPTER_PARAMETERS = ("MOT_PWM_MIN", "MOT_SPIN_ARMED", "MOT_THST_EXPO")
 # SERVOn_FUNCTION of motor 1 (motor k: 32 + k)
 MOTOR_FUNCTION = 33
 # The instance column when the log has no FMTU to mark it ('#'): right after the time
 INSTANCE_COLUMNS = ("C", "I", "IMU", "Instance", "Inst", "Core")
 TIME_COLUMNS = (("TimeUS", 1e-6), ("TimeMS", 1e-3))
-# Flash that was never written reads 0xFF (or 0x00 once erased): padding, not data.
-PADDING = b"\x00\xff"
-# pymavlink's own allowance for junk after the last message of a block (page-based) log, bytes
-TRAILING_JUNK = 528
 _SOURCE = re.compile(r"^(\w+)(?:\[(\d+)\])?$")
 _NUMPY = {"b": "i1", "B": "u1", "h": "<i2", "H": "<u2", "i": "<i4", "I": "<u4", "f": "<f4", "d": "<f8",
           "e": "<f2", "q": "<i8", "Q": "<u8", "s": "S"}
@@ -94,7 +110,7 @@ def read(path, *, stream_map=None, skip_bad: bool = False) -> streams.Streams:
                               "name (like XKF1, or XKF1[1] for core 1)")
     reader = _open(path)
     try:
-        offsets, notes = _layout(reader, path, skip_bad)
+        offsets, notes = layout(reader, path, skip_bad)
         log = _Log(path, reader.data_map, {reader.formats[k].name: (reader.formats[k], v) for k, v in offsets.items()})
         smap = _from_parameters(log, smap, notes)
         channels = {c: _channel(log, c, smap, notes) for c in streams.CHANNELS}
@@ -138,70 +154,6 @@ def _quiet():
         for fd, copy in saved:
             os.dup2(copy, fd)
             os.close(copy)
-
-
-# ---------------------------------------------------------------- where the messages lie
-
-
-def _layout(reader, path: Path, skip_bad: bool) -> tuple[dict[int, np.ndarray], list[str]]:
-    """Type -> [n] offsets of its whole messages, and notes; a DataError at the first bad byte."""
-    listed = [(k, np.asarray(v, dtype=np.int64)) for k, v in enumerate(reader.offsets) if len(v)]
-    if not listed:
-        raise DataError(f"{path}: no DataFlash messages")
-    starts = np.concatenate([v for _, v in listed])
-    types = np.concatenate([np.full(len(v), k) for k, v in listed])
-    order = np.argsort(starts, kind="stable")
-    starts, types = starts[order], types[order]
-    lengths = np.zeros(256, dtype=np.int64)
-    lengths[list(reader.formats)] = [fmt.len for fmt in reader.formats.values()]
-    ends = starts + lengths[types]
-    whole = ends <= reader.data_len
-    notes = []
-    stop = _end_of_data(reader.data_map, int(ends[whole][-1]) if whole.any() else 0, reader.data_len, path, notes,
-                        lengths)
-    # Trusted: whole, and the next message (or the end) starts where it ends. A false header found
-    # among bad bytes, or a message that bad bytes begin inside, is not.
-    trusted = whole & (np.append(starts[1:], stop) == ends)
-    starts, types, ends = starts[trusted], types[trusted], ends[trusted]
-    bad = _bad_spans(starts, ends, stop)
-    if bad:
-        first, count = bad[0][0], sum(b - a for a, b in bad)
-        if not skip_bad:
-            raise DataError(f"{path}: truncated or corrupted at byte {first} of {reader.data_len} "
-                            f"({count} bad bytes in {len(bad)} place(s); --skip-bad (skip_bad=True) reads around them)")
-        notes.append(f"{path}: truncated or corrupted: skipped {count} bad bytes in {len(bad)} place(s), "
-                     f"the first at byte {first}; read the whole messages around them")
-    return {int(k): starts[types == k] for k in np.unique(types)}, notes
-
-
-def _end_of_data(data, last_end: int, size: int, path: Path, notes: list[str], lengths: np.ndarray) -> int:
-    """Where the messages should stop: the file's end, or before padding or a block log's junk."""
-    tail = bytes(data[last_end:size])
-    if not tail.strip(PADDING):
-        return last_end
-    if _cut_off(tail, lengths):
-        notes.append(f"{path}: the last message is cut off after {len(tail)} bytes (logging stopped mid-write): "
-                     f"read the {last_end} bytes before it")
-        return last_end
-    if len(tail) < TRAILING_JUNK and not tail.startswith(DATAFLASH_MAGIC):
-        notes.append(f"{path}: ignored {len(tail)} bytes of junk after the last message (as block logs have)")
-        return last_end
-    return size
-
-
-def _cut_off(tail: bytes, lengths: np.ndarray) -> bool:
-    """Whether ``tail`` is the start of one message that stops short: its header (or part of it),
-    a type the log defines, fewer bytes than that type's length."""
-    if len(tail) < 3:
-        return DATAFLASH_MAGIC.startswith(tail)
-    return tail.startswith(DATAFLASH_MAGIC) and len(tail) < lengths[tail[2]]
-
-
-def _bad_spans(starts: np.ndarray, ends: np.ndarray, stop: int) -> list[tuple[int, int]]:
-    """[(first, end)] byte ranges that no trusted message covers, in the file's order."""
-    edges = np.concatenate([[0], ends])
-    nexts = np.concatenate([starts, [stop]])
-    return [(int(a), int(b)) for a, b in zip(edges, nexts) if b > a]
 
 
 # ---------------------------------------------------------------- decoding
@@ -275,7 +227,7 @@ def _names(name: str, index: int, active: float | None) -> list[tuple[str, int |
     for prefix in (family, other):
         out += [(f"{prefix}{number or ''}", index)]
         out += [(f"{prefix}{number + stride * index}" if number else f"{prefix}{index + 1}", None)]
-    return out
+    return out + ([(LEGACY_EKF[name], None)] if name in LEGACY_EKF and not index else [])
 
 
 def _messages(log: _Log, source: str, notes: list[str], active: float | None = None):
@@ -330,9 +282,10 @@ def _from_parameters(log: _Log, smap: StreamMap, notes: list[str]) -> StreamMap:
         motors = tuple(outputs[k] for k in range(4))
         notes.append(f"{log.path}: SERVOn_FUNCTION: motors 1-4 on RCOU {', '.join(f'C{m + 1}' for m in motors)}")
     if smap.command_range == DEFAULT.command_range:
+        copter = any(k in params for k in COPTER_PARAMETERS)
         for low, high in (("MOT_PWM_MIN", "MOT_PWM_MAX"), ("Q_M_PWM_MIN", "Q_M_PWM_MAX"), ("RC3_MIN", "RC3_MAX")):
-            if low == "RC3_MIN" and "MOT_PWM_MIN" not in params:
-                break  # not a copter: RC3 is no motor's range
+            if low == "RC3_MIN" and not copter:
+                break  # a plane's RC3 is its throttle stick, no motor's range
             if 0 < params.get(low, 0) < params.get(high, 0):
                 command_range = (params[low], params[high])
                 notes.append(f"{log.path}: motor range [{command_range[0]:g}, {command_range[1]:g}] from {low}, {high}")
@@ -342,8 +295,8 @@ def _from_parameters(log: _Log, smap: StreamMap, notes: list[str]) -> StreamMap:
 
 def _candidates(channel: str, smap: StreamMap):
     """(fields, kind) the channel can come from, in order of preference."""
-    if channel == "commands":  # RCOU: C1..C14; ArduCopter 3.1-3.2: Chan1..Chan8
-        return tuple((tuple(f"{prefix}{m + 1}" for m in smap.motors), "raw") for prefix in ("C", "Chan"))
+    if channel == "commands":
+        return tuple((tuple(f"{prefix}{m + 1}" for m in smap.motors), "raw") for prefix in RCOU_PREFIXES)
     return FIELDS[channel]
 
 
@@ -354,11 +307,11 @@ def _channel(log: _Log, channel: str, smap: StreamMap, notes: list[str]) -> stre
     if source is None:
         notes.append(f"{log.path}: {LACKING[channel]}: the stream map ({smap.name}) names no message for it")
         return None
-    default, match = source == DEFAULT.streams[channel], _SOURCE.match(source)
-    names = dict.fromkeys(n for n, _ in _names(match[1], int(match[2] or 0), None))
-    if default and not any(n in log.table for n in names):
-        notes.append(f"{log.path}: {LACKING[channel]}: no {' or '.join(names)} messages in the log")
-        return None
+    default = source == DEFAULT.streams[channel]
+    if default:
+        source = _default_source(log, channel, notes)
+        if source is None:
+            return None
     label, fmt, rows = _messages(log, source, notes, log.params.get("AHRS_EKF_TYPE") if default else None)
     candidates = _candidates(channel, smap)
     usable = [(fields, kind) for fields, kind in candidates if all(f in fmt.colhash for f in fields)]
@@ -372,7 +325,53 @@ def _channel(log: _Log, channel: str, smap: StreamMap, notes: list[str]) -> stre
     if t is None:
         raise DataError(f"{log.path}: {label} has no time field ({' or '.join(c for c, _ in TIME_COLUMNS)})")
     values = np.stack([_column(rows, fmt, f) for f in fields], axis=1)
+    if kind == "quaternion" and label[:3] in BOARD_FRAME:
+        values = _untrimmed(log, label, values, notes)
     return streams.Stream(f"{label} {' '.join(fields)}", t, _convert(kind, values))
+
+
+def _default_source(log: _Log, channel: str, notes: list[str]) -> str | None:
+    """The first of the channel's ``SOURCES`` the log holds (under any of its names), with a note
+    where it is not the first and where a later one is logged ``FASTER``; None where none is
+    (a note says which messages were looked for)."""
+    sources = SOURCES.get(channel, (DEFAULT.streams[channel],))
+    names = {s: list(dict.fromkeys(n for n, _ in _names(s, 0, None))) for s in sources}
+    present = [s for s in sources if any(n in log.table for n in names[s])]
+    if not present:
+        looked = [n for n in dict.fromkeys(n for s in sources for n in names[s]) if n not in LEGACY_EKF.values()]
+        older = " (nor EKF1, as ArduCopter 3.2-3.3 logs it)" if any(s in LEGACY_EKF for s in sources) else ""
+        notes.append(f"{log.path}: {LACKING[channel]}: no {' or '.join(looked)} messages in the log{older}")
+        return None
+    taken, active = present[0], log.params.get("AHRS_EKF_TYPE")
+    if taken != sources[0]:
+        notes.append(f"{log.path}: no {' or '.join(names[sources[0]])} messages: {channel} from {taken}")
+    rates = {s: _rate(*_messages(log, s, [], active)[1:]) for s in present}  # [] : their notes unsaid
+    faster = max(present, key=rates.get)
+    if faster != taken and rates[faster] >= FASTER * rates[taken]:
+        notes.append(f"{log.path}: {channel} from {taken} at {rates[taken]:.3g} Hz; {faster} is logged at "
+                     f"{rates[faster]:.3g} Hz ([streams] {channel} = \"{faster}\" in a stream map reads it)")
+    return taken
+
+
+def _untrimmed(log: _Log, label: str, wxyz: np.ndarray, notes: list[str]) -> np.ndarray:
+    """[N, 4] the EKF's FRD-to-NED quaternions (w x y z) of the board turned to the vehicle's as
+    AP_AHRS turns them for ATT: q_board * q_trim^-1, q_trim of roll AHRS_TRIM_X, pitch AHRS_TRIM_Y (rad)."""
+    x, y = (log.params.get(f"AHRS_TRIM_{axis}", 0.0) / 2 for axis in "XY")  # half angles
+    if not (x or y):
+        return wxyz
+    notes.append(f"{log.path}: {label} is the board's attitude: AHRS_TRIM_X {2 * x:.4g}, AHRS_TRIM_Y "
+                 f"{2 * y:.4g} rad taken out, as ATT has them")
+    tw, tx, ty, tz = np.cos(y) * np.cos(x), -np.cos(y) * np.sin(x), -np.sin(y) * np.cos(x), np.sin(y) * np.sin(x)
+    w, a, b, c = wxyz.T
+    return np.stack([w * tw - a * tx - b * ty - c * tz, w * tx + a * tw + b * tz - c * ty,
+                     w * ty - a * tz + b * tw + c * tx, w * tz + a * ty - b * tx + c * tw], axis=1)
+
+
+def _rate(fmt, rows) -> float:
+    """Hz of one message instance; 0 where it has no time or fewer than 2 samples."""
+    times = _times(rows, fmt)
+    rate = float("nan") if times is None else streams.rate_hz(times)
+    return 0.0 if np.isnan(rate) else rate
 
 
 def _convert(kind: str, values: np.ndarray) -> np.ndarray:
