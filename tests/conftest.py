@@ -4,8 +4,10 @@ import atexit
 import contextlib
 import functools
 import gc
+import hashlib
 import os
 import sys
+from pathlib import Path
 
 # The tests' tiny configs spend most of their time compiling. XLA's CPU fusion emitters roughly
 # double the backend's compile time (the other two passes take about a tenth more), and splitting
@@ -57,6 +59,62 @@ def tiny_fit_data(past: int, future: int):
     spec = windowing.WindowSpec(past, future)
     return fitting.FitData(windowing.make_windows(flights[:1], spec), windowing.make_windows(flights[1:], spec),
                            windowing.fit_normalization(flights[:1]))
+
+
+# Real firmware logs from public repositories are not in this repository: the tests that read them
+# find them in the folder QUADTCN_REAL_LOGS names (default ~/data/real_logs), one subfolder per
+# format, and skip where a log is missing. tests/data/FORMAT/SOURCE.md says where each comes from.
+REAL_LOGS_ENV = "QUADTCN_REAL_LOGS"
+REAL_LOGS = {  # (format, name): the file's sha256; of a .npz, its arrays' (``_arrays_sha256``)
+    ("ulog", "sample_appended_multiple.ulg"): "daf30f3224303e39d5c97701e048e84ba04480797e369502331f45ab2e99a2b7",
+    ("ulog", "sample_px4_events.ulg"): "4b43a23a7b7f649004facba5c7835d800bbc8cc13e71cbc96678d971451e3d7e",
+    ("dataflash", "test.BIN"): "a51f040b2ad7f55185c1da5705f226f51469b86562c4ff76d05c99e0e52c2bf4",
+    ("dataflash", "backend_log_80k.bin"): "0e45308b9d9f8c9d7167bb10b11f3e98212d5d5c3b42ed811aaa9e356fb02656",
+    ("dataflash", "log171_2MB.bin"): "8da97cb5d8eba885868be49da65576b331de06c2cc7a96b987c17bcb4a89e3fa",
+    ("crazyflie", "tinympc_log00"): "481726832968243a9b072d4867559b4e536d825a27ea58249214b93155e062ea",
+    ("crazyflie", "bitcraze_log06"): "4b806034de7dfee6a4a5a0d62ec337c9a87e8fb408bdd235aef9f5fb0fb078cc",
+    ("crazyflie", "tinympc_log00.expected.npz"): "8efe7f8a677fc7f9fbf4819df3f09ca74bbb09d9a73cbf00fc7790dda5ea9d12",
+    ("crazyflie", "bitcraze_log06.expected.npz"): "da3b42181fa1fc03d1500f7df347fdcad53d55f22723f41916d213fd83f03949",
+}
+
+
+def real_logs_dir() -> Path:
+    """The folder of the real firmware logs: $QUADTCN_REAL_LOGS, else ~/data/real_logs."""
+    return Path(os.path.expanduser(os.environ.get(REAL_LOGS_ENV) or "~/data/real_logs"))
+
+
+def real_log(fmt: str, name: str) -> Path:
+    """The path of real log ``name`` of format ``fmt`` (a key of ``REAL_LOGS``) under
+    ``real_logs_dir() / fmt``; the test skips where it is missing and fails where its sha256 differs."""
+    expected = REAL_LOGS[fmt, name]
+    folder = real_logs_dir() / fmt
+    path = folder / name
+    if not path.is_file():
+        pytest.skip(f"real log {name} not found under {folder} (see tests/data/{fmt}/SOURCE.md)")
+    got = _sha256(str(path), os.stat(path).st_mtime_ns)
+    if got != expected:
+        pytest.fail(f"real log {path} is not the file tests/data/{fmt}/SOURCE.md names: sha256 {got}, "
+                    f"expected {expected}", pytrace=False)
+    return path
+
+
+@functools.cache
+def _sha256(path: str, mtime_ns: int) -> str:
+    if path.endswith(".npz"):
+        return _arrays_sha256(path)
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _arrays_sha256(path: str) -> str:
+    """sha256 of a .npz's arrays, not of its bytes (a zip holds each member's write time): each key
+    in sorted order, ``KEY|SHAPE`` and a newline, then its values as little-endian float64."""
+    digest = hashlib.sha256()
+    with np.load(path) as arrays:
+        for key in sorted(arrays.files):
+            values = np.ascontiguousarray(arrays[key], dtype="<f8")
+            digest.update(f"{key}|{values.shape}\n".encode())
+            digest.update(values.tobytes())
+    return digest.hexdigest()
 
 
 def shared_sim_cache(tmp_path_factory) -> str:

@@ -242,10 +242,16 @@ def test_inspect_says_when_the_slowest_stream_is_far_below_the_rate(tmp_path, ca
     assert "interpolated" not in capsys.readouterr().out.split("left out or cut")[0]
 
 
-def test_inspect_real_crazyflie_logs_exit_0(capsys):
-    from pathlib import Path
+def test_inspect_real_crazyflie_logs_exit_0(tmp_path, capsys):
+    """A folder of the two real Crazyflie logs (tests/data/crazyflie/SOURCE.md)."""
+    import shutil
 
-    folder = Path(__file__).parent / "data" / "crazyflie"
+    from conftest import real_log
+
+    folder = tmp_path / "crazyflie"
+    folder.mkdir()
+    for name in ("tinympc_log00", "bitcraze_log06"):
+        shutil.copy(real_log("crazyflie", name), folder / name)
     assert cli.main(["inspect", str(folder)]) == 0
     out = capsys.readouterr().out
     assert "tinympc_log00 (crazyflie):" in out and "bitcraze_log06 (crazyflie):" in out
@@ -293,13 +299,12 @@ def test_inspect_lists_a_ulog_or_dataflash_log_without_a_channel_and_exits_0(tmp
 
 
 def test_inspect_real_ulog_logs_exit_0(capsys):
-    """tests/data/ulog: a PX4 v1.8 bench log (position never valid, motors disarmed) and a v1.14 flight."""
+    """tests/data/ulog/SOURCE.md: a PX4 v1.8 bench log (position never valid, motors disarmed) and a v1.14 flight."""
     pytest.importorskip("pyulog")
-    from pathlib import Path
+    from conftest import real_log
 
-    folder = Path(__file__).parent / "data" / "ulog"
     for log in ("sample_appended_multiple.ulg", "sample_px4_events.ulg"):
-        assert cli.main(["inspect", str(folder / log)]) == 0, log
+        assert cli.main(["inspect", str(real_log("ulog", log))]) == 0, log
     out = capsys.readouterr().out
     assert "  stream vehicle_attitude: 306 samples" in out
     assert "no flight: position never valid (95 samples, none finite)" in out

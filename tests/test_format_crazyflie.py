@@ -1,16 +1,16 @@
 """Crazyflie micro-SD card logs: a flight written in the deck's format (``write_crazyflie``), in
 every common logging setup, comes back through ``formats.read`` and ``streams.to_flights`` as it was,
 to interpolation and quantisation tolerance; a log cut off at its end reads with a note; every
-damaged file is a one-line DataError naming the file. Real logs (``tests/data/crazyflie``) decode
-exactly as Bitcraze's own decoder reads them."""
+damaged file is a one-line DataError naming the file. Real logs (``tests/data/crazyflie/SOURCE.md``)
+decode exactly as Bitcraze's own decoder reads them."""
 
 import dataclasses
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import real_log
 from logflight import log_flight
 from write_crazyflie import BOOT_S, EXTRA, FIXED_FREQUENCY_ID, PWM_MAX, quatcompress, write_log
 from quadtcn import formats, streams
@@ -296,16 +296,14 @@ def test_quaternion_compression_round_trip():
     assert (Rotation.from_quat(back).inv() * Rotation.from_quat(quats)).magnitude().max() < 5e-3
 
 
-# ---------------------------------------------------------------- real logs (tests/data/crazyflie)
-
-DATA = Path(__file__).parent / "data" / "crazyflie"
+# ---------------------------------------------------------------- real logs (tests/data/crazyflie/SOURCE.md)
 
 
 @pytest.mark.parametrize("name", ["tinympc_log00", "bitcraze_log06"])
 def test_real_logs_decode_as_bitcrazes_decoder_reads_them(name):
     """Every event type, timestamp and value equal to cfusdlog.py's, stored beside the log."""
-    expected = np.load(DATA / f"{name}.expected.npz")
-    log = crazyflie.decode(DATA / name)
+    log = crazyflie.decode(real_log("crazyflie", name))
+    expected = np.load(real_log("crazyflie", f"{name}.expected.npz"))
     assert log.notes == () and log.version == 2
     events = {e.name: e for e in log.events if len(e.t)}
     assert {key.split("|")[0] for key in expected} == set(events)
@@ -317,7 +315,7 @@ def test_real_logs_decode_as_bitcrazes_decoder_reads_them(name):
 
 def test_real_hover_log_legacy_pitch_and_known_attitude():
     """tinympc_log00: stabilizer roll / pitch / yaw (deg, legacy pitch) at 250 Hz; no position, velocity or motors."""
-    found = formats.read(DATA / "tinympc_log00")
+    found = formats.read(real_log("crazyflie", "tinympc_log00"))
     assert sorted(found.channels) == ["attitude", "body_rate"]
     assert any("no motor outputs: none of motor.m1..m4" in note for note in found.notes)
     attitude, rates = found.channels["attitude"], found.channels["body_rate"]
@@ -335,7 +333,7 @@ def test_real_hover_log_legacy_pitch_and_known_attitude():
 
 def test_real_takeoff_log_takes_each_channel_from_its_event_type():
     """bitcraze_log06: position in fixedFrequency (250 Hz), gyro only in estGyroscope (1 kHz)."""
-    found = formats.read(DATA / "bitcraze_log06")
+    found = formats.read(real_log("crazyflie", "bitcraze_log06"))
     assert sorted(found.channels) == ["body_rate", "position"]
     position, rates = found.channels["position"], found.channels["body_rate"]
     assert position.name.startswith("fixedFrequency: ") and rates.name.startswith("estGyroscope: ")

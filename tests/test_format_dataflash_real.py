@@ -1,20 +1,17 @@
-"""ArduPilot DataFlash logs that real firmware wrote (tests/data/dataflash, SOURCE.md): they load
+"""ArduPilot DataFlash logs that real firmware wrote (tests/data/dataflash/SOURCE.md): they load
 with no flag, and known values read from them come back: a sample's attitude against the raw
 values, the motors' range, the flight's duration; the EKF's quaternion agrees with ATT."""
-
-from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import real_log
 from quadtcn import streams
 from quadtcn.formats import dataflash, lacks, read
 from quadtcn.formats.streammap import from_dict
 
 pytest.importorskip("pymavlink")
-
-REAL = Path(__file__).parent / "data" / "dataflash" / "test.BIN"
 
 
 def _map(**channels):
@@ -31,7 +28,7 @@ def _roll_pitch_yaw(stream, k: int = 0) -> np.ndarray:
 def test_real_log_cut_off_mid_record_loads_with_no_flag():
     """pymavlink's tests/test.BIN: ArduPlane V3.8.2 (EKF2 NKF1, IMU + IMU2), exactly 64 KiB, its last
     record cut off after 24 bytes. Known values from its first ATT and NKF1 messages."""
-    got = read(REAL)
+    got = read(real_log("dataflash", "test.BIN"))
     assert any("last message is cut off after 24 bytes" in n and "read the 65512 bytes" in n for n in got.notes)
     assert any("read NKF1 (EKF2) for XKF1" in n for n in got.notes)
     channels = got.channels
@@ -50,8 +47,9 @@ def test_real_log_cut_off_mid_record_loads_with_no_flag():
 def test_real_log_ekf_quaternion_agrees_with_att():
     """test.BIN's EKF2 quaternion (NKQ1, the board's) with its AHRS_TRIM_X 0.048 rad (2.8 deg) taken
     out says ATT's attitude to 0.05 deg at every NKQ1 sample (ATT logged within 0.3 ms of each)."""
-    att = read(REAL).channels["attitude"]
-    got = read(REAL, stream_map=_map(attitude="XKQ"))
+    path = real_log("dataflash", "test.BIN")
+    att = read(path).channels["attitude"]
+    got = read(path, stream_map=_map(attitude="XKQ"))
     nkq = got.channels["attitude"]
     assert nkq.name == "NKQ1 Q1 Q2 Q3 Q4" and any("AHRS_TRIM_X 0.04818" in n for n in got.notes)
     nearest = np.abs(att.t[:, None] - nkq.t[None, :]).argmin(axis=0)
@@ -60,19 +58,10 @@ def test_real_log_ekf_quaternion_agrees_with_att():
     assert np.degrees(angle).max() < 0.05
 
 
-def _real(name: str) -> Path:
-    """A log of SOURCE.md's second table: not committed (fetched material stays out of commits here),
-    so its test runs where a checkout holds it."""
-    path = REAL.parent / name
-    if not path.is_file():
-        pytest.skip(f"{path} is not in this checkout (tests/data/dataflash/SOURCE.md says where it comes from)")
-    return path
-
-
 def test_real_copter_4_6_bench_log():
     """ArduCopter V4.6.2 on a Pixhawk4 (QUAD/X), 0.4 s disarmed: the 4.x layout (XKF1, IMU, XKQ with
     instance columns), range from MOT_PWM_MIN / MAX, a cut-off last record; no flight, said by lacks."""
-    path = _real("backend_log_80k.bin")
+    path = real_log("dataflash", "backend_log_80k.bin")
     got = read(path)
     assert any("the last message is cut off after 2 bytes" in n for n in got.notes)
     assert [got.channels[c].name for c in streams.CHANNELS] == [
@@ -91,7 +80,7 @@ def test_real_copter_4_6_bench_log():
 def test_real_copter_3_3_flight_loads_with_no_flag():
     """ArduCopter V3.3-dev on a Pixhawk (PX4v2, QUAD), the first 2,000,000 bytes of a 242 s log:
     TimeMS, EKF1, RCOU Ch1..Ch4, range RC3_MIN / MAX, cut mid-record; one flight of 98.8 s."""
-    got = read(_real("log171_2MB.bin"))
+    got = read(real_log("dataflash", "log171_2MB.bin"))
     assert any("cut off after 14 bytes" in n and "read the 1999986 bytes" in n for n in got.notes)
     assert [got.channels[c].name for c in streams.CHANNELS] == [
         "ATT Roll Pitch Yaw", "EKF1 PN PE PD", "EKF1 VN VE VD", "IMU GyrX GyrY GyrZ", "RCOU Ch1 Ch2 Ch3 Ch4"]

@@ -6,10 +6,10 @@ import re
 import struct
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import real_log
 from logflight import log_flight
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -335,9 +335,7 @@ def test_output_range_from_the_values_and_parameters(tmp_path, parameters, pwm, 
     assert formats.read(path, stream_map=given).command_range == (900.0, 2100.0)
 
 
-# ---------------------------------------------------------------- real firmware logs (tests/data/ulog)
-
-DATA = Path(__file__).parent / "data" / "ulog"
+# ---------------------------------------------------------------- real firmware logs (tests/data/ulog/SOURCE.md)
 
 
 def euler_of(stream, k=0):
@@ -348,7 +346,7 @@ def euler_of(stream, k=0):
 def test_real_px4_v1_8_bench_log_loads_with_no_flag():
     """PX4FMU-v4pro before v1.10 (pyulog's sample_appended_multiple.ulg): rates from vehicle_attitude,
     two actuator_outputs instances, none moving (disarmed on the bench): instance 0, range from PWM_MIN/MAX."""
-    read = formats.read(DATA / "sample_appended_multiple.ulg")
+    read = formats.read(real_log("ulog", "sample_appended_multiple.ulg"))
     assert read.channels["body_rate"].name.startswith("vehicle_attitude rollspeed pitchspeed yawspeed")
     assert any("body_rate from vehicle_attitude" in n for n in read.notes)
     assert read.channels["commands"].name.startswith("actuator_outputs output[0..3]")
@@ -365,7 +363,7 @@ def test_real_px4_v1_8_bench_log_loads_with_no_flag():
 def test_real_px4_v1_14_flight_loads_with_no_flag():
     """A PX4 SITL quadrotor flight (pyulog's sample_px4_events.ulg): actuator_motors [0, 1]; the motors
     above idle for 21.38 s."""
-    read = formats.read(DATA / "sample_px4_events.ulg")
+    read = formats.read(real_log("ulog", "sample_px4_events.ulg"))
     assert read.channels["commands"].name.startswith("actuator_motors control[0..3]") and read.command_range == (0, 1)
     assert read.channels["body_rate"].name.startswith("vehicle_angular_velocity")
     np.testing.assert_allclose(np.nanmax(read.channels["commands"].values, axis=0),
