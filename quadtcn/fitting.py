@@ -20,6 +20,7 @@ from .flight import TARGET_DIM
 
 SCHEDULES = ("constant", "cosine", "warmup_cosine")
 LOSSES = ("l1", "l2", "wl2")
+SELECTIONS = ("best", "consistent")
 HORIZON_WEIGHTINGS = ("uniform", "linear")
 # The TrainConfig fields a recipe sets (quadtcn.recipes.Recipe has the same names).
 RECIPE_FIELDS = ("epochs", "batch_size", "learning_rate", "weight_decay", "schedule", "loss", "patience",
@@ -65,10 +66,16 @@ class TrainConfig:
     keep_checkpoints: int = 2  # how many recent checkpoints to keep on disk
     grad_clip: float | None = None  # clip each member's gradient to this global norm; None = off
     seed: int = 0  # data-order seed: epoch e uses windows.epoch_permutation(n, seed, e)
+    # Which variables a member keeps: "best", its best validation error (the start included);
+    # "consistent", the same, but the start (a hybrid's physics, a warm start) unless the best's
+    # gain over it, relative and per validation flight, is larger on average than twice its
+    # standard error over those flights. A gain of one lucky flight is not a gain.
+    select: str = "consistent"
 
     def __post_init__(self):
         _check_choice("schedule", self.schedule, SCHEDULES)
         _check_choice("loss", self.loss, LOSSES)
+        _check_choice("select", self.select, SELECTIONS)
         _check_choice("horizon_weighting", self.horizon_weighting, HORIZON_WEIGHTINGS)
         for name in ("epochs", "batch_size", "val_every", "checkpoint_every", "keep_checkpoints", "validations"):
             _check_positive_int(name, getattr(self, name))

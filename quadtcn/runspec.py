@@ -16,7 +16,7 @@ import dataclasses
 from typing import TYPE_CHECKING, NamedTuple
 
 from . import readers, recipes, sim, vehicles, windowing
-from .errors import DataError
+from .errors import ConfigError, DataError
 from .fitting import TrainConfig
 from .flight import Flight, check_same_rate
 
@@ -35,6 +35,17 @@ class SplitSpec:
     eval_stride: int = 10  # steps between validation and test window starts
     max_train_windows: int | None = None  # thinned evenly to at most this many (``windowing.subsample``)
     max_val_windows: int | None = None  # the test windows are never thinned
+    # With fewer than ``tails_below`` groups, the last ``tail_fraction`` of every training flight
+    # is held back for validation as well (flight "<name>:tail"): one validation flight cannot tell
+    # a model's real gain from luck, a validation window from every training flight can
+    # (``TrainConfig.select``). 0 turns it off.
+    tails_below: int = 10
+    tail_fraction: float = 0.2
+
+    def __post_init__(self):
+        if not 0.0 <= self.tail_fraction < 1.0 or self.tails_below < 0:
+            raise ConfigError(f"SplitSpec: tail_fraction must be in [0, 1) and tails_below >= 0, got "
+                              f"{self.tail_fraction}, {self.tails_below}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -122,9 +133,8 @@ def prepare(spec: RunSpec) -> Prepared:
     dataset = load_dataset(spec.data, sim_config=spec.sim or sim.SimConfig(seed=spec.split.seed),
                            skip_bad=spec.skip_bad, read=spec.read)
     prepared = split_windows(dataset, window_spec(spec.past, spec.future, dataset.dt), spec.split)
-    identified = identify_vehicle(dataset, prepared.split, given) if spec.identify else None
-    return prepared._replace(dataset=dataset, vehicle=given, identified=identified,
-                             notes=(*dataset.notes, *prepared.notes))
+    identified = identify_vehicle(prepared.dataset, prepared.split, given) if spec.identify else None
+    return prepared._replace(vehicle=given, identified=identified, notes=(*dataset.notes, *prepared.notes))
 
 
 def load_dataset(path: str | None, *, sim_config: sim.SimConfig | None = None, skip_bad: bool = False,
@@ -161,6 +171,13 @@ def split_windows(dataset: Dataset, window: windowing.WindowSpec, split: SplitSp
         groups = windowing.group_flights(names, dataset.origin, split.split_by)
     groups = {n: groups.get(n, n) for n in names}
     parts = _split(names, groups, split, window, dataset.source, notes)
+    if len(set(groups.values())) < split.tails_below:
+        flights, parts = hold_back_tails(flights, parts, split.tail_fraction, window)
+        groups = {**groups, **{n: groups[n.rsplit(TAIL, 1)[0]] for n in parts.val if n.endswith(TAIL)}}
+        dataset = dataset._replace(flights=flights)
+        held = sum(n.endswith(TAIL) for n in parts.val)
+        notes = (*notes, f"validation: the last {split.tail_fraction:.0%} of {held} of the {len(parts.train)} training "
+                         f"flights held back as well (fewer than {split.tails_below} groups)")
     by_name = {f.name: f for f in flights}
 
     def cut(names_, stride, source=by_name, most=None):
@@ -172,7 +189,35 @@ def split_windows(dataset: Dataset, window: windowing.WindowSpec, split: SplitSp
         truth_test = cut(parts.test, split.eval_stride, {f.name: f for f in dataset.truth})
     return Prepared(window, parts, cut(parts.train, split.train_stride, most=split.max_train_windows),
                     cut(parts.val, split.eval_stride, most=split.max_val_windows), cut(parts.test, split.eval_stride),
-                    truth_test, windowing.fit_normalization([by_name[n] for n in parts.train]), groups, notes)
+                    truth_test, windowing.fit_normalization([by_name[n] for n in parts.train]), groups, notes,
+                    dataset=dataset)
+
+
+TAIL = ":tail"
+
+
+def hold_back_tails(flights: list[Flight], parts: windowing.Split, fraction: float,
+                    window: windowing.WindowSpec) -> tuple[list[Flight], windowing.Split]:
+    """(flights, split) with the last ``fraction`` of every training flight cut off as a validation
+    flight named "<name>:tail"; a flight whose head or tail would be shorter than one window stays
+    whole. The head keeps the flight's name, so identification and normalisation see only heads."""
+    out, tails = [], []
+    for f in flights:
+        n_tail = int(round(fraction * len(f)))
+        if f.name not in parts.train or min(n_tail, len(f) - n_tail) < window.window_steps:
+            out.append(f)
+            continue
+        head, tail = (_rows(f, slice(None, -n_tail), f.name), _rows(f, slice(-n_tail, None), f.name + TAIL))
+        out.append(head)
+        tails.append(tail)
+    split = dataclasses.replace(parts, val=parts.val + tuple(t.name for t in tails))
+    return out + tails, split
+
+
+def _rows(flight: Flight, rows: slice, name: str) -> Flight:
+    """The samples ``rows`` of ``flight`` as a flight called ``name``."""
+    arrays = {k: getattr(flight, k)[rows] for k in ("t", "euler", "pos", "body_rate", "vel", "u")}
+    return dataclasses.replace(flight, name=name, **arrays)
 
 
 def _split(names, groups, split: SplitSpec, window, source: str, notes) -> windowing.Split:

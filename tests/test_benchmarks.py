@@ -126,14 +126,16 @@ def test_step_cost_json(tmp_path, capsys):
     path = tmp_path / "cost.json"
     # one model, the flag's: End2End-TCN's train step is timed by test_train_rate_json
     step_cost.main(["--models", "motor_hybrid", "--steps", "1", "--batch", "2", "--size", "tiny",
-                    "--hybrid-train-mode", "multi_step", "--json", str(path), *TINY_WINDOW])
+                    "--hybrid-train-mode", "segments,multi_step", "--json", str(path), *TINY_WINDOW])
     out = read(path)
     assert out["size"] == "tiny"
-    assert [r["model"] for r in out["rows"]] == ["motor_hybrid"]
+    assert [(r["model"], r["mode"]) for r in out["rows"]] == [("motor_hybrid", "segments"), ("motor_hybrid", "multi_step")]
     assert all(positive(r["step_s"]) and r["ratio"] == pytest.approx(r["step_s"] / r["recipe_step_s"])
                for r in out["rows"])
-    assert out["hybrid_train_mode"] == "multi_step" and "steps_within" not in out  # a subset: no budget
-    assert "motor_hybrid" in capsys.readouterr().out
+    assert out["hybrid_train_modes"] == ["segments", "multi_step"] and "steps_within" not in out  # a subset: no budget
+    assert "hybrids segments, multi_step" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        step_cost.main(["--models", "motor_hybrid", "--hybrid-train-mode", "both"])
 
 
 def test_timing_helpers():

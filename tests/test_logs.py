@@ -208,7 +208,9 @@ def test_prepare_groups_from_a_folder(tmp_path):
             table = np.delete(table, [120], axis=0)
         write_log(tmp_path / f"{name}.csv", table)
     dataset = runspec.load_dataset(str(tmp_path))
-    data = runspec.split_windows(dataset, windowing.WindowSpec(16, 16), runspec.SplitSpec(seed=1, split_by="_rep[0-9]+"))
+    # tails_below=0: whole groups only (held-back tails would put the training groups in val too)
+    data = runspec.split_windows(dataset, windowing.WindowSpec(16, 16),
+                                 runspec.SplitSpec(seed=1, split_by="_rep[0-9]+", tails_below=0))
     assert data.groups["c_rep2_seg1"] == data.groups["c_rep2_seg2"] == "c"
     parts = [{data.groups[n] for n in getattr(data.split, p)} for p in ("train", "val", "test")]
     assert sorted(map(len, parts)) == [1, 1, 1] and len(set.union(*parts)) == 3

@@ -189,22 +189,44 @@ def nominal_prediction(batch, solver):
     return jax.jit(model.predict)(model.init(jax.random.PRNGKey(0), batch), batch)
 
 
+def perturbed(variables):
+    """``variables`` with every head moved off zero, so the learned components matter."""
+    return {**variables, "params": jax.tree_util.tree_map(
+        lambda a: (np.asarray(a) + 0.05 * np.sin(np.arange(a.size).reshape(a.shape))).astype(a.dtype),
+        variables["params"])}  # in numpy: an eager jnp op per leaf shape would compile a program each
+
+
 def test_hybrid_teacher_forcing_agrees_with_rollout_first_step(batch):
-    fns = hybrid.hybrid_functions("combined", tiny("combined_hybrid"))
+    fns = hybrid.hybrid_functions("combined", tiny("combined_hybrid", train_mode="single_step"))
     teacher, rollout = jax.jit(fns["teacher"]), jax.jit(fns["rollout"])
     variables = fns["init"](jax.random.PRNGKey(0), batch)
     nominal = nominal_prediction(batch, "euler")
     # untrained (zero heads): exactly the nominal physics model
     np.testing.assert_allclose(rollout(variables, batch)[0], nominal, rtol=1e-5, atol=1e-6)
-    # perturb the heads so both learned components matter
-    variables = {**variables, "params": jax.tree_util.tree_map(
-        lambda a: (np.asarray(a) + 0.05 * np.sin(np.arange(a.size).reshape(a.shape))).astype(a.dtype),
-        variables["params"])}  # in numpy: an eager jnp op per leaf shape would compile a program each
+    variables = perturbed(variables)
     one_step, _ = teacher(variables, batch)
     free, _ = rollout(variables, batch)
     np.testing.assert_allclose(one_step[:, 0], free[:, 0], rtol=1e-4, atol=1e-5)
     assert not np.allclose(one_step[:, 1:], free[:, 1:])  # later steps: predicted vs true states
     assert not np.allclose(free, nominal, atol=1e-5)
+
+
+def test_segments_integrate_each_segment_from_its_true_start(batch):
+    config = tiny("combined_hybrid")
+    future = batch["targets"].shape[1]
+    mode = lambda m, k=10: hybrid.hybrid_functions("combined", dataclasses.replace(config, train_mode=m, segment_steps=k))  # noqa: E731
+    variables = mode("segments")["init"](jax.random.PRNGKey(0), batch)
+    # untrained, one segment over the whole future: the nominal physics rolled out from t0
+    whole, _ = jax.jit(mode("segments", future)["teacher"])(variables, batch)
+    np.testing.assert_allclose(whole, nominal_prediction(batch, "euler"), rtol=1e-5, atol=1e-6)
+    variables = perturbed(variables)
+    one_step, _ = jax.jit(mode("single_step")["teacher"])(variables, batch)
+    threes, _ = jax.jit(mode("segments", 3)["teacher"])(variables, batch)
+    np.testing.assert_allclose(threes[:, ::3], one_step[:, ::3], rtol=1e-5, atol=1e-6)  # each segment's first step
+    later = np.setdiff1d(np.arange(future), np.arange(0, future, 3))
+    assert not np.allclose(threes[:, later], one_step[:, later])
+    with pytest.raises(ConfigError, match="segment_steps"):
+        hybrid.HybridConfig(segment_steps=0)
 
 
 @pytest.mark.parametrize("name", ["end2end_tcn", "motor_hybrid"])
@@ -385,7 +407,8 @@ def test_configs_saved_flat_by_earlier_versions_read_as_composed():
     motor = {"target_params": 3270, "blocks": 2, "widths": [], **trunk, "train_mode": "single_step",
              "physics": prior, "frame": "world"}
     read = config_from_dict("motor_hybrid", motor, complete=True)
-    assert read == with_dt(default_config("motor_hybrid", "tiny"), 0.02)  # configs of the same networks are equal
+    # configs of the same networks are equal; no segment_steps before the "segments" mode
+    assert read == dataclasses.replace(with_dt(default_config("motor_hybrid", "tiny"), 0.02), train_mode="single_step")
     explicit = config_from_dict("motor_hybrid", {**motor, "widths": [3, 5]}, complete=True)
     assert hybrid.component_widths(explicit, "motor", "motor") == (3, 5)
     flat = {k: prior[k] for k in ("vehicle", "dt_s", "solver", "substeps")}

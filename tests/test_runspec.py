@@ -98,3 +98,24 @@ def test_score_takes_one_predictor_or_its_members_alike():
     scale = np.asarray(calibrated.entry["spread_scale"])
     np.testing.assert_allclose(calibrated.std, three.std * scale[None], rtol=1e-6)
     assert "raw_coverage_2sigma" in calibrated.entry
+
+
+def test_few_flights_hold_back_every_training_flights_tail_for_validation(csv_dir):
+    spec = RunSpec(data=csv_dir, past=8, future=6, split=SplitSpec(seed=1, eval_stride=5), identify=False)
+    prepared = prepare(spec)
+    flights = {f.name: f for f in prepared.dataset.flights}
+    tails = [n for n in prepared.split.val if n.endswith(":tail")]
+    assert sorted(t.removesuffix(":tail") for t in tails) == sorted(prepared.split.train)
+    for name in prepared.split.train:  # 300 samples each: the last 20 % held back
+        head, tail = flights[name], flights[name + ":tail"]
+        assert (len(head), len(tail)) == (240, 60) and tail.t[0] > head.t[-1]
+    # the training windows and the normalisation see the heads only
+    assert prepared.train.offsets[-1] == 240 * len(prepared.split.train)
+    expected = windowing.fit_normalization([flights[n] for n in prepared.split.train])
+    assert all(np.array_equal(prepared.norm[k], v) for k, v in expected.items())
+    assert set(prepared.val.names) == set(prepared.split.val) and any("held back" in n for n in prepared.notes)
+    whole = prepare(dataclasses.replace(spec, split=SplitSpec(seed=1, eval_stride=5, tails_below=0)))
+    assert whole.split.train == prepared.split.train and not any(n.endswith(":tail") for n in whole.split.val)
+    assert whole.train.offsets[-1] == 300 * len(whole.split.train)
+    with pytest.raises(quadtcn.errors.ConfigError, match="tail_fraction"):
+        SplitSpec(tail_fraction=1.0)

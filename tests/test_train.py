@@ -14,7 +14,7 @@ from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpoin
 
 from conftest import build_flight, production_settings
 from quadtcn import ensemble, io, recipes, train, windowing
-from quadtcn.train import loop
+from quadtcn.train import checkpoint, loop, selection
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
 from quadtcn.models import default_config, end2end, with_tcn
 from quadtcn.tcn import TCNConfig
@@ -543,3 +543,33 @@ def test_a_checkpoint_from_before_a_renamed_option_still_resumes(tmp_path):
     checkpoint._check_identity(dict(now, config=flat), now, 1, mgr)
     with pytest.raises(ConfigError, match="different config"):
         checkpoint._check_identity(dict(now, config=dict(flat, blocks=3)), now, 1, mgr)
+
+
+def test_consistent_gain_asks_for_a_gain_over_the_flights_not_on_one():
+    start = np.ones(5)
+    assert selection.consistent_gain(start, np.full(5, 0.5))[0]
+    assert not selection.consistent_gain(start, np.array([0.2, 1.1, 1.05, 0.95, 1.1]))[0]  # one lucky flight
+    assert selection.consistent_gain(np.ones(1), np.array([0.9]))[0]  # one flight: no spread, any gain
+    assert not selection.consistent_gain(np.ones(1), np.array([1.1]))[0]
+
+
+def test_a_member_whose_gain_is_one_flights_keeps_its_start():
+    """keep_start_unless_consistent on programs whose per-flight error is a parameter: member 0
+    gains on every validation flight and keeps its best, member 1 gains on one and reverts."""
+    val = make_data(n_val=(40, 40, 40)).val
+
+    class Steps:  # the loop's eval and load: the error of flight g is params["w"][k, g] per window
+        load = staticmethod(lambda rows, n: rows(slice(None)))
+
+        @staticmethod
+        def eval(variables, batch, mask):
+            return variables["params"]["w"] * jnp.sum(mask, axis=0)
+
+    start = {"params": {"w": jnp.ones((2, 3))}, "batch_stats": {}, "consts": {}}
+    best = jnp.array([[0.5, 0.6, 0.5], [0.1, 1.2, 1.2]])
+    state = {"best": {"params": {"w": best}, "batch_stats": {}}, "consts": {}}
+    run = checkpoint.Run.fresh(2)._replace(best_epoch=[3, 3])
+    config = train.TrainConfig(batch_size=16)
+    state, run, notes = selection.keep_start_unless_consistent(state, run, start, val, Steps, config, None)
+    np.testing.assert_array_equal(state["best"]["params"]["w"], np.array([[0.5, 0.6, 0.5], [1, 1, 1]], np.float32))
+    assert run.best_epoch == [3, 0] and len(notes) == 1 and notes[0].startswith("member 1: kept its start")

@@ -28,8 +28,11 @@ def main(argv=None) -> int:
     p = common.parser("table1_comparison", __doc__)
     p.add_argument("--models", help=f"comma-separated subset of: {', '.join(MODELS)} (default all)")
     p.add_argument("--hybrid-train-mode", choices=hybrid.TRAIN_MODES, default=hybrid.HybridConfig.train_mode,
-                   help="how the TCN hybrids train: teacher-forced one step at a time (single_step, the paper's) "
-                        f"or through the free rollout (multi_step); default {hybrid.HybridConfig.train_mode}")
+                   help="how the TCN hybrids train: teacher-forced one step at a time (single_step, the paper's), "
+                        "in segments of --hybrid-segment-steps from true states (segments), or through the free "
+                        f"rollout (multi_step); default {hybrid.HybridConfig.train_mode}")
+    p.add_argument("--hybrid-segment-steps", type=int, default=hybrid.HybridConfig.segment_steps,
+                   help=f"steps per segment of --hybrid-train-mode segments (default {hybrid.HybridConfig.segment_steps})")
     p.add_argument("--hybrid-frame", choices=("world", "heading"), default="world",
                    help="what the networks inside the TCN hybrids and LSTM-Hybrid see: world-frame states (the papers', "
                         "the default) or the heading frame of the window's last state (End2End-TCN's default)")
@@ -43,7 +46,8 @@ def main(argv=None) -> int:
             continue
         config, train_config = configs.for_model(name, setup)
         if hasattr(config, "train_mode"):
-            config = dataclasses.replace(config, train_mode=args.hybrid_train_mode)
+            config = dataclasses.replace(config, train_mode=args.hybrid_train_mode,
+                                         segment_steps=args.hybrid_segment_steps)
         if hasattr(config, "frame") and name != "end2end_tcn":
             config = dataclasses.replace(config, frame=args.hybrid_frame)
         outcome = run_model(setup, name, config, train_config)

@@ -28,7 +28,7 @@ from .base import Model
 
 IN_DIM = 16
 KINDS = ("motor", "accel_error", "combined")
-TRAIN_MODES = ("single_step", "multi_step")
+TRAIN_MODES = ("single_step", "segments", "multi_step")
 COMPONENT_OUT = {"motor": 4, "accel_error": 6}
 
 
@@ -43,8 +43,18 @@ class HybridConfig:
     # ``tcn.widths`` as given. Default: the budget and 8 blocks of the Table II End2End-TCN.
     tcn: tcn.TCNConfig = tcn.TCNConfig(widths=(1,) * 8)
     target_params: int = 1_166_794
-    # "single_step": teacher forcing from true states (parallel); "multi_step": through the free rollout.
-    train_mode: str = "single_step"
+    # How training predicts the F future steps (evaluation always rolls out freely from t0):
+    #   "single_step": teacher forcing, one physics step from every TRUE state (the paper's way);
+    #   "segments": the F steps cut into segments of ``segment_steps``, each integrated from its
+    #       TRUE start state with the components' outputs of the teacher-forced pass: multiple
+    #       shooting without continuity terms (KNODE's sample-and-grow, Rao et al.'s 10-step
+    #       unroll). One step's error is mostly recording noise; over K steps a model error grows
+    #       K-fold while the noise does not, at one parallel TCN pass and K batched physics steps;
+    #   "multi_step": backpropagation through the free rollout (the TCN sequential, F steps).
+    train_mode: str = "segments"
+    # Steps per segment of "segments" (1 is "single_step"; F integrates the whole future from t0
+    # with the teacher-forced components).
+    segment_steps: int = 10
     # The rigid body the components correct, its integration and the scale of their outputs:
     # motor's thrust_scale_hover, accel_error's angular_accel_scale and linear_accel_scale.
     physics: common.PhysicsPrior = common.PhysicsPrior()
@@ -58,6 +68,8 @@ class HybridConfig:
         common.check_choice(self.train_mode, TRAIN_MODES, "HybridConfig.train_mode")
         common.check_type(self.tcn, tcn.TCNConfig, "HybridConfig.tcn")
         common.check_type(self.physics, common.PhysicsPrior, "HybridConfig.physics")
+        if self.segment_steps < 1:
+            raise ConfigError(f"HybridConfig.segment_steps: must be >= 1, got {self.segment_steps}")
         if self.target_params < 0:
             raise ConfigError(f"HybridConfig.target_params: must be >= 0 (0: tcn.widths as given), got {self.target_params}")
         if self.target_params:  # the widths are derived: only their count is the config's
@@ -66,8 +78,11 @@ class HybridConfig:
     @classmethod
     def upgrade(cls, data: dict) -> dict:
         """A saved config as this version reads it: the TCN's fields, once kept flat here, nested in
-        ``tcn``; explicit ``widths`` (``target_params`` then unused) or ``blocks`` of derived width."""
+        ``tcn``; explicit ``widths`` (``target_params`` then unused) or ``blocks`` of derived width;
+        no ``segment_steps`` before the "segments" mode (unused by the modes those versions had)."""
         data = dict(data)
+        if "train_mode" in data:
+            data.setdefault("segment_steps", cls.segment_steps)
         blocks, widths = data.pop("blocks", None), data.get("widths")
         if widths:
             data["target_params"] = 0
@@ -139,6 +154,26 @@ def actuation(outputs: dict, physics_params: dict, thrusts, prior: common.Physic
     return thrusts, accel
 
 
+def segment_steps(physics_params: dict, states, thrusts, accel, prior: common.PhysicsPrior, k: int) -> jax.Array:
+    """[B, F, 12] states reached by integrating segments of ``k`` steps, each from the true state
+    at its start: states [B, F, 12] (true x_j), thrusts [B, F, 4] and accel [B, F, 6] or None drive
+    j -> j+1. Row j is k steps or fewer from its segment's start (k = 1: all from true states)."""
+    if k == 1:
+        return batched_step(physics_params, states, thrusts, accel, prior)
+    b, f = states.shape[:2]
+    n = -(-f // k)  # segments; the last one is padded with its edge values and cut off again
+    pad = lambda a: None if a is None else jnp.pad(a, ((0, 0), (0, n * k - f), (0, 0)), mode="edge")  # noqa: E731
+    cut = lambda a: None if a is None else jnp.swapaxes(pad(a).reshape(b, n, k, -1), 0, 2)  # [k, n, B, .]  # noqa: E731
+
+    def one(state, drive):
+        nxt = batched_step(physics_params, state, drive[0], drive[1], prior)
+        return nxt, nxt
+
+    starts = jnp.swapaxes(pad(states)[:, ::k], 0, 1)  # [n, B, 12]: the true state where each segment starts
+    _, reached = jax.lax.scan(one, starts, (cut(thrusts), cut(accel)))  # [k, n, B, 12]
+    return jnp.swapaxes(reached, 0, 2).reshape(b, n * k, 12)[:, :f]
+
+
 def hybrid_functions(kind: str, config: HybridConfig) -> dict:
     """init, teacher-forced and free-rollout functions of one hybrid (make_model wraps them)."""
     nets = networks(config, kind)
@@ -155,7 +190,8 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
                                      {"norm": norm, "physics": physics.vehicle_params(prior.vehicle)})
 
     def teacher(variables, batch, *, train=False, rng=None):
-        """One-step predictions from the TRUE states: [B, F, 6] SI, new batch stats."""
+        """Predictions from the TRUE states, one step or ``segment_steps`` (train_mode "segments")
+        from each: [B, F, 6] SI, new batch stats."""
         common.require_keys(batch, ("past_states", "past_commands", "future_commands", "future_states"), kind)
         norm, phys = variables["consts"]["norm"], variables["consts"]["physics"]
         states, commands = common.teacher_sequence(batch)
@@ -168,7 +204,8 @@ def hybrid_functions(kind: str, config: HybridConfig) -> dict:
             out, new_stats[name] = net.apply(sub(variables, name), x, train=train, rng=rngs.get(name))
             outputs[name] = out[:, start:]
         thrusts, accel = actuation(outputs, phys, base_thrusts(phys, batch, prior, True)[:, start:], prior)
-        nxt = batched_step(phys, states[:, start:], thrusts, to_world(accel), prior)
+        steps = config.segment_steps if config.train_mode == "segments" else 1
+        nxt = segment_steps(phys, states[:, start:], thrusts, to_world(accel), prior, steps)
         return common.state_targets(nxt), new_stats
 
     def rollout(variables, batch, *, train=False, rng=None):
@@ -210,7 +247,7 @@ def make_model(kind: str, config: HybridConfig | None = None) -> Model:
     fns = hybrid_functions(kind, config)
 
     def apply(variables, batch, *, train=False, rng=None):
-        if train and config.train_mode == "single_step":
+        if train and config.train_mode != "multi_step":
             return fns["teacher"](variables, batch, train=True, rng=rng)
         pred, new_stats = fns["rollout"](variables, batch, train=train, rng=rng)
         return pred, (new_stats if train else variables["batch_stats"])

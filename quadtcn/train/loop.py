@@ -31,7 +31,7 @@ from .. import windowing
 from ..errors import ConfigError, DataError, DivergenceError
 from ..fitting import FitData, FitResult, TrainConfig
 from ..models.base import Model, Variables
-from . import checkpoint
+from . import checkpoint, selection
 from .step import check_seeds, compiled, init_members, initial_state, keep_best, loss_weights, resolve_model, \
     state_shardings
 
@@ -127,17 +127,21 @@ def fit(
                                       "pass resume=True or use a new out_dir")
                 state, run, notes = checkpoint.restore(mgr, state, ident)
             checkpoint.write_run_file(out, dict(ident, norm=norm, window=common["window"]))
+        target_std = layout.to_device(norm["target_std"])
+        weights = layout.to_device(loss_weights(train_config, example["targets"].shape[1]))
+        steps = _Steps(lambda state, batch: programs.train_step(state, batch, target_std, weights),
+                       lambda variables, batch, mask: programs.eval_step(variables, batch, mask, target_std, weights),
+                       layout.load, layout.fix)
         if not run.done:
-            target_std = layout.to_device(norm["target_std"])
-            weights = layout.to_device(loss_weights(train_config, example["targets"].shape[1]))
-            steps = _Steps(lambda state, batch: programs.train_step(state, batch, target_std, weights),
-                           lambda variables, batch, mask: programs.eval_step(variables, batch, mask, target_std, weights),
-                           layout.load, layout.fix)
             if val is not None and run.initial_val is None and not run.history and run.step_in_epoch == 0:
                 state, run = _score_start(state, run, val, steps, train_config)
             state, run = _loop(state, run, data.train, val, steps, train_config, steps_per_epoch,
                                _Saver(mgr, ident, stack.enter_context(checkpoint.deferred_interrupts())),
                                progress, callback)
+    if val is not None and train_config.select == "consistent":
+        state, run, kept = selection.keep_start_unless_consistent(state, run, variables, val, steps, train_config,
+                                                                  placement)
+        notes = (*notes, *kept)
     return _result(state, run, val is not None, placement, notes, common)
 
 
@@ -294,7 +298,7 @@ def _score_start(state, run: checkpoint.Run, val, steps: _Steps, train_config: T
     """Validate the initial variables and make them every member's best so far: a model that starts
     as a good prior (a hybrid is its physics) keeps it unless training beats it on validation."""
     current = {"params": state["params"], "batch_stats": state["batch_stats"], "consts": state["consts"]}
-    val_loss = _validate(steps, current, val, train_config.eval_batch_size or train_config.batch_size)
+    val_loss = selection.validate(steps, current, val, train_config.eval_batch_size or train_config.batch_size)
     scored = np.where(np.isfinite(val_loss), val_loss, np.inf)  # a start that diverges is never kept
     state = dict(state, best_val=jnp.asarray(scored, jnp.float32))
     state = steps.fix(state) if steps.fix is not None else state
@@ -311,7 +315,7 @@ def _end_epoch(state, run: checkpoint.Run, val, steps: _Steps, train_config: Tra
     best_epoch, last_improved = list(run.best_epoch), list(run.last_improved)
     if val is not None and (epoch % train_config.val_every == 0 or last):
         current = {"params": state["params"], "batch_stats": state["batch_stats"], "consts": state["consts"]}
-        val_loss = _validate(steps, current, val, train_config.eval_batch_size or train_config.batch_size)
+        val_loss = selection.validate(steps, current, val, train_config.eval_batch_size or train_config.batch_size)
         bad = np.flatnonzero(~np.isfinite(val_loss))
         if bad.size:
             raise DivergenceError(f"validation loss is {val_loss[bad[0]]} after epoch {epoch} for member {int(bad[0])}")
@@ -337,20 +341,6 @@ def _end_epoch(state, run: checkpoint.Run, val, steps: _Steps, train_config: Tra
         epoch=epoch, step_in_epoch=0, epoch_loss_sum=[0.0] * len(train_members), history=run.history + [entry],
         best_epoch=best_epoch, last_improved=last_improved, done=last or stop, stopped_early=stop and not last,
     )
-
-
-def _validate(steps: _Steps, variables, val: windowing.Windows, batch_size: int) -> np.ndarray:
-    """[K] mean loss over all validation windows (last batch padded and masked: one compile)."""
-    n, total = len(val), None
-    for begin in range(0, n, batch_size):
-        idx = np.arange(begin, min(begin + batch_size, n))
-        mask = np.zeros(batch_size, np.float32)
-        mask[: len(idx)] = 1.0
-        idx = np.concatenate([idx, np.full(batch_size - len(idx), idx[0])])
-        batch, batch_mask = steps.load(lambda rows: (windowing.gather(val, idx[rows]), mask[rows]), batch_size)
-        part = np.asarray(steps.eval(variables, batch, batch_mask), np.float64)
-        total = part if total is None else total + part
-    return total / n
 
 
 # ----------------------------------------------------------------------------- progress

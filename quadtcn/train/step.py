@@ -121,10 +121,11 @@ def train_step(model: Model, tx: optax.GradientTransformation, loss: str = "l1",
 
 
 def eval_step(model: Model, *, placement: distributed.Placement | None = None) -> Callable:
-    """jit(vmap(member error)): (variables, batch, mask [B], target_std [6], weights [F, 6]) -> [K].
+    """jit(vmap(member error)): (variables, batch, mask [B, G], target_std [6], weights [F, 6]) -> [K, G].
 
-    Each member's validation error summed over the windows whose mask is 1 (a padded last batch
-    masks its padding); divide by the number of windows for the mean. The error is
+    Each member's validation error summed, for each of G groups of windows (the validation
+    flights), over the windows whose mask in that group's column is 1 (a padded last batch masks
+    its padding); divide by a group's number of windows for its mean. The error is
     ``VALIDATION_LOSS`` of the model's free F-step prediction (``train=False``: a hybrid rolls out
     even when it trains teacher-forced), whatever the training loss: the tables' multi-step MSE,
     each output scaled by its training std. ``weights`` is accepted for the step's signature.
@@ -132,7 +133,7 @@ def eval_step(model: Model, *, placement: distributed.Placement | None = None) -
 
     def member_loss(variables, batch, mask, target_std, weights):
         pred = model.apply(variables, batch, train=False)[0]
-        return jnp.sum(per_window_loss(pred, batch["targets"], target_std, VALIDATION_LOSS, weights) * mask)
+        return per_window_loss(pred, batch["targets"], target_std, VALIDATION_LOSS, weights) @ mask
 
     vmapped = jax.vmap(member_loss, in_axes=(0, None, None, None, None))
     if placement is None:
