@@ -8,9 +8,10 @@ Each learned component is a causal TCN reading, at position j, ``[norm state_j, 
 The rigid body, its integration and the output scales are ``HybridConfig.physics`` (a
 ``common.PhysicsPrior``, shared with LSTM-Hybrid). ``physics.step`` integrates one sample interval. Prediction rolls forward freely with
 ``lax.scan``: the TCN cache is warmed on the past window and every step evaluates ONE position
-(``quadtcn.tcn.TCN.step``) on the predicted state. Training either teacher-forces (one causal
-pass over the true sequence, one physics step per position from the TRUE state, all in
-parallel; the paper's way) or backpropagates through the free rollout. The heads start at zero,
+(``quadtcn.tcn.TCN.step``) on the predicted state. Training runs one causal pass over the true
+sequence and integrates from TRUE states: one step from each (the paper's teacher forcing) or
+segments of ``segment_steps`` (the default), or it backpropagates through the free rollout
+(``HybridConfig.train_mode``). The heads start at zero,
 so an untrained hybrid predicts exactly like the nominal physics model.
 """
 
