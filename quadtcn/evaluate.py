@@ -47,16 +47,24 @@ class Scored(NamedTuple):
     target: np.ndarray  # [N, F, 6]
 
 
-def score(predict: PredictFn, windows: Windows, *, val: Windows | None = None, batch_size: int = 512,
-          progress: bool = False) -> Scored:
+def calibrate_spread(predict_members: PredictFn, val: Windows, *, batch_size: int = 512) -> np.ndarray:
+    """[F, 6] scale of an ensemble's spread fitted on the validation windows ``val``
+    (``metrics.fit_spread_scale``); ``predict_members`` maps a batch to [B, K, F, 6], K >= 2."""
+    preds, target, _ = predict_windows(predict_members, val, batch_size=batch_size)
+    return metrics.fit_spread_scale(preds.mean(axis=1), preds.std(axis=1), target)
+
+
+def score(predict: PredictFn, windows: Windows, *, val: Windows | None = None, spread_scale=None,
+          batch_size: int = 512, progress: bool = False) -> Scored:
     """The errors of ``predict`` on ``windows``: the one evaluation path of every model, trained,
     untrained or loaded.
 
     ``predict`` maps a batch to [B, F, 6], or to [B, K, F, 6] for K ensemble members
     (``ensemble.member_predictions``, ``Predictor.predict_members``). With several members the entry
-    also scores each member alone (``member_errors``) and the members' spread; with ``val`` the
-    spread is first scaled to fit the validation windows (``metrics.fit_spread_scale``), the raw
-    spread's coverage and NLL kept as "raw_...". ``progress``: a bar on a terminal.
+    also scores each member alone (``member_errors``) and the members' spread; the spread is first
+    scaled by ``spread_scale`` ([F, 6], a saved ensemble's calibration) or, with ``val``, by the
+    scale fitted there (``calibrate_spread``), the raw spread's coverage and NLL kept as "raw_...".
+    ``progress``: a bar on a terminal.
     """
     bar = _bar("predict") if progress else None
     preds, target, _ = predict_windows(predict, windows, batch_size=batch_size, progress=bar)
@@ -65,9 +73,10 @@ def score(predict: PredictFn, windows: Windows, *, val: Windows | None = None, b
         return Scored(summarize(pred, target), pred, None, target)
     pred, std = preds.mean(axis=1), preds.std(axis=1)
     entry = member_errors(preds, target)
-    if val is not None:
-        val_preds, val_target, _ = predict_windows(predict, val, batch_size=batch_size)
-        scale = metrics.fit_spread_scale(val_preds.mean(axis=1), val_preds.std(axis=1), val_target)
+    if val is not None and spread_scale is None:
+        spread_scale = calibrate_spread(predict, val, batch_size=batch_size)
+    if spread_scale is not None:
+        scale = np.asarray(spread_scale, np.float64)
         entry.update({f"raw_{k}": v for k, v in summarize(pred, target, std).items() if k in ("coverage_2sigma", "nll")})
         entry["spread_scale"] = scale.tolist()
         std = std * scale[None]

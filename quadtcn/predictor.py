@@ -64,7 +64,8 @@ class Predictor:
     """A loaded model: the built Model, its stacked variables and the saved metadata.
 
     predict(batch) -> ensemble mean [B, F, 6]; predict_with_spread(batch) -> (mean, std), both SI
-    (body_rate rad/s, vel m/s), jit-compiled once per Predictor.
+    (body_rate rad/s, vel m/s; the spread calibrated on validation when saved so), jit-compiled
+    once per Predictor.
     """
 
     def __init__(self, model: Model, variables: Variables, metadata: dict[str, Any]):
@@ -100,10 +101,18 @@ class Predictor:
         """[B, F, 6] ensemble-mean prediction."""
         return self.predict_with_spread(batch)[0]
 
+    @property
+    def spread_scale(self) -> np.ndarray | None:
+        """[F, 6] scale of the members' spread fitted on the validation windows when the ensemble
+        was saved (``evaluate.calibrate_spread``); None for one member or a model saved without it."""
+        scale = (self.metadata.get("extra") or {}).get("spread_scale")
+        return None if scale is None else np.asarray(scale, np.float32)
+
     def predict_with_spread(self, batch: Batch) -> tuple[jax.Array, jax.Array]:
-        """([B, F, 6] mean, [B, F, 6] std over members, ddof 0)."""
+        """([B, F, 6] mean, [B, F, 6] std over members (ddof 0), times ``spread_scale`` when saved)."""
         self._check_geometry(batch)
-        return self._predict(self.variables, batch)
+        mean, std = self._predict(self.variables, batch)
+        return (mean, std) if self.spread_scale is None else (mean, std * self.spread_scale)
 
     def predict_members(self, batch: Batch) -> jax.Array:
         """[B, K, F, 6]: every member's own prediction (``evaluate.score`` scores each and their spread)."""

@@ -108,6 +108,8 @@ def fit_and_save(model, config, data: "train.FitData", train_config: "train.Trai
                  progress: bool = True, **fit_options) -> "train.FitResult":
     """Fit an ensemble of ``members`` (``member_seeds(seed, members)``) with checkpoints in
     ``checkpoint_dir`` and save it to ``model_dir`` with its split and ``extra``; returns the FitResult.
+    An ensemble keeps its spread's calibration on the validation windows (extra "spread_scale",
+    ``Predictor.spread_scale``), which ``evaluate_model`` and ``predict_with_spread`` use.
 
     ``model`` is a model name (built with ``config``) or a built Model (``config`` None);
     ``fit_options`` go to ``train.fit`` (data_parallel, shard).
@@ -116,6 +118,10 @@ def fit_and_save(model, config, data: "train.FitData", train_config: "train.Trai
 
     result = train.fit(model, config, data, train_config, member_seeds(seed, members), out_dir=checkpoint_dir,
                        resume=resume, progress=progress, **fit_options)
+    if members > 1 and data.val is not None and len(data.val):
+        from .evaluate import calibrate_spread
+
+        extra = dict(extra, spread_scale=calibrate_spread(result.predictor().predict_members, data.val).tolist())
     saving.save(model_dir, result, split=split.to_dict(), overwrite=True, extra=extra)
     return result
 
@@ -205,7 +211,9 @@ def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = Fals
 
     saved = saved_model_windows(model_dir, data=data, test_only=test_only, read=read, stride=stride, vehicle=vehicle)
     test, dt = saved.windows, saved.dataset.dt
-    entry, hold = score(saved.predictor.predict_members, test, progress=progress).entry, hold_entry(test)
+    entry = score(saved.predictor.predict_members, test, spread_scale=saved.predictor.spread_scale,
+                  progress=progress).entry
+    hold = hold_entry(test)
     name = saved.predictor.metadata.get("model_name", "model")
     record = {"model_dir": str(model_dir), "model": name, "source": saved.dataset.source, "dt": dt,
               "flights": [f.name for f in saved.flights], "n_windows": len(test), "stride": stride,
@@ -242,7 +250,8 @@ def write_predictions(model_dir, out, *, data: str | None = None, test_only: boo
 
     saved = saved_model_windows(model_dir, data=data, test_only=test_only, read=read, stride=stride)
     test = saved.windows
-    _, pred, std, target = score(saved.predictor.predict_members, test, progress=progress)
+    _, pred, std, target = score(saved.predictor.predict_members, test, spread_scale=saved.predictor.spread_scale,
+                                 progress=progress)
     arrays = {
         "flight": np.asarray(test.flight_names(np.arange(len(test)))),
         "t0_row": (test.starts - test.offsets[test.flight_ids]).astype(np.int64),  # a row of its own flight

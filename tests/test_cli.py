@@ -8,6 +8,7 @@ import signal
 import numpy as np
 import pytest
 
+import quadtcn
 from quadtcn import cli, readers, recipes
 
 # tiny models trained a few steps; one worker runs the module, so its module fixture is made once
@@ -309,3 +310,21 @@ def test_inspect_real_ulog_logs_exit_0(capsys):
     assert "  stream vehicle_attitude: 306 samples" in out
     assert "no flight: position never valid (95 samples, none finite)" in out
     assert "flight: every channel found; motors above idle over" in out
+
+
+def test_a_saved_ensemble_keeps_its_spread_calibration_and_evaluate_uses_it(sim_dir, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert cli.main(train_args(sim_dir, out) + ["--seeds", "2"]) == 0
+    predictor = quadtcn.load(out / "model")
+    scale = predictor.spread_scale  # fitted on the validation windows when it was saved
+    assert scale.shape == (20, 6) and np.all(scale > 0) and not np.allclose(scale, 1.0)
+    batch = quadtcn.gather(quadtcn.make_windows(readers.load_flights(sim_dir).flights[:1],
+                                                quadtcn.WindowSpec(16, 20)), np.arange(4))
+    members = np.asarray(predictor.predict_members(batch))
+    _, std = predictor.predict_with_spread(batch)
+    np.testing.assert_allclose(std, members.std(axis=1) * scale, rtol=1e-4, atol=1e-7)
+    report = tmp_path / "errors.json"
+    assert cli.main(["evaluate", str(out / "model"), "--data", str(sim_dir), "--stride", "50", "--json", str(report)]) == 0
+    record = json.loads(report.read_text())
+    np.testing.assert_allclose(record["spread_scale"], scale, rtol=1e-6)
+    assert record["coverage_2sigma"] != record["raw_coverage_2sigma"]  # scored with the calibrated spread

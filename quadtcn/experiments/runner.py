@@ -9,7 +9,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from quadtcn import ensemble, models, train, vehicles, workflows
+from quadtcn import ensemble, models, saving, train, vehicles, workflows
 from quadtcn.evaluate import score
 
 from .common import Setup, eval_batch_size
@@ -53,7 +53,8 @@ def run_model(setup: Setup, name: str, config, train_config: train.TrainConfig, 
     # once per model and batch shape, the variables an argument (not constants)
     predict = functools.partial(ensemble.member_predictions, model, result.variables)
     start = time.perf_counter()
-    scored = score(predict, setup.test, val=setup.val, batch_size=eval_batch_size(setup))
+    scale = (saving.read_metadata(setup.out_dir / "models" / tag).get("extra") or {}).get("spread_scale")
+    scored = score(predict, setup.test, spread_scale=scale, batch_size=eval_batch_size(setup))
     entry = {"params": count_params(result.variables, members), "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
              "batch_size": train_config.batch_size, "eval_seconds": time.perf_counter() - start, "members": members,
