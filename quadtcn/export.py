@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import io, saving, windowing
+from . import fileio, saving, windowing
 from .errors import ConfigError
 
 JAX_FILE = "predict.jax_export"
@@ -104,7 +104,7 @@ def export(model_dir: str | os.PathLike, out_dir: str | os.PathLike, *, batch: i
     structs = [jax.ShapeDtypeStruct(dims[name], jnp.float32) for name in INPUT_NAMES]
     exported = jax.export.export(jax.jit(fn))(*structs)
     jax_path = out / JAX_FILE
-    io.atomic_write(jax_path, lambda handle: handle.write(exported.serialize()))
+    fileio.atomic_write(jax_path, lambda handle: handle.write(exported.serialize()))
     command_level = float(np.mean(predictor.norm["command_mean"])) if "command_mean" in predictor.norm else 0.0
     if not onnx:
         onnx_path, onnx_error = None, "not requested"
@@ -120,7 +120,7 @@ def export(model_dir: str | os.PathLike, out_dir: str | os.PathLike, *, batch: i
         "jax_export": JAX_FILE, "onnx": ONNX_FILE if onnx_path else None, "onnx_error": onnx_error,
         "jax_version": jax.__version__,
     }
-    io.write_json(out / META_FILE, metadata)
+    fileio.write_json(out / META_FILE, metadata)
     return ExportResult(jax_path, onnx_path, onnx_error, metadata)
 
 
@@ -136,7 +136,7 @@ def _to_onnx(fn: Callable, structs, path: Path, command_level: float) -> tuple[P
     except Exception as error:  # the converter raises many types for unsupported primitives
         message = str(error).strip().splitlines()
         return None, f"jax2onnx: {type(error).__name__}: {message[0][:200] if message else ''}"
-    io.atomic_write(path, lambda handle: handle.write(proto.SerializeToString()))
+    fileio.atomic_write(path, lambda handle: handle.write(proto.SerializeToString()))
     problem = _check_onnx(fn, structs, path.parent, command_level)
     if problem is not None:
         path.unlink()

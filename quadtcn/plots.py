@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import metrics  # noqa: E402
+from . import fileio, metrics  # noqa: E402
 
 LABELS = {"velocity": "velocity MSE (m/s)$^2$", "body_rate": "body-rate MSE (rad/s)$^2$"}
 
@@ -123,6 +123,6 @@ def feature_comparison(summary: Mapping[str, Mapping[str, float]], path: Path) -
 def _save(fig, path: Path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
+    fileio.save_figure(fig, path, dpi=110)
     plt.close(fig)
     return path

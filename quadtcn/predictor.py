@@ -12,7 +12,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from . import ensemble, io
+from . import ensemble, fileio
 from .errors import ConfigError, DataError
 from .models.base import Batch, Model, Variables
 
@@ -37,7 +37,7 @@ def metadata_of(parts: dict[str, Any], split: Any = None, extra: dict | None = N
     from . import __version__  # at call time: the package may re-export this module
     window = parts.get("window") or {}
     train_config = parts.get("train_config")
-    return io.to_jsonable({
+    return fileio.to_jsonable({
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "quadtcn_version": __version__,

@@ -30,7 +30,7 @@ import numpy as np
 
 from . import formats, logs, streams
 from .formats import pelican
-from .io import atomic_write
+from .fileio import atomic_write
 from .errors import DataError
 from .flight import COLUMNS, COMMAND_COLUMNS, STATE_COLUMNS, Flight, check_same_rate, from_table
 from .logs import Item as _Item, Note, attempt, one_line as _one_line

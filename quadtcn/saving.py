@@ -24,7 +24,7 @@ import jax
 import numpy as np
 import orbax.checkpoint as ocp
 
-from . import io
+from . import fileio
 from .errors import ConfigError, DataError
 from .fitting import FitResult
 from .predictor import FORMAT, FORMAT_VERSION, Predictor, metadata_of
@@ -76,8 +76,8 @@ def save(directory: str | os.PathLike, fit_result_or_parts: FitResult | dict[str
         checkpointer.save(tmp / VARIABLES_DIR, jax.tree.map(np.asarray, parts["variables"]))
         checkpointer.wait_until_finished()
         checkpointer.close()
-        checksums = io.tree_checksums(tmp, exclude=(MODEL_FILE,))
-        io.write_json(tmp / MODEL_FILE, metadata_of(parts, split, extra, checksums))
+        checksums = fileio.tree_checksums(tmp, exclude=(MODEL_FILE,))
+        fileio.write_json(tmp / MODEL_FILE, metadata_of(parts, split, extra, checksums))
         if final.exists():
             old = final.with_name(f"{final.name}.old-{os.getpid()}")
             os.replace(final, old)
@@ -126,7 +126,7 @@ def check_files(path: str | os.PathLike, metadata: dict[str, Any]) -> None:
     if not isinstance(expected, dict) or not expected:
         raise DataError(f"load: {path / MODEL_FILE} records no checksums of {path / VARIABLES_DIR}; "
                         "retrain or restore the model")
-    for name in io.damaged_files(path, expected):
+    for name in fileio.damaged_files(path, expected):
         if not (path / name).is_file():
             raise DataError(f"load: {path / name}: missing, the model is incomplete; retrain or restore it")
         raise DataError(f"load: {path / name}: checksum mismatch, the file is damaged; retrain or restore it")

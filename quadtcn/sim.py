@@ -27,7 +27,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import aero, cascade, io, physics, vehicles
+from . import aero, cascade, fileio, physics, vehicles
 from .errors import ConfigError, DivergenceError
 from .flight import Flight
 
@@ -410,4 +410,4 @@ def builtin_flights(config: SimConfig = SimConfig(), *, cache_dir: str | os.Path
 def write_cache(path: Path, **arrays: np.ndarray) -> None:
     """Write an npz atomically (temp file in the same folder, then os.replace)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    io.atomic_write(path, lambda handle: np.savez(handle, **arrays))
+    fileio.atomic_write(path, lambda handle: np.savez(handle, **arrays))

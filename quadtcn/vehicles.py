@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import fileio
 from .errors import ConfigError
 
 GRAVITY = 9.81  # m/s^2, standard gravity (rounded).
@@ -318,7 +319,7 @@ def write_vehicle(v: Vehicle, path) -> Path:
     lines += [f"{k} = {_toml_value(list(x))}" for k, x in identifiable(v).items()]
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("\n".join(lines) + "\n")
+    fileio.write_text(path, "\n".join(lines) + "\n")
     return path
 
 

@@ -10,7 +10,7 @@ import functools
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
-from . import io, readers, recipes, vehicles, windowing
+from . import fileio, readers, recipes, vehicles, windowing
 from .errors import DataError
 from .flight import TARGET_COLUMNS, Flight
 from .runspec import HYBRIDS, Dataset, Prepared, RunSpec, identify_vehicle, load_dataset, prepare, vehicle_for, window_flights
@@ -221,7 +221,7 @@ def evaluate_model(model_dir, *, data: str | None = None, test_only: bool = Fals
               "hold": hold, "ratio_to_hold": ratio_to(entry, hold, dt=dt)}
     if json_path:
         Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-        io.write_json(json_path, record)
+        fileio.write_json(json_path, record)
     return Evaluation(record, beside_hold(name, entry, hold, dt=dt), saved.notes)
 
 
@@ -265,5 +265,5 @@ def write_predictions(model_dir, out, *, data: str | None = None, test_only: boo
         arrays["spread"] = std.astype(np.float32)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    io.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
+    fileio.atomic_write(out, lambda handle: np.savez_compressed(handle, **arrays))
     return Predictions(out, len(test), test.spec.future_steps, len(saved.flights), saved.dataset.source, saved.notes)

@@ -13,7 +13,7 @@ from quadtcn import physics as qparams
 from quadtcn.vehicles import PELICAN
 from quadtcn import physics
 from quadtcn.errors import ConfigError, DataError
-from quadtcn import io, vehicles
+from quadtcn import fileio, vehicles
 from quadtcn.tcn import TCNConfig
 from quadtcn.models import (MODEL_NAMES, PhysicsPrior, build, config_from_dict, config_to_dict, default_config, end2end,
                             hybrid, param_count, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle)
@@ -349,7 +349,7 @@ def test_vehicle_and_dt_helpers(name):
     assert moved == default_config(name, "tiny", dt_s=0.02, vehicle="crazyflie")
     prior = moved.physics if isinstance(getattr(moved, "physics", None), PhysicsPrior) else moved
     assert prior.dt_s == 0.02 and prior.solver == "rk4"
-    data = json.loads(io.dumps(config_to_dict(moved)))
+    data = json.loads(fileio.dumps(config_to_dict(moved)))
     assert config_from_dict(name, data, complete=True) == moved
     with pytest.raises(ConfigError, match="dt_s > 0"):
         with_dt(config, 0.0)

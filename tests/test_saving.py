@@ -13,7 +13,7 @@ import pytest
 
 import quadtcn
 from conftest import tiny_fit_data
-from quadtcn import ensemble, io, models, saving, train, windowing
+from quadtcn import ensemble, fileio, models, saving, train, windowing
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.models import end2end
 from quadtcn.models.base import Model
@@ -181,8 +181,8 @@ def test_a_damaged_model_with_matching_checksums_is_one_line(data, tmp_path):
         if file.is_file() and file.stat().st_size > 0 and file.suffix != ".json":
             file.write_bytes(b"\x00damaged" * 8)
     meta = json.loads((path / saving.MODEL_FILE).read_text())
-    meta["checksums"] = io.tree_checksums(path, exclude=(saving.MODEL_FILE,))
-    io.write_json(path / saving.MODEL_FILE, meta)
+    meta["checksums"] = fileio.tree_checksums(path, exclude=(saving.MODEL_FILE,))
+    fileio.write_json(path / saving.MODEL_FILE, meta)
     with pytest.raises(DataError, match="damaged or incomplete") as info:
         saving.load(path)
     assert "\n" not in str(info.value)
@@ -193,7 +193,7 @@ def test_an_older_format_says_how_to_retrain(data, tmp_path):
     meta = json.loads((path / saving.MODEL_FILE).read_text())
     meta["format_version"] = 1
     del meta["checksums"]
-    io.write_json(path / saving.MODEL_FILE, meta)
+    fileio.write_json(path / saving.MODEL_FILE, meta)
     with pytest.raises(DataError, match="format_version 1, older than this quadtcn's 2 .*retrain it") as info:
         saving.load(path)
     assert "\n" not in str(info.value)

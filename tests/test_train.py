@@ -13,7 +13,7 @@ import pytest
 from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpointHandler
 
 from conftest import build_flight, production_settings
-from quadtcn import ensemble, io, recipes, train, windowing
+from quadtcn import ensemble, fileio, recipes, train, windowing
 from quadtcn.train import checkpoint, loop, selection
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
 from quadtcn.models import default_config, end2end, with_tcn
@@ -456,8 +456,8 @@ def test_resume_passes_over_a_checkpoint_orbax_cannot_read(data, tmp_path):
     interrupted_run(data, tmp_path, 10, **options)
     step_dir = tmp_path / train.CHECKPOINT_DIR / "8"
     _damage(step_dir / "state")
-    checksums = io.tree_checksums(step_dir, exclude=(train.CHECKSUM_FILE,))
-    io.write_json(step_dir / train.CHECKSUM_FILE, checksums)
+    checksums = fileio.tree_checksums(step_dir, exclude=(train.CHECKSUM_FILE,))
+    fileio.write_json(step_dir / train.CHECKSUM_FILE, checksums)
     resumed = run(data, seeds=(0, 1), out_dir=tmp_path, resume=True, **options)  # from step 4
     assert_trees_close(resumed.variables, reference.variables, atol=1e-6)
     assert len(resumed.notes) == 1 and "step 8" in resumed.notes[0] and "unreadable" in resumed.notes[0]

@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from quadtcn import identify, io, recipes, runspec, sim, vehicles, windowing
+from quadtcn import fileio, identify, recipes, runspec, sim, vehicles, windowing
 from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
 from quadtcn.cli import read_flags, read_options, run_main  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
@@ -195,9 +195,9 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
 def write_outputs(setup: Setup, record: dict, table: str) -> None:
     """Print the table; write table.md and results.json into the run folder."""
     print(table)
-    (setup.out_dir / "table.md").write_text(table + "\n")
-    text = json.dumps(io.to_jsonable(record), indent=1)  # unsorted: models stay in the table's order
-    io.atomic_write(setup.out_dir / "results.json", lambda handle: handle.write(text.encode()))
+    fileio.write_text(setup.out_dir / "table.md", table + "\n")
+    text = json.dumps(fileio.to_jsonable(record), indent=1)  # unsorted: models stay in the table's order
+    fileio.atomic_write(setup.out_dir / "results.json", lambda handle: handle.write(text.encode()))
     print(f"wrote {setup.out_dir}")
 
 

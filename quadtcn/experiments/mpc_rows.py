@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, flying, identify, models, runspec, saving, sim, windowing
+from quadtcn import control, fileio, flying, identify, models, runspec, saving, sim, windowing
 from quadtcn.errors import ConfigError
 
 from . import aggregation, common, configs
@@ -164,6 +164,6 @@ def figure(traces: dict[str, list[flying.Trace]], entries: dict, dt: float, path
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.savefig(path, dpi=120)
+    fileio.save_figure(fig, path, dpi=120)
     plt.close(fig)
     return path

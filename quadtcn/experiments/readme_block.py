@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from quadtcn import metrics
+from quadtcn import fileio, metrics
 from quadtcn.errors import DataError
 
 from . import seeds
@@ -47,4 +47,4 @@ def splice(path, block: str) -> None:
     if begin not in text or end not in text:
         raise DataError(f"{path}: no generated block (the lines {begin!r} ... {end!r})")
     head, rest = text.split(begin, 1)
-    path.write_text(head + block + rest.split(end, 1)[1])
+    fileio.write_text(path, head + block + rest.split(end, 1)[1])

@@ -17,7 +17,7 @@ import math
 import sys
 from pathlib import Path
 
-from quadtcn import metrics
+from quadtcn import fileio, metrics
 
 from . import seeds
 from .readme_block import headline, splice
@@ -163,7 +163,7 @@ def main(argv=None) -> int:
     text += "\n".join(run_section(r) for r in args.runs)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(text)
+        fileio.write_text(args.out, text)
         print(f"wrote {args.out}")
     else:
         sys.stdout.write(text)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtcn import analysis, metrics, plots
+from quadtcn import analysis, fileio, metrics, plots
 from quadtcn.errors import ConfigError
 from quadtcn.windowing import gather
 
@@ -32,7 +32,7 @@ def make_all(setup: common.Setup, record: dict, outcomes: dict, *, log=print) ->
         arrays[f"pred_{name}"] = o.pred
         if o.std is not None:
             arrays[f"std_{name}"] = o.std
-    np.savez_compressed(out / "predictions.npz", **arrays)
+    fileio.atomic_write(out / "predictions.npz", lambda handle: np.savez_compressed(handle, **arrays))
     return from_arrays(out, record, arrays, log=log)
 
 
@@ -91,7 +91,7 @@ def _p90_features(out: Path, focus: str, pred, target, features: dict, log) -> P
     """What sets the windows of the top decile of final-step error apart: p90_features.json and its figure."""
     err = metrics.squared_error(pred, target, "body_rate")[:, -1] + metrics.squared_error(pred, target, "velocity")[:, -1]
     tail = analysis.compare_tail(features, err)
-    (out / "p90_features.json").write_text(json.dumps({"model": focus, "features": tail}, indent=1))
+    fileio.write_text(out / "p90_features.json", json.dumps({"model": focus, "features": tail}, indent=1))
     log(f"what sets the >= p90 error windows of {focus} apart (mean, p90 windows / rest):")
     for name, s in tail.items():
         log(f"  {name:>13}: {s['p90']:.4g} / {s['rest']:.4g}  (x{s['ratio']:.2f})")

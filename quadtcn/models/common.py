@@ -9,7 +9,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from .. import io, physics, vehicles
+from .. import fileio, physics, vehicles
 from ..errors import ConfigError, DataError
 from ..flight import BODY_RATE, VEL
 from ..windowing import channel_norm
@@ -166,7 +166,7 @@ def nest_fields(data: dict, field: str, kind: type, uncopied: tuple[str, ...]) -
     flat = {k: v for k, v in data.items() if k in names}
     if not flat:
         return data
-    defaults = {f.name: io.to_jsonable(f.default) for f in dataclasses.fields(kind) if f.name in uncopied}
+    defaults = {f.name: fileio.to_jsonable(f.default) for f in dataclasses.fields(kind) if f.name in uncopied}
     rest = {k: v for k, v in data.items() if k not in names}
     return {**rest, field: {**defaults, **flat}}
 
@@ -212,7 +212,7 @@ def with_dt(config, dt_s: float):
 
 def config_to_dict(config) -> dict[str, Any]:
     """JSON-ready dict of a frozen dataclass config, nested ones (the vehicle, PhysicsPrior) as dicts."""
-    return io.to_jsonable(config)
+    return fileio.to_jsonable(config)
 
 
 def _tuplify(value):

@@ -16,8 +16,8 @@ optax and orbax, so ``quadtcn.saving`` does not load this package); they are re-
 """
 
 from ..fitting import HORIZON_WEIGHTINGS, LOSSES, SCHEDULES, FitData, FitResult, TrainConfig
-from ..io import to_jsonable
-from ..io import write_json as write_json_atomic
+from ..fileio import to_jsonable
+from ..fileio import write_json as write_json_atomic
 from .checkpoint import CHECKPOINT_DIR, CHECKSUM_FILE, LOCK_FILE, RUN_FILE
 from .loop import fit
 from .step import (StepProgram, eval_step, loss_weights, make_optimizer, make_schedule, per_window_loss,

@@ -28,7 +28,7 @@ except ImportError:  # not POSIX: no run lock
 import jax
 import orbax.checkpoint as ocp
 
-from .. import io
+from .. import fileio
 from ..errors import ConfigError, DataError, Interrupted
 from ..fitting import TrainConfig
 from ..models.base import Model
@@ -62,7 +62,7 @@ def identity(model: Model, train_config: TrainConfig, seeds, steps_per_epoch: in
     """What a checkpoint must match to be resumed: model, configs, seeds and the data's size."""
     return {
         "model_name": model.name,
-        "config": io.to_jsonable(model.config),
+        "config": fileio.to_jsonable(model.config),
         "train_config": train_config.to_dict(),
         "seeds": list(seeds),
         "steps_per_epoch": steps_per_epoch,
@@ -103,7 +103,7 @@ def run_lock(out_dir: Path):
 def write_run_file(out_dir: Path, record: dict) -> None:
     """``out_dir/run.json`` (process 0 only: processes share out_dir)."""
     if jax.process_index() == 0:
-        io.write_json(out_dir / RUN_FILE, record)
+        fileio.write_json(out_dir / RUN_FILE, record)
 
 
 # ----------------------------------------------------------------------------- save and restore
@@ -115,12 +115,12 @@ def save(mgr: ocp.CheckpointManager, state: dict, run: Run, ident: dict) -> None
     if mgr.latest_step() == step:
         return
     meta = {"identity": ident, "run": run._asdict()}
-    items = ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(io.to_jsonable(meta)))
+    items = ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(fileio.to_jsonable(meta)))
     mgr.save(step, args=items)
     mgr.wait_until_finished()
     if jax.process_index() == 0:  # the step is committed: every process's files are in place
         directory = _step_dir(mgr, step)
-        io.write_json(directory / CHECKSUM_FILE, io.tree_checksums(directory, exclude=(CHECKSUM_FILE,)))
+        fileio.write_json(directory / CHECKSUM_FILE, fileio.tree_checksums(directory, exclude=(CHECKSUM_FILE,)))
 
 
 def _step_dir(mgr: ocp.CheckpointManager, step: int) -> Path:
@@ -138,7 +138,7 @@ def damage(mgr: ocp.CheckpointManager, step: int) -> str | None:
         expected = json.loads(expected)
     except ValueError:
         return f"{directory / CHECKSUM_FILE} is not valid JSON"
-    bad = io.damaged_files(directory, expected)
+    bad = fileio.damaged_files(directory, expected)
     if not bad:
         return None
     kind = "missing" if not (directory / bad[0]).is_file() else "checksum mismatch"
@@ -181,7 +181,7 @@ def restore(mgr: ocp.CheckpointManager, state: dict, ident: dict) -> tuple[dict,
 def _check_identity(saved: dict, ident: dict, step: int, mgr: ocp.CheckpointManager) -> None:
     saved = dict(saved, config=_current(saved.get("config"), ident["model_name"]))
     for key, value in ident.items():
-        if io.to_jsonable(saved.get(key)) != io.to_jsonable(value):
+        if fileio.to_jsonable(saved.get(key)) != fileio.to_jsonable(value):
             raise ConfigError(
                 f"resume: checkpoint step {step} in {mgr.directory} was made with a different {key} "
                 f"({saved.get(key)!r} != {value!r})"
@@ -194,7 +194,7 @@ def _current(config, model_name: str):
     from ..models import config_from_dict
 
     try:
-        return io.to_jsonable(config_from_dict(model_name, config))
+        return fileio.to_jsonable(config_from_dict(model_name, config))
     except (ConfigError, TypeError, ValueError):
         return config
 

@@ -63,6 +63,17 @@ def write_json(path: str | os.PathLike, data: Any, *, indent: int = 2) -> None:
     atomic_write(path, lambda handle: handle.write(text.encode()))
 
 
+def write_text(path: str | os.PathLike, text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically."""
+    atomic_write(path, lambda handle: handle.write(text.encode()))
+
+
+def save_figure(fig, path: str | os.PathLike, **options) -> None:
+    """``fig.savefig`` to ``path`` atomically (the format from the suffix; ``options`` to savefig)."""
+    path = Path(path)
+    atomic_write(path, lambda handle: fig.savefig(handle, format=path.suffix.lstrip(".") or "png", **options))
+
+
 def sha256(path: str | os.PathLike) -> str:
     """Hex SHA-256 of a file's bytes."""
     digest = hashlib.sha256()
