@@ -198,7 +198,7 @@ def finish(out: dict[str, Any], report: Callable[[dict], str], program: str, arg
 
 def git_commit() -> str | None:
     """The checkout's short commit (with "+dirty" for uncommitted changes), or None outside git."""
-    from quadtcn.experiments.common import git_state  # the experiments' provenance reads the same two facts
+    from quadtcn.provenance import git_state  # the runs' provenance reads the same two facts
 
     commit, dirty = git_state()
     return (commit[:7] + ("+dirty" if dirty else "")) or None

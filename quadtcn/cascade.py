@@ -4,7 +4,7 @@ A flight's reference is three sinusoids per axis under a slow envelope, inside t
 volume; the controller (position -> attitude -> body rate, with integrators) knows only the
 nominal vehicle. ``config`` is a ``quadtcn.sim.SimConfig`` (its reference and gain fields);
 ``params`` are ``physics.vehicle_params`` of the nominal vehicle. Pure JAX, traceable: the
-simulator scans it over samples and ``quadtcn.experiments.closed_loop`` uses it as the baseline.
+simulator scans it over samples and ``experiments.closed_loop`` uses it as the baseline.
 """
 
 from __future__ import annotations

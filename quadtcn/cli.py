@@ -1,11 +1,11 @@
-"""The ``quadtcn`` command: simulate, inspect, train, evaluate, predict, experiment.
+"""The ``quadtcn`` command: simulate, inspect, train, evaluate, predict.
 
     quadtcn simulate --out flights/ [--flights 54 --seconds 60 --seed 0]
     quadtcn inspect PATH
     quadtcn train --model end2end_tcn --data PATH --out DIR
     quadtcn evaluate DIR --data PATH
     quadtcn predict DIR --data PATH --out predictions.npz
-    quadtcn experiment table1_comparison [flags]
+    python -m experiments.table1_comparison [flags]   # from a checkout: the experiments are beside the library
 
 Bad input prints one line ``error: ...`` and exits with status 2.
 """
@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib
 import os
 import sys
 from pathlib import Path
@@ -172,7 +171,7 @@ def _parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_identify)
 
     _add_export(sub)
-    x = sub.add_parser("experiment", help=f"run an experiment: {', '.join(EXPERIMENTS)} (same as python -m quadtcn.experiments.NAME)")
+    x = sub.add_parser("experiment", help="where the experiments are: python -m experiments.NAME from a checkout")
     x.add_argument("name", choices=EXPERIMENTS)
     return p
 
@@ -203,18 +202,11 @@ def read_options(args):
 
 
 def _experiment(argv: list[str]) -> int:
-    if not argv or argv[0] in ("-h", "--help"):
-        print(f"usage: quadtcn experiment NAME [flags]\n  NAME: {', '.join(EXPERIMENTS)}\n"
-              "  quadtcn experiment NAME --help lists the flags")
-        return 0 if argv else 2
-    name, rest = argv[0], argv[1:]
-    if name not in EXPERIMENTS:
-        print(f"error: unknown experiment {name!r}; allowed: {', '.join(EXPERIMENTS)}", file=sys.stderr)
-        return 2
-    # Looked up by name, like ``python -m quadtcn.experiments.NAME``: the library below does not
-    # depend on the experiments above it.
-    module = importlib.import_module(f"quadtcn.experiments.{name}")
-    return run_main(module.main, rest)
+    """The experiments are programs beside the library, not in it: say where they are (exit 2)."""
+    name = argv[0] if argv and not argv[0].startswith("-") else "NAME"
+    print(f"error: the experiments are not part of the installed package; from a checkout of the repository run "
+          f"python -m experiments.{name} [flags] (NAME: {', '.join(EXPERIMENTS)})", file=sys.stderr)
+    return 2
 
 
 def _notes(notes, skipped=()) -> None:

@@ -76,13 +76,10 @@ def test_missing_path_is_one_line_and_exit_2(tmp_path, capsys):
     assert err.startswith("error: ") and err.count("\n") == 1 and "nope" in err
 
 
-def test_experiment_alias_help_and_unknown(capsys):
-    with pytest.raises(SystemExit) as exc:
-        cli.main(["experiment", "table1_comparison", "--help"])
-    assert exc.value.code == 0
-    assert "--budget" in capsys.readouterr().out
-    assert cli.main(["experiment", "table9"]) == 2
-    assert "table1_comparison" in capsys.readouterr().err
+def test_experiment_says_where_the_experiments_are(capsys):
+    assert cli.main(["experiment", "table1_comparison", "--seeds", "3"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "python -m experiments.table1_comparison" in err
 
 
 def test_train_then_evaluate(sim_dir, tmp_path, capsys, monkeypatch):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import build_flight, shared_sim_cache
-from quadtcn.experiments import closed_loop, readme_block, report
+from experiments import closed_loop, readme_block, report
 from quadtcn import control, ensemble, models, vehicles, windowing
 from quadtcn.models.base import Model
 

@@ -10,7 +10,7 @@ from conftest import shared_sim_cache
 import quadtcn
 from quadtcn import recipes
 from quadtcn.cli import run_main
-from quadtcn.experiments import (baselines, common, configs, figures, plant_residuals, report, table1_comparison,
+from experiments import (baselines, common, configs, figures, plant_residuals, report, table1_comparison,
                                  table2_scaling, table3_ablation)
 
 DATASET_KEYS = {"source", "dt", "train_flights", "val_flights", "test_flights", "n_train_windows", "n_test_windows", "test_stride"}
@@ -121,12 +121,12 @@ def test_table1_every_code_path_figures_and_saved_models(tmp_path):
 
 
 def test_provenance_names_the_commit_a_run_started_from(tmp_path):
-    from quadtcn.experiments import common
+    from quadtcn import provenance
 
-    now = common.git_state()
-    same = common.provenance(None, now)
+    now = provenance.git_state()
+    same = provenance.record(None, now)
     assert (same["git_commit"], same["git_dirty"]) == now and "git_changed_during_run" not in same
-    moved = common.provenance(None, ("0123456789abcdef", False))  # a commit made while the run trained
+    moved = provenance.record(None, ("0123456789abcdef", False))  # a commit made while the run trained
     assert moved["git_commit"] == "0123456789abcdef" and moved["git_dirty"] is False
     assert moved["git_changed_during_run"].startswith(now[0][:10])
     run = tmp_path / "run"
@@ -247,7 +247,7 @@ def test_figures_from_a_missing_run_is_a_clear_error(tmp_path, capsys):
 
 
 def test_figures_are_named_by_unique_prefixes():
-    from quadtcn.experiments import table1_figures
+    from experiments import table1_figures
 
     assert table1_figures.select(None) == table1_figures.FIGURES
     assert table1_figures.select("fig7, coverage,fig7") == ("fig7_sample_predictions", "fig_coverage")

@@ -15,8 +15,19 @@ import pytest
 from conftest import build_flight
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("quadtcn", "benchmarks")
-EXPERIMENTS = "quadtcn.experiments"  # the layer above the library, inside the package
+PACKAGES = ("quadtcn", "experiments", "benchmarks")
+EXPERIMENTS = "experiments"  # the programs above the library, beside it in the repository
+# The library's layers, lowest first (ARCHITECTURE.md): a module imports its own layer's and lower
+# layers' modules only. Each entry is a module or a package (every module under it).
+LAYERS = (
+    ("base", ("errors", "fileio", "recipes", "metrics", "distributed", "provenance")),
+    ("data", ("flight", "columns", "segments", "streams", "logs", "windowing", "readers", "formats", "columnmaps")),
+    ("physics and tcn", ("vehicles", "physics", "aero", "cascade", "sim", "plantfloor", "conv", "tcn")),
+    ("models", ("models", "ensemble", "evaluate", "predictor", "control", "flying")),
+    ("train", ("fitting", "train", "identify", "saving", "export")),
+    ("workflows", ("runspec", "workflows")),
+    ("cli", ("cli", "__main__")),
+)
 HEAVY = ("optax", "orbax", "orbax.checkpoint", "diffrax", "flax")
 pytestmark = pytest.mark.xdist_group("imports")  # one worker: the light commands' interpreter starts once
 
@@ -104,7 +115,7 @@ def find_cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 def test_no_import_cycles():
     graph = import_graph(module_files())
-    assert {"quadtcn.cli", "quadtcn.workflows", "quadtcn.experiments.common", "benchmarks.common"} <= set(graph)
+    assert {"quadtcn.cli", "quadtcn.workflows", "experiments.common", "benchmarks.common"} <= set(graph)
     cycle = find_cycle(graph)
     assert cycle is None, "import cycle: " + " -> ".join(cycle)
 
@@ -114,6 +125,34 @@ def test_the_library_never_imports_experiments_or_benchmarks():
     upward = {m: sorted(t for t in targets if _above_the_library(t)) for m, targets in graph.items()
               if not _above_the_library(m)}
     assert not {m: t for m, t in upward.items() if t}
+
+
+def layer_of(module: str) -> int | None:
+    """The index in ``LAYERS`` of a library module (None: the front door ``quadtcn``, above none)."""
+    name = module.removeprefix("quadtcn.")
+    for index, (_, members) in enumerate(LAYERS):
+        if any(name == m or name.startswith(m + ".") for m in members):
+            return index
+    assert module == "quadtcn", f"{module} is in no layer of LAYERS"
+    return None
+
+
+def test_the_library_imports_its_layers_one_way():
+    graph = import_graph(module_files(packages=("quadtcn",)))
+    upward = {}
+    for module, targets in graph.items():
+        here = layer_of(module)
+        above = sorted(t for t in targets if here is not None and (layer_of(t) or 0) > here)
+        if above:
+            upward[module] = [f"{t} ({LAYERS[layer_of(t)][0]})" for t in above]
+    assert not upward, f"imports from a higher layer: {upward}"
+
+
+def test_benchmarks_import_only_the_library():
+    graph = import_graph(module_files())
+    found = {m: sorted(t for t in targets if t.split(".")[0] == "experiments")
+             for m, targets in graph.items() if m.startswith("benchmarks")}
+    assert not {m: t for m, t in found.items() if t}
 
 
 def _above_the_library(module: str) -> bool:
@@ -201,7 +240,7 @@ def test_import_quadtcn_is_light_and_the_front_door_resolves(light):
 
 # After every import below, a device option still takes effect: nothing started the backend.
 BACKEND = """
-import quadtcn.experiments.table1_comparison, quadtcn.experiments.table3_ablation, quadtcn.experiments.floors
+import experiments.table1_comparison, experiments.table3_ablation, experiments.floors
 import jax
 jax.config.update("jax_num_cpu_devices", 2)
 assert len(jax.devices()) == 2, jax.devices()
@@ -256,13 +295,14 @@ def test_inspect_is_light(light):
     assert "2 flights at 100 Hz" in light["inspect"] and "f1: 120 samples" in light["inspect"]
 
 
-def test_the_wheel_installs_no_top_level_experiments_package():
-    """The experiments live under the package (``quadtcn.experiments``): any other project's
-    ``experiments`` cannot collide with them."""
+def test_the_wheel_installs_the_library_only():
+    """The experiments are programs beside the library (``experiments/``, run from a checkout):
+    the wheel's packages are ``quadtcn`` and its subpackages, no ``experiments`` or ``benchmarks``."""
     import tomllib
 
     from setuptools import find_packages
 
     include = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]["find"]["include"]
     found = find_packages(str(ROOT), include=include)
-    assert "quadtcn.experiments" in found and all(p == "quadtcn" or p.startswith("quadtcn.") for p in found)
+    assert "quadtcn.train" in found and all(p == "quadtcn" or p.startswith("quadtcn.") for p in found)
+    assert (ROOT / "experiments" / "table1_comparison.py").exists()

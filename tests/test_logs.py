@@ -258,7 +258,7 @@ def test_inspect_lists_cuts_and_body_rate_agreement(tmp_path, capsys):
 def test_flags_and_results_record_groups():
     from types import SimpleNamespace
 
-    from quadtcn.experiments import common
+    from experiments import common
 
     args = common.parser("x", "doc").parse_args(["--split-by", "_rep[0-9]+", "--column-map", "m.toml"])
     assert (args.split_by, args.column_map) == ("_rep[0-9]+", "m.toml")

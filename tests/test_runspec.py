@@ -9,7 +9,7 @@ from conftest import build_flight
 
 import quadtcn
 from quadtcn import cli, evaluate, identify, readers, recipes, windowing
-from quadtcn.experiments import common
+from experiments import common
 from quadtcn.runspec import RunSpec, SplitSpec, prepare
 
 

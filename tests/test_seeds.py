@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from quadtcn.experiments import readme_block, report, run_record, seeds
+from experiments import readme_block, report, run_record, seeds
 from quadtcn.errors import DataError
 
 F = 90  # the check horizons 0.45 s and 0.90 s are steps 44 and 89 at 100 Hz

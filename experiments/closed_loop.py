@@ -1,6 +1,6 @@
 """Closed loop: MPC (``quadtcn.control``) with each predictor flies the built-in truth plant.
 
-    python -m quadtcn.experiments.closed_loop [--budget quick|paper|test] [--aggregate N] [--controllers a,b]
+    python -m experiments.closed_loop [--budget quick|paper|test] [--aggregate N] [--controllers a,b]
         [--models-from RUN_DIR] [--command-excitation STD]
 
 The truth plant of the built-in flights (``quadtcn.sim``) flies the references of held-out test
@@ -15,7 +15,7 @@ MPC, ``MPPIConfig.disturbance_gain``). Each MPPI row also gives its predictor's 
 error along the flights it flew beside its error on the test windows (the cascade's flights), and
 every row its compute per control step on this machine.
 
-``--aggregate N`` (``quadtcn.experiments.aggregation``): N rounds of flying training references with MPPI
+``--aggregate N`` (``experiments.aggregation``): N rounds of flying training references with MPPI
 and End2End-TCN, adding the flown flights to its training set and refitting from where it was;
 the rounds table gives each round's tracking and errors. Models come from a table1_comparison run
 (``--models-from RUN_DIR``) or are trained here on the budget; hybrids are built on the trained
@@ -28,7 +28,7 @@ import dataclasses
 import time
 from pathlib import Path
 
-from quadtcn import control, flying, sim
+from quadtcn import control, flying, provenance, sim
 from quadtcn.errors import ConfigError
 
 from . import aggregation, common
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     record["controllers"] = entries
     record["closed_loop"] = {"flights": [f"sim_{i:02d}" for i in test], "seconds": samples * setup.dt,
                              "control_hz": 1.0 / (hold * setup.dt), "mppi": dataclasses.asdict(mppi_config),
-                             "crash_distance_m": flying.CRASH_DISTANCE_M, "machine": common.machine(),
+                             "crash_distance_m": flying.CRASH_DISTANCE_M, "machine": provenance.machine(),
                              "loop_budget": dataclasses.asdict(budget)}
     if rounds is not None:
         record["aggregation"] = [{k: v for k, v in r.items() if k != "traces"} for r in rounds]

@@ -1,7 +1,7 @@
 """The figures of a Table I run (Figs. 5-7, what sets the p90 windows apart, coverage, error by regime),
 from its outcomes or from its run folder's results.json and predictions.npz.
 
-``python -m quadtcn.experiments.figures`` is the command; ``table1_comparison`` writes them after its table.
+``python -m experiments.figures`` is the command; ``table1_comparison`` writes them after its table.
 """
 
 from __future__ import annotations
@@ -11,11 +11,11 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtcn import analysis, fileio, metrics, plots
+from quadtcn import fileio, metrics
 from quadtcn.errors import ConfigError
 from quadtcn.windowing import gather
 
-from . import common
+from . import analysis, common, plots
 
 FOCUS = "end2end_tcn"
 FIGURES = ("fig5_error_vs_horizon", "fig6_body_rate_error_distribution", "fig7_sample_predictions",

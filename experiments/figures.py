@@ -1,7 +1,7 @@
 """The paper's figures (5-7) plus calibration and error-by-regime, from a Table I run.
 
-    python -m quadtcn.experiments.figures --run runs/table1_comparison-<timestamp>/ [--only fig5,coverage]
-    python -m quadtcn.experiments.figures [table1 flags]      # runs Table I first (it makes the figures)
+    python -m experiments.figures --run runs/table1_comparison-<timestamp>/ [--only fig5,coverage]
+    python -m experiments.figures [table1 flags]      # runs Table I first (it makes the figures)
 
 (a) error against horizon, log scale, every model (Fig. 5); (b) box-whisker distribution of
 End2End-TCN body-rate error over the horizon (Fig. 6); (c) predicted against true trajectories for
@@ -30,7 +30,7 @@ def main(argv=None) -> int:
         from . import table1_comparison
 
         return table1_comparison.main(argv)
-    p = argparse.ArgumentParser(prog="python -m quadtcn.experiments.figures", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m experiments.figures", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--run", required=True, metavar="RUN_DIR", help="the folder of a table1_comparison run")
     p.add_argument("--only", metavar="NAMES", help="comma-separated figures to redraw, each by a unique prefix of "

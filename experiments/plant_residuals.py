@@ -1,6 +1,6 @@
 """What identified physics misses on a dataset: the statistics that compare a plant with real flights.
 
-    python -m quadtcn.experiments.plant_residuals [--data PATH --vehicle NAME] [--plant crazyflie] [--out DIR]
+    python -m experiments.plant_residuals [--data PATH --vehicle NAME] [--plant crazyflie] [--out DIR]
 
 Fits ``physics_sysid`` on the training flights (as Table I does) and, on the test flights, reports
 its one-step acceleration residual (the measured change of body rate and velocity over one sample

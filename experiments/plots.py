@@ -14,7 +14,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from . import fileio, metrics  # noqa: E402
+from quadtcn import fileio, metrics  # noqa: E402
 
 LABELS = {"velocity": "velocity MSE (m/s)$^2$", "body_rate": "body-rate MSE (rad/s)$^2$"}
 

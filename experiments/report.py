@@ -1,19 +1,18 @@
 """A markdown report of finished runs, generated from their results.json (never retyped).
 
-    python -m quadtcn.experiments.report RUN_DIR [RUN_DIR ...] [--out docs/results.md]
+    python -m experiments.report RUN_DIR [RUN_DIR ...] [--out docs/results.md]
 
 Per run: what made it (command, start, wall time, machine, versions, commit), the dataset and
 split (groups held out), the vehicle and its identification, the Table-I-shaped MSE table, and
 the checks against hold-last-state: each model's error relative to hold at 0.45 s and 0.90 s,
 whether it ever exceeds 10x hold or is not finite; with several seeds each model's mean and spread
 over them; the hybrids against physics_sysid; End2End-TCN's rank with the differences the seeds
-resolve (``quadtcn.experiments.seeds``).
+resolve (``experiments.seeds``).
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from pathlib import Path
 
@@ -21,28 +20,7 @@ from quadtcn import fileio, metrics
 
 from . import seeds
 from .readme_block import headline, splice
-from .run_record import load_run
-
-
-
-def hold_checks(record: dict) -> list[str]:
-    """Table rows: model, velocity and body-rate MSE / hold's at the check horizons, worst ratio over
-    all steps, finite; empty when the run has no hold row."""
-    models = record["models"]
-    if "hold" not in models:
-        return []
-    dt, hold = record["dataset"]["dt"], models["hold"]
-    future = len(hold["mse_velocity"])
-    steps = metrics.horizon_steps(dt, seeds.CHECK_SECONDS, future)
-    head = ["model"] + [f"{q} {(k + 1) * dt:.2f} s / hold" for k in steps for q in ("vel", "rate")]
-    lines = ["| " + " | ".join(head + ["max over steps / hold", "finite"]) + " |", "|" + "---|" * (len(head) + 2)]
-    for name, m in models.items():
-        ratios = {q: [a / b for a, b in zip(m[f"mse_{q}"], hold[f"mse_{q}"])] for q in ("velocity", "body_rate")}
-        cells = [f"{ratios[q][k]:.3g}" for k in steps for q in ("velocity", "body_rate")]
-        worst = max(max(r) for r in ratios.values())
-        finite = all(math.isfinite(x) for q in ("velocity", "body_rate") for x in m[f"mse_{q}"])
-        lines.append("| " + " | ".join([name, *cells, f"{worst:.3g}", "yes" if finite else "**no**"]) + " |")
-    return lines
+from .run_record import hold_checks, load_run, paper_lines
 
 
 def controller_table(record: dict) -> list[str]:
@@ -91,31 +69,6 @@ def run_section(run_dir) -> str:
     return "\n".join(lines) + "\n"
 
 
-# The paper's Table I on the real Pelican flights (Looper and Waslander 2021; ../shared/paper/README.md):
-# MSE of velocity, (m/s)^2, and body rate, (rad/s)^2, at 0.45 s and 0.90 s.
-PAPER_PELICAN = {"physics": {"velocity": (0.0892, 0.938), "body_rate": (0.0981, 1.08)},
-                 "end2end_tcn": {"velocity": (0.00881, 0.0357), "body_rate": (0.0352, 0.0464)}}
-
-
-def paper_lines(record: dict) -> list[str]:
-    """A built-in Pelican run's nominal physics and End2End-TCN beside the paper's on real Pelican
-    flights: how hard the built-in plant is for each, against the flights it stands in for."""
-    models, dt = record["models"], record["dataset"]["dt"]
-    if not record["dataset"]["source"].startswith("builtin:") or record["vehicle"]["name"] != "pelican":
-        return []
-    steps = metrics.horizon_steps(dt, seeds.CHECK_SECONDS, len(next(iter(models.values()))["mse_velocity"]))
-    if len(steps) != 2 or not set(PAPER_PELICAN) <= set(models):
-        return []
-    head = [f"{q} {s:g} s" for s in seeds.CHECK_SECONDS for q in ("vel", "rate")]
-    lines = ["| model | flights | " + " | ".join(head) + " |", "|---|---|" + "---|" * len(head)]
-    for name, paper in PAPER_PELICAN.items():
-        ours = [models[name][f"mse_{q}"][k] for k in steps for q in ("velocity", "body_rate")]
-        theirs = [paper[q][i] for i in range(2) for q in ("velocity", "body_rate")]
-        lines += [f"| {name} | built-in (this run) | " + " | ".join(f"{v:.3g}" for v in ours) + " |",
-                  f"| {name} | real Pelican (the paper's Table I) | " + " | ".join(f"{v:.3g}" for v in theirs) + " |"]
-    return ["The paper's models on the real Pelican flights beside the same models here (MSE):", "", *lines]
-
-
 def residual_lines(records: dict) -> list[str]:
     """A plant_residuals run's (or several side by side) statistics, with what they mean."""
     from .plant_residuals import stats_table
@@ -143,7 +96,7 @@ def compare_section(run_a: str, run_b: str) -> str:
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m quadtcn.experiments.report", description=__doc__,
+    p = argparse.ArgumentParser(prog="python -m experiments.report", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("runs", nargs="+", help="run directories (each with results.json)")
     p.add_argument("--out", help="markdown file to write (default: print)")
@@ -157,7 +110,7 @@ def main(argv=None) -> int:
         print(f"wrote {args.readme}")
         return 0
     flags = "".join(f" --compare {pair}" for pair in args.compare)
-    text = "# Results\n\nGenerated by `python -m quadtcn.experiments.report " + " ".join(args.runs) + flags + "`.\n\n"
+    text = "# Results\n\nGenerated by `python -m experiments.report " + " ".join(args.runs) + flags + "`.\n\n"
     text += plant_section(args.runs)
     text += "\n".join(compare_section(*pair.split(",")) for pair in args.compare)
     text += "\n".join(run_section(r) for r in args.runs)

@@ -1,6 +1,6 @@
 """Table II: End2End-TCN at the paper's four sizes (5, 8, 10, 12 blocks).
 
-    python -m quadtcn.experiments.table2_scaling [--data PATH] [--budget quick|paper] [--sizes 5,8,10,12]
+    python -m experiments.table2_scaling [--data PATH] [--budget quick|paper] [--sizes 5,8,10,12]
 
 For each size: parameters and batch-1 forward-pass rate (Hz, median after warm-up, on this
 machine's device) at the paper's full width, and MSE at 0.45 s and 0.90 s after training.

@@ -1,6 +1,6 @@
 """Reference predictors: hold-last-state and the nominal physics model, on the built-in flights.
 
-    python -m quadtcn.experiments.baselines [--data PATH] [--out DIR]
+    python -m experiments.baselines [--data PATH] [--out DIR]
 
 Prints a Table-I-shaped markdown table (MSE of velocity and body rate at 0.01 s, 0.45 s, 0.90 s)
 and writes results.json and table.md into --out.

@@ -6,14 +6,11 @@ import argparse
 import dataclasses
 import datetime as _dt
 import json
-import os
-import platform
 import time
-import sys
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from quadtcn import fileio, identify, recipes, runspec, sim, vehicles, windowing
+from quadtcn import fileio, identify, provenance, recipes, runspec, sim, vehicles, windowing
 from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
 from quadtcn.cli import read_flags, read_options, run_main  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
@@ -56,7 +53,7 @@ class Setup(NamedTuple):
 
 def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     """The shared flags of every experiment."""
-    p = argparse.ArgumentParser(prog=f"python -m quadtcn.experiments.{experiment}", description=doc,
+    p = argparse.ArgumentParser(prog=f"python -m experiments.{experiment}", description=doc,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", help="dataset: CSV folder, .npz file/folder or the Pelican .mat (default: built-in synthetic flights)")
     p.add_argument("--out", help=f"output folder (default runs/{experiment}-<timestamp>/)")
@@ -115,7 +112,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
             fit_vehicle: bool = True) -> Setup:
     """``runspec.prepare`` of the flags' ``run_spec`` and the output folder; with ``fit_vehicle``
     (experiments with physics-based models) the least-squares fit of --vehicle on the training flights."""
-    started, git_at_start = time.time(), git_state()
+    started, git_at_start = time.time(), provenance.git_state()
     spec = run_spec(args, experiment, fit_vehicle=fit_vehicle)
     spec.given_vehicle()  # a bad file fails before any work
     if not args.data:
@@ -177,8 +174,8 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
     return {
         "experiment": experiment,
         "created": _dt.datetime.now().isoformat(timespec="seconds"),
-        "machine": machine(),
-        "provenance": provenance(setup.started, setup.git_at_start),
+        "machine": provenance.machine(),
+        "provenance": provenance.record(setup.started, setup.git_at_start),
         "dataset": dataset_record(setup),
         "past_steps": setup.window.past_steps,
         "future_steps": setup.window.future_steps,
@@ -199,55 +196,6 @@ def write_outputs(setup: Setup, record: dict, table: str) -> None:
     text = json.dumps(fileio.to_jsonable(record), indent=1)  # unsorted: models stay in the table's order
     fileio.atomic_write(setup.out_dir / "results.json", lambda handle: handle.write(text.encode()))
     print(f"wrote {setup.out_dir}")
-
-
-def git_state() -> tuple[str, bool]:
-    """(HEAD commit, whether tracked files differ from it) of the checkout this code runs from; ("", False) outside git."""
-    import subprocess
-
-    def git(*cmd):
-        try:
-            return subprocess.run(["git", *cmd], capture_output=True, text=True, timeout=10,
-                                  cwd=Path(__file__).parent).stdout.strip()
-        except (OSError, subprocess.SubprocessError):
-            return ""
-
-    return git("rev-parse", "HEAD"), bool(git("status", "--porcelain", "--untracked-files=no"))
-
-
-def provenance(started: float | None, git_at_start: tuple[str, bool] | None = None) -> dict:
-    """How the run was made: command line, UTC start and wall time, CPU/GPU and cores, versions, git commit.
-
-    The commit is the one at the start (``git_at_start``: the code the run imported); a checkout
-    that changed before the end is recorded as ``git_changed_during_run`` with the end's state.
-    """
-    import jax
-
-    import quadtcn
-
-    cpu = next((line.split(":", 1)[1].strip() for line in _read_lines("/proc/cpuinfo") if line.startswith("model name")),
-               platform.processor())
-    now = git_state()
-    commit, dirty = git_at_start or now
-    record = {"command": " ".join([Path(sys.argv[0]).name, *sys.argv[1:]]),
-              "started_utc": _dt.datetime.fromtimestamp(started or time.time(), _dt.timezone.utc).isoformat(timespec="seconds"),
-              "wall_seconds": round(time.time() - started, 1) if started else None,
-              "cpu": cpu, "cores": os.cpu_count(), "devices": [str(d.device_kind) for d in jax.devices()],
-              "jax": jax.__version__, "quadtcn": quadtcn.__version__, "git_commit": commit, "git_dirty": dirty}
-    if git_at_start is not None and now != git_at_start:
-        record["git_changed_during_run"] = f"{now[0][:10]}{' (dirty)' if now[1] else ''} at the end"
-    return record
-
-
-def _read_lines(path: str) -> list[str]:
-    try:
-        return Path(path).read_text().splitlines()
-    except OSError:
-        return []
-
-
-def machine() -> str:
-    return f"{platform.node()} {platform.machine()} {os.cpu_count()} cores, {platform.python_implementation()} {platform.python_version()}"
 
 
 def parse_models(text: str | None, allowed: tuple[str, ...], *, flag: str = "--models") -> tuple[str, ...]:

@@ -1,6 +1,6 @@
 """Table III: ablation of End2End-TCN's design (BN, dropout, SG, WL2, L1).
 
-    python -m quadtcn.experiments.table3_ablation [--data PATH] [--budget quick|paper] [--rows plain,bn_l1]
+    python -m experiments.table3_ablation [--data PATH] [--budget quick|paper] [--rows plain,bn_l1]
 
 The paper's six rows, all at the comparison size and training budget:
     plain     no batch norm, L2 loss
