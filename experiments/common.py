@@ -12,7 +12,7 @@ from typing import Callable, NamedTuple
 
 from quadtcn import fileio, identify, provenance, recipes, runspec, sim, vehicles, windowing
 from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
-from quadtcn.cli import read_flags, read_options, run_main  # noqa: F401  every experiment's __main__ runs through it
+from quadtcn.cli import read_flags, read_options, run_main, set_flag  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
 
 BUDGETS = recipes.NAMES  # --budget NAME picks one of quadtcn.recipes.RECIPES
@@ -82,6 +82,7 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--split-by", metavar="REGEX", help="group flights equal once the first match is removed "
                    "('_rep[0-9]+': the repetitions of a trajectory); segments of one log are always one group")
     read_flags(p)
+    set_flag(p)
     p.add_argument("--vehicle", help="a preset (pelican, crazyflie, generic) or a vehicle TOML file: nominal physics "
                    "integrates it, physics_sysid and the hybrids start from its least-squares fit on the training "
                    "flights (default: pelican for the built-in flights, generic with --data)")
@@ -105,7 +106,7 @@ def run_spec(args: argparse.Namespace, experiment: str, *, fit_vehicle: bool = T
                                vehicle=args.vehicle or (None if args.data or args.plant == "pelican" else args.plant))
     built_in = sim.class_config(args.plant, n_flights=spec.sim.n_flights, seconds=spec.sim.seconds, seed=spec.sim.seed,
                                 command_excitation=args.command_excitation)
-    return dataclasses.replace(spec, sim=built_in)
+    return runspec.with_settings(dataclasses.replace(spec, sim=built_in), args.settings)
 
 
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print, *,

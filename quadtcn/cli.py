@@ -125,6 +125,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--resume", action="store_true", help="continue an interrupted run from its last checkpoint")
     t.add_argument("--skip-bad", action="store_true", help="skip malformed flights (and say which) instead of stopping")
     read_flags(t)
+    set_flag(t)
     t.add_argument("--split-by", metavar="REGEX", help="hold out whole groups: flights equal once the first match "
                    "is removed ('_rep[0-9]+': the repetitions of a trajectory) are one group")
     t.add_argument("--vehicle", help=VEHICLE_HELP)
@@ -191,6 +192,13 @@ def read_flags(parser: argparse.ArgumentParser, rate: str = RATE_HELP) -> None:
     parser.add_argument("--column-map", help=COLUMN_MAP_HELP)
     parser.add_argument("--rate", type=float, metavar="HZ", help=rate)
     parser.add_argument("--topics", metavar="FILE", help=TOPICS_HELP)
+
+
+def set_flag(parser: argparse.ArgumentParser) -> None:
+    """``--set PATH=VALUE`` (repeatable): any field of the run's spec (``runspec.with_settings``)."""
+    parser.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="settings",
+                        help="set any field of the run's spec, e.g. train.learning_rate=1e-3, train.select=best, "
+                             "split.tails_below=0 (repeatable; quadtcn.runspec.RunSpec)")
 
 
 def read_options(args):
@@ -338,8 +346,9 @@ def train_spec(args):
                                        skip_bad=args.skip_bad, past=args.past, future=args.future, vehicle=args.vehicle,
                                        model=args.model, members=args.seeds)
     split = dataclasses.replace(spec.split, train_stride=stride, eval_stride=max(stride, recipe.test_stride))
-    return dataclasses.replace(spec, split=split, size=args.size or spec.size, prior_steps=spec.train.steps or spec.prior_steps,
+    spec = dataclasses.replace(spec, split=split, size=args.size or spec.size, prior_steps=spec.train.steps or spec.prior_steps,
                                identify=workflows.needs_identification(args.model, spec.given_vehicle()))
+    return runspec.with_settings(spec, args.settings)
 
 
 def _evaluate(args) -> int:

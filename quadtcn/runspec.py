@@ -12,8 +12,9 @@ library all go through it. Recipes make specs (``RunSpec.from_recipe``).
 
 from __future__ import annotations
 
+import ast
 import dataclasses
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, Sequence
 
 from . import readers, recipes, sim, vehicles, windowing
 from .errors import ConfigError, DataError
@@ -252,6 +253,43 @@ def window_flights(flights: list[Flight], window: windowing.WindowSpec, source: 
         raise DataError(f"{source}: no flight is one window long ({window.past_steps} past + {window.future_steps} "
                         f"future = {window.window_steps} samples); flights (samples): {lengths}")
     return kept, notes
+
+
+def with_settings(spec: RunSpec, settings: Sequence[str] = ()) -> RunSpec:
+    """``spec`` with each "PATH=VALUE" of ``settings`` set (``--set train.learning_rate=1e-3``,
+    ``--set split.tail_fraction=0.1``): PATH names a field of the RunSpec or of a config inside it,
+    VALUE a Python literal (a bare word is a string). ConfigError naming the setting when the path
+    or the value is wrong."""
+    for setting in settings:
+        path, sep, text = setting.partition("=")
+        if not sep or not path.strip():
+            raise ConfigError(f"--set {setting!r}: expected PATH=VALUE, e.g. train.learning_rate=1e-3")
+        try:
+            value = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            value = text.strip()
+        spec = _set_field(spec, path.strip().split("."), value, setting)
+    return spec
+
+
+def _set_field(config, names: list[str], value, setting: str):
+    """``config`` (a frozen dataclass) with the field at ``names`` replaced by ``value``."""
+    fields = {f.name for f in dataclasses.fields(config)} if dataclasses.is_dataclass(config) else set()
+    if names[0] not in fields:
+        kind = type(config).__name__
+        raise ConfigError(f"--set {setting}: {kind} has no field {names[0]!r}"
+                          + (f" (fields: {', '.join(sorted(fields))})" if fields else f" ({kind} has no fields)"))
+    current = getattr(config, names[0])
+    if len(names) > 1:
+        value = _set_field(current, names[1:], value, setting)
+    elif isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    elif isinstance(current, tuple) and isinstance(value, list):
+        value = tuple(value)
+    try:
+        return dataclasses.replace(config, **{names[0]: value})
+    except TypeError as err:
+        raise ConfigError(f"--set {setting}: {err}") from None
 
 
 def default_vehicle(path: str | None) -> str:

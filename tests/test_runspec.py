@@ -8,7 +8,7 @@ import pytest
 from conftest import build_flight
 
 import quadtcn
-from quadtcn import cli, evaluate, identify, readers, recipes, windowing
+from quadtcn import cli, evaluate, identify, readers, recipes, runspec, windowing
 from experiments import common
 from quadtcn.runspec import RunSpec, SplitSpec, prepare
 
@@ -119,3 +119,27 @@ def test_few_flights_hold_back_every_training_flights_tail_for_validation(csv_di
     assert whole.train.offsets[-1] == 300 * len(whole.split.train)
     with pytest.raises(quadtcn.errors.ConfigError, match="tail_fraction"):
         SplitSpec(tail_fraction=1.0)
+
+
+def test_set_changes_any_field_of_the_spec_and_names_a_wrong_one():
+    spec = RunSpec.from_recipe("test")
+    changed = runspec.with_settings(spec, ["train.learning_rate=1e-3", "train.select=best", "split.tails_below=0",
+                                           "split.tail_fraction=0", "members=2", "past=0.5s"])
+    assert (changed.train.learning_rate, changed.train.select, changed.members, changed.past) == (1e-3, "best", 2, "0.5s")
+    assert (changed.split.tails_below, changed.split.tail_fraction) == (0, 0.0)
+    assert changed.train.epochs == spec.train.epochs and changed.sim == spec.sim  # the rest as it was
+    with pytest.raises(quadtcn.errors.ConfigError, match="TrainConfig has no field 'lr'.*learning_rate"):
+        runspec.with_settings(spec, ["train.lr=1e-3"])
+    with pytest.raises(quadtcn.errors.ConfigError, match="select"):  # a value the config refuses
+        runspec.with_settings(spec, ["train.select=sometimes"])
+    with pytest.raises(quadtcn.errors.ConfigError, match="PATH=VALUE"):
+        runspec.with_settings(spec, ["train.learning_rate"])
+
+
+def test_the_cli_and_the_experiments_take_set_alike():
+    experiment = common.parser("table1_comparison", "").parse_args(["--budget", "test", "--set", "train.select=best"])
+    train_args = cli._parser().parse_args(["train", "--model", "end2end_tcn", "--data", "d", "--out", "o",
+                                           "--set", "train.select=best"])
+    assert common.run_spec(experiment, "table1_comparison").train.select == "best"
+    assert cli.train_spec(train_args).train.select == "best"
+    assert cli.main(["train", "--model", "end2end_tcn", "--data", "d", "--out", "o", "--set", "train.lr=1"]) == 2
