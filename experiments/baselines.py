@@ -18,21 +18,25 @@ from quadtcn import metrics, models
 from quadtcn.evaluate import score
 from quadtcn.windowing import gather
 
-from . import common, configs
+from . import common
 
 MODELS = ("hold", "physics")
 
 
 def evaluate_untrained(setup: common.Setup, name: str) -> dict:
     """Evaluate a predictor with no trainable parameters on the test windows."""
-    model = models.build(name, configs.model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)))
-    example = gather(setup.test, np.arange(2))
-    variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
+    model, variables = untrained_model(setup, name)
     predict = functools.partial(jax.jit(model.predict), variables)  # variables an argument, not constants
     start = time.perf_counter()
     scored = score(predict, setup.test, batch_size=common.eval_batch_size(setup))
     return {"params": 0, "train_seconds": 0.0, "train_steps": 0, "eval_seconds": time.perf_counter() - start,
             **scored.entry}
+
+
+def untrained_model(setup: common.Setup, name: str):
+    """(Model, variables) of hold or the nominal physics for this setup (``models.untrained``)."""
+    return models.untrained(name, gather(setup.test, np.arange(2)), dt_s=setup.dt, vehicle=setup.vehicle_for(name),
+                            norm=setup.norm, seed=setup.args.seed)
 
 
 def main(argv=None) -> int:

@@ -10,10 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, fileio, flying, identify, models, runspec, saving, sim, windowing
+from quadtcn import control, fileio, flying, identify, models, runspec, saving, sim
 from quadtcn.errors import ConfigError
 
 from . import aggregation, common, configs
+from .baselines import untrained_model
 from .runner import run_model
 
 ENSEMBLE = "end2end_ensemble"
@@ -53,9 +54,7 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
                               f"a table1_comparison run with --seeds 2 or more")
         return loaded.model, loaded.variables, loaded.members
     if name in UNTRAINED:
-        model = models.build(name, configs.model_config(name, setup.budget, setup.dt, setup.vehicle_for(name)))
-        example = windowing.gather(setup.test, np.arange(2))
-        variables = model.init(jax.random.PRNGKey(setup.args.seed), example, norm=setup.norm)
+        model, variables = untrained_model(setup, name)
         return model, jax.tree.map(lambda x: jnp.asarray(x)[None], variables), 1
     if models_from is not None:
         raise ConfigError(f"closed_loop: {models_from / 'models' / name} not found (train it with table1_comparison)")

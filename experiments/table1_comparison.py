@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from quadtcn import identify, metrics, runspec
+from quadtcn import identify, metrics, models, runspec
 from quadtcn.models import hybrid
 
 from . import common, configs, floors, seeds, table1_figures
@@ -21,7 +21,7 @@ from .runner import run_model
 
 MODELS = ("end2end_tcn", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid",
           "physics", "physics_sysid", "hold")
-UNTRAINED = ("physics", "hold")
+UNTRAINED = models.UNTRAINED
 
 
 def main(argv=None) -> int:

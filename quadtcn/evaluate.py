@@ -118,10 +118,9 @@ def summarize(pred: np.ndarray, target: np.ndarray, std: np.ndarray | None = Non
 def hold_entry(windows: Windows) -> dict:
     """``summarize`` of hold-last-state (the last measured body rate and velocity at every step) on
     ``windows``: a model whose error is not well below it predicts nothing the last state did not say."""
-    from .models import build
+    from .models import untrained
 
-    hold = build("hold")
-    variables = hold.init(None, gather(windows, np.arange(1)))
+    hold, variables = untrained("hold", gather(windows, np.arange(1)), dt_s=windows.dt)
     return score(lambda batch: hold.predict(variables, batch), windows).entry
 
 

@@ -58,8 +58,8 @@ def vehicle_errors(vehicle, test: windowing.Windows, norm: dict) -> dict[str, tu
 
     entries = {}
     for name in ("physics", "hold"):
-        model = models.build(name, models.default_config(name, dt_s=test.dt, vehicle=vehicle))
-        variables = model.init(jax.random.PRNGKey(0), windowing.gather(test, np.arange(1)), norm=norm)
+        model, variables = models.untrained(name, windowing.gather(test, np.arange(1)), dt_s=test.dt, vehicle=vehicle,
+                                            norm=norm)
         entries[name] = score(functools.partial(jax.jit(model.predict), variables), test).entry
     out = {}
     for label, key in (("body rate", "mse_body_rate"), ("velocity", "mse_velocity")):

@@ -16,7 +16,7 @@ from quadtcn.errors import ConfigError, DataError
 from quadtcn import fileio, vehicles
 from quadtcn.tcn import TCNConfig
 from quadtcn.models import (MODEL_NAMES, PhysicsPrior, build, config_from_dict, config_to_dict, default_config, end2end,
-                            hybrid, param_count, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle)
+                            hybrid, param_count, untrained, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle)
 
 TCN_FIELDS = {f.name for f in dataclasses.fields(TCNConfig)}
 PRIOR_FIELDS = {f.name for f in dataclasses.fields(PhysicsPrior)}
@@ -415,3 +415,16 @@ def test_configs_saved_flat_by_earlier_versions_read_as_composed():
     assert config_from_dict("physics", flat, complete=True) == default_config("physics", dt_s=0.02)
     with pytest.raises(ConfigError, match="lacks PhysicsPrior field.s. substeps"):
         config_from_dict("physics", {k: v for k, v in flat.items() if k != "substeps"}, complete=True)
+
+
+def test_untrained_models_are_set_up_in_one_place(batch):
+    model, variables = untrained("physics", batch, dt_s=0.02, vehicle="crazyflie")
+    assert model.config == default_config("physics", dt_s=0.02, vehicle="crazyflie")
+    expected = build("physics", model.config)
+    np.testing.assert_allclose(model.predict(variables, batch),
+                               expected.predict(expected.init(jax.random.PRNGKey(0), batch), batch), rtol=1e-6)
+    hold, held = untrained("hold", batch, dt_s=0.01)
+    last = np.concatenate([batch["last_state"][:, 6:9], batch["last_state"][:, 9:12]], axis=1)
+    np.testing.assert_allclose(hold.predict(held, batch), np.repeat(last[:, None], batch["targets"].shape[1], 1))
+    with pytest.raises(ConfigError, match="has parameters to train"):
+        untrained("end2end_tcn", batch, dt_s=0.01)

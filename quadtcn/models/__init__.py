@@ -109,6 +109,21 @@ def build(name: str, config=None) -> Model:
     return lstm.make_model(config)
 
 
+UNTRAINED = ("hold", "physics")
+
+
+def untrained(name: str, example: dict, *, dt_s: float, vehicle=None, norm: dict | None = None, seed: int = 0):
+    """(Model, variables) of ``name``, a model with nothing to train (``UNTRAINED``: hold, or the
+    nominal physics integrating ``vehicle`` at ``dt_s`` s), initialised on ``example`` (a batch)
+    with ``norm``: the one place such a model is set up, for every evaluation of it."""
+    import jax
+
+    if name not in UNTRAINED:
+        raise ConfigError(f"untrained: {name!r} has parameters to train; untrained models are {', '.join(UNTRAINED)}")
+    model = build(name, default_config(name, dt_s=dt_s, vehicle=vehicle))
+    return model, model.init(jax.random.PRNGKey(seed), example, norm=norm)
+
+
 def param_count(name: str, config=None) -> int:
     """Trainable parameters of ``name`` with ``config`` (no allocation for the TCN models)."""
     _check_name(name)
@@ -120,5 +135,5 @@ def param_count(name: str, config=None) -> int:
     raise ConfigError(f"param_count: only end2end_tcn and the TCN hybrids are counted without a batch; got {name}")
 
 
-__all__ = ["MODEL_NAMES", "SIZES", "Model", "PhysicsPrior", "build", "default_config", "config_from_dict",
+__all__ = ["MODEL_NAMES", "SIZES", "UNTRAINED", "Model", "PhysicsPrior", "build", "untrained", "default_config", "config_from_dict",
            "config_to_dict", "param_count", "vehicle_of", "with_dt", "with_physics", "with_tcn", "with_vehicle"]
