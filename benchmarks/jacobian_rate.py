@@ -22,7 +22,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import common  # noqa: E402
-from quadtcn import windowing  # noqa: E402
+from quadtcn.data import windowing  # noqa: E402
 from quadtcn.models import build, default_config  # noqa: E402
 
 MODELS = ("physics", "end2end_tcn@quick", "end2end_tcn@5", "motor_hybrid@quick", "lstm_hybrid@quick")

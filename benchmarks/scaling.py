@@ -27,7 +27,7 @@ FULL = dict(size="quick", batch_size=256, steps=20, epochs=3, windows=8192)
 
 def _flights(n_windows: int, seed: int = 0):
     """Smooth random flights (sums of sinusoids) giving at least ``n_windows`` windows of P + F."""
-    from quadtcn.flight import COLUMNS, from_table
+    from quadtcn.data.flight import COLUMNS, from_table
 
     rng = np.random.default_rng(seed)
     per_flight = 2000
@@ -48,7 +48,7 @@ def measure(devices: int, *, size: str, batch_size: int, steps: int, epochs: int
     import jax
 
     from quadtcn import models, train
-    from quadtcn import windowing
+    from quadtcn.data import windowing
 
     flights = _flights(windows)
     data = train.FitData(windowing.make_windows(flights, windowing.WindowSpec(common.PAST_STEPS, common.FUTURE_STEPS)),

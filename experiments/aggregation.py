@@ -14,7 +14,8 @@ import dataclasses
 import functools
 import time
 
-from quadtcn import ensemble, flying, windowing
+from quadtcn import ensemble, flying
+from quadtcn.data import windowing
 from quadtcn.evaluate import score
 
 from . import common

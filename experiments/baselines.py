@@ -16,7 +16,7 @@ import numpy as np
 
 from quadtcn import metrics, models
 from quadtcn.evaluate import score
-from quadtcn.windowing import gather
+from quadtcn.data.windowing import gather
 
 from . import common
 

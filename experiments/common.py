@@ -10,7 +10,8 @@ import time
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from quadtcn import fileio, identify, provenance, recipes, runspec, sim, vehicles, windowing
+from quadtcn import fileio, identify, provenance, recipes, runspec, sim, vehicles
+from quadtcn.data import windowing
 from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
 from quadtcn.cli import read_flags, read_options, run_main, set_flag  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from quadtcn import metrics, plantfloor
-from quadtcn.windowing import gather
+from quadtcn.data.windowing import gather
 
 from . import common
 

@@ -18,8 +18,9 @@ import functools
 import jax
 import numpy as np
 
-from quadtcn import ensemble, evaluate, metrics, models, windowing
-from quadtcn.windowing import WindowSpec
+from quadtcn import ensemble, evaluate, metrics, models
+from quadtcn.data import windowing
+from quadtcn.data.windowing import WindowSpec
 
 from . import common, configs, floors, seeds
 from .baselines import evaluate_untrained

@@ -13,7 +13,7 @@ import numpy as np
 
 from quadtcn import fileio, metrics
 from quadtcn.errors import ConfigError
-from quadtcn.windowing import gather
+from quadtcn.data.windowing import gather
 
 from . import analysis, common, plots
 

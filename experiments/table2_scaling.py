@@ -20,7 +20,7 @@ import numpy as np
 
 from quadtcn import metrics, models
 from quadtcn.recipes import Recipe
-from quadtcn.windowing import gather
+from quadtcn.data.windowing import gather
 
 from . import common
 from .runner import run_model

@@ -24,16 +24,16 @@ __version__ = "0.3.0"
 
 # public name -> the module that defines it
 _EXPORTS = {
-    "load_flights": "readers",
-    "WindowSpec": "windowing",
-    "make_windows": "windowing",
-    "make_batch": "windowing",
+    "load_flights": "data.readers",
+    "WindowSpec": "data.windowing",
+    "make_windows": "data.windowing",
+    "make_batch": "data.windowing",
     "default_config": "models",
     "build": "models",
     "TrainConfig": "fitting",
     "FitData": "fitting",
-    "fit_normalization": "windowing",
-    "gather": "windowing",
+    "fit_normalization": "data.windowing",
+    "gather": "data.windowing",
     "fit": "train",
     "save": "saving",
     "load": "saving",
@@ -59,7 +59,7 @@ def __getattr__(name: str):
 
 @functools.cache
 def _modules() -> frozenset[str]:
-    """The package's modules and subpackages (``quadtcn.models``, ``quadtcn.formats`` ...), by name;
+    """The package's modules and subpackages (``quadtcn.models``, ``quadtcn.data.formats`` ...), by name;
     listed once, not on every attribute lookup that misses."""
     import pkgutil
 

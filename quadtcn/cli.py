@@ -203,7 +203,7 @@ def set_flag(parser: argparse.ArgumentParser) -> None:
 
 def read_options(args):
     """``readers.ReadOptions`` from the flags of ``_read_flags``."""
-    from .readers import ReadOptions
+    from .data.readers import ReadOptions
 
     return ReadOptions(column_map=args.column_map, rate_hz=args.rate, topics=args.topics,
                        partial=getattr(args, "skip_bad", None))
@@ -225,7 +225,8 @@ def _notes(notes, skipped=()) -> None:
 
 
 def _simulate(args) -> int:
-    from . import readers, sim
+    from . import sim
+    from .data import readers
 
     result = sim.simulate_flights(sim.class_config(args.vehicle, n_flights=args.flights, seconds=args.seconds,
                                                    seed=args.seed, command_excitation=args.command_excitation))
@@ -240,7 +241,7 @@ def _simulate(args) -> int:
 def _inspect(args) -> int:
     """Every log's streams and what a flight lacks (exit 0 for each file read, a log with no
     flight too), then the flights; exit 2 for a file that could not be read at all."""
-    from . import formats, logs, readers
+    from .data import formats, logs, readers
     from .errors import DataError
 
     options = read_options(args)

@@ -26,7 +26,8 @@ from typing import Any, Callable, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from . import physics, vehicles, windowing
+from . import physics, vehicles
+from .data import windowing
 from .errors import ConfigError
 from .models import end2end
 from .models.base import Model, Variables

@@ -8,7 +8,7 @@ from typing import Callable, NamedTuple
 import numpy as np
 
 from . import metrics
-from .windowing import Windows, gather
+from .data.windowing import Windows, gather
 
 PredictFn = Callable[[dict], object]
 

@@ -26,7 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import fileio, saving, windowing
+from . import fileio, saving
+from .data import windowing
 from .errors import ConfigError
 
 JAX_FILE = "predict.jax_export"

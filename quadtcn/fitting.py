@@ -14,9 +14,9 @@ from typing import Any, NamedTuple, Sequence
 import numpy as np
 
 from . import recipes
-from . import windowing
+from .data import windowing
 from .errors import ConfigError
-from .flight import TARGET_DIM
+from .data.flight import TARGET_DIM
 
 SCHEDULES = ("constant", "cosine", "warmup_cosine")
 LOSSES = ("l1", "l2", "wl2")

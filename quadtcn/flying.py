@@ -19,8 +19,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import cascade, control, physics, sim, windowing
-from .flight import Flight
+from . import cascade, control, physics, sim
+from .data import windowing
+from .data.flight import Flight
 
 CRASH_DISTANCE_M = 3.0  # a position error beyond this (or the ground, or NaN) ends the flight as a crash
 

@@ -26,9 +26,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .columns import euler_to_matrix
+from .data.columns import euler_to_matrix
 from .errors import DataError
-from .flight import Flight
+from .data.flight import Flight
 from .vehicles import GRAVITY, Vehicle
 
 # Candidate motor dead times (samples) and first-order lags (s) tried by stage 1.

@@ -1,6 +1,6 @@
 """Differentiable rigid-body quadrotor model (paper eqs. 2-7), integrated with diffrax.
 
-State (12): euler (roll, pitch, yaw) 0:3, pos 3:6, body_rate 6:9, vel 9:12 (``quadtcn.flight``).
+State (12): euler (roll, pitch, yaw) 0:3, pos 3:6, body_rate 6:9, vel 9:12 (``quadtcn.data.flight``).
 World z points up; gravity is -g e_z. Everything here is pure JAX: jit, vmap and grad work,
 float32 by default and float64 under ``jax.enable_x64``.
 """

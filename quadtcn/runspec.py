@@ -16,10 +16,11 @@ import ast
 import dataclasses
 from typing import TYPE_CHECKING, NamedTuple, Sequence
 
-from . import readers, recipes, sim, vehicles, windowing
+from . import recipes, sim, vehicles
+from .data import readers, windowing
 from .errors import ConfigError, DataError
 from .fitting import TrainConfig
-from .flight import Flight, check_same_rate
+from .data.flight import Flight, check_same_rate
 
 if TYPE_CHECKING:  # imported where used: reading a CSV never loads the optimiser
     from . import identify

@@ -29,7 +29,7 @@ import numpy as np
 
 from . import aero, cascade, fileio, physics, vehicles
 from .errors import ConfigError, DivergenceError
-from .flight import Flight
+from .data.flight import Flight
 
 # Bump when the generated data would change for the same config (invalidates caches).
 # sim-3: the truth aerodynamics of quadtcn.aero (inflow, flapping moments, spin-down lag, battery sag).

@@ -10,9 +10,10 @@ import functools
 from pathlib import Path
 from typing import TYPE_CHECKING, NamedTuple
 
-from . import fileio, readers, recipes, vehicles, windowing
+from . import fileio, recipes, vehicles
+from .data import readers, windowing
 from .errors import DataError
-from .flight import TARGET_COLUMNS, Flight
+from .data.flight import TARGET_COLUMNS, Flight
 from .runspec import HYBRIDS, Dataset, Prepared, RunSpec, identify_vehicle, load_dataset, prepare, vehicle_for, window_flights
 
 if TYPE_CHECKING:  # imported where used: the CLI's light commands never load them

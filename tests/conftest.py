@@ -29,7 +29,7 @@ gc.set_threshold(10_000, 20, 100)
 import numpy as np  # noqa: E402
 import pytest
 
-from quadtcn.flight import COLUMNS, Flight, from_table  # noqa: E402
+from quadtcn.data.flight import COLUMNS, Flight, from_table  # noqa: E402
 
 
 def random_table(n: int = 200, dt: float = 0.01, seed: int = 0, t_start: float = 0.0) -> np.ndarray:
@@ -53,7 +53,8 @@ def build_flight(n: int = 200, dt: float = 0.01, seed: int = 0, name: str = "fli
 def tiny_fit_data(past: int, future: int):
     """FitData of windows (past, future) from two short random flights: train on one, validate on
     the other, normalised by the training flight."""
-    from quadtcn import fitting, windowing
+    from quadtcn import fitting
+    from quadtcn.data import windowing
 
     flights = [build_flight(n, 0.01, seed, f"f{seed}") for seed, n in enumerate((80, 90))]
     spec = windowing.WindowSpec(past, future)

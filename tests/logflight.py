@@ -4,7 +4,7 @@ inside any reader's range once scaled (``commands`` in 0..1)."""
 
 import numpy as np
 
-from quadtcn.flight import Flight, from_table
+from quadtcn.data.flight import Flight, from_table
 
 
 def log_flight(seconds: float = 4.0, dt: float = 0.01, seed: int = 0, name: str = "log") -> Flight:

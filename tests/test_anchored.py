@@ -7,9 +7,10 @@ import numpy as np
 import optax
 import pytest
 
-from quadtcn import models, windowing
+from quadtcn import models
+from quadtcn.data import windowing
 from quadtcn.errors import ConfigError
-from quadtcn.flight import Flight
+from quadtcn.data.flight import Flight
 from quadtcn.models.end2end import anchor_ramp
 
 

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 import quadtcn
-from quadtcn import cli, readers, recipes
+from quadtcn import cli, recipes
+from quadtcn.data import readers
 
 # tiny models trained a few steps; one worker runs the module, so its module fixture is made once
 pytestmark = [pytest.mark.usefixtures("quick_compiles"), pytest.mark.xdist_group("cli")]
@@ -202,7 +203,7 @@ def _crazyflie_log(path, **options):
     """A 3 s Crazyflie micro-SD log written by the tests' writer (``write_crazyflie``)."""
     import write_crazyflie
     from logflight import log_flight
-    from quadtcn.flight import from_table
+    from quadtcn.data.flight import from_table
 
     flight = log_flight(seconds=3.0)
     if options.pop("position_zero", False):

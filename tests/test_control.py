@@ -11,7 +11,8 @@ import pytest
 
 from conftest import build_flight, shared_sim_cache
 from experiments import closed_loop, readme_block, report
-from quadtcn import control, ensemble, models, vehicles, windowing
+from quadtcn import control, ensemble, models, vehicles
+from quadtcn.data import windowing
 from quadtcn.models.base import Model
 
 DT, F, P = 0.01, 10, 4

@@ -189,7 +189,8 @@ def test_table3_every_row_makes_a_model_and_a_train_config():
 
     import jax
 
-    from quadtcn import models, windowing
+    from quadtcn import models
+    from quadtcn.data import windowing
     from conftest import build_flight
 
     test = recipes.RECIPES["test"]

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import tiny_fit_data
-from quadtcn import cli, ensemble, export, models, saving, train, windowing
+from quadtcn import cli, ensemble, export, models, saving, train
+from quadtcn.data import windowing
 
 P, F, B = 6, 4, 3
 

@@ -1,11 +1,11 @@
-"""Flight construction and validation (quadtcn.flight)."""
+"""Flight construction and validation (quadtcn.data.flight)."""
 
 import numpy as np
 import pytest
 
 from conftest import random_table
 from quadtcn.errors import DataError
-from quadtcn.flight import COLUMNS, STATE_DIM, check_same_rate, from_table
+from quadtcn.data.flight import COLUMNS, STATE_DIM, check_same_rate, from_table
 
 
 def test_from_table_fields_and_layout():

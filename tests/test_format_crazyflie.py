@@ -13,10 +13,10 @@ from scipy.spatial.transform import Rotation
 from conftest import real_log
 from logflight import log_flight
 from write_crazyflie import BOOT_S, EXTRA, FIXED_FREQUENCY_ID, PWM_MAX, quatcompress, write_log
-from quadtcn import formats, streams
+from quadtcn.data import formats, streams
 from quadtcn.errors import DataError
-from quadtcn.formats import crazyflie
-from quadtcn.formats.streammap import from_dict
+from quadtcn.data.formats import crazyflie
+from quadtcn.data.formats.streammap import from_dict
 
 # Margin over the interpolation bounds below: they are exact for the true curve, and the flight's
 # second differences only estimate its curvature.

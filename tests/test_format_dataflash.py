@@ -10,10 +10,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from logflight import log_flight
-from quadtcn import streams
+from quadtcn.data import streams
 from quadtcn.errors import ConfigError, DataError
-from quadtcn.formats import dataflash, detect, lacks, read
-from quadtcn.formats.streammap import from_dict
+from quadtcn.data.formats import dataflash, detect, lacks, read
+from quadtcn.data.formats.streammap import from_dict
 from write_dataflash import BOOT_S, FORMATS, JITTER, RATES_HZ, write_bin, write_messages
 
 pytest.importorskip("pymavlink")
@@ -284,7 +284,7 @@ def test_not_a_log(tmp_path, content):
 
 
 def test_import_loads_no_pymavlink():
-    code = "import sys, quadtcn.formats.dataflash; assert 'pymavlink' not in sys.modules"
+    code = "import sys, quadtcn.data.formats.dataflash; assert 'pymavlink' not in sys.modules"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True).returncode == 0
 
 

@@ -7,9 +7,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conftest import real_log
-from quadtcn import streams
-from quadtcn.formats import dataflash, lacks, read
-from quadtcn.formats.streammap import from_dict
+from quadtcn.data import streams
+from quadtcn.data.formats import dataflash, lacks, read
+from quadtcn.data.formats.streammap import from_dict
 
 pytest.importorskip("pymavlink")
 

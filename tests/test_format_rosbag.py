@@ -13,9 +13,9 @@ from logflight import log_flight  # noqa: E402
 from write_rosbag import (EPOCH, FLOAT32_ARRAY, MAVROS_CONTROL, PX4_MOTORS, RATES, sample,  # noqa: E402
                           stream_map_toml, write_bag)
 
-from quadtcn import formats, streams  # noqa: E402
+from quadtcn.data import formats, streams  # noqa: E402
 from quadtcn.errors import DataError  # noqa: E402
-from quadtcn.formats import rosbag  # noqa: E402
+from quadtcn.data.formats import rosbag  # noqa: E402
 
 RATE_HZ = 100.0
 # storage, commands type, clock, latency (s from stamp to record time)
@@ -63,7 +63,7 @@ def assert_matches(got, original, shift_s=0.0, min_fraction=0.9):
 
 
 def _euler(quat):
-    from quadtcn.columns import quaternion_to_euler
+    from quadtcn.data.columns import quaternion_to_euler
 
     return quaternion_to_euler(quat)
 
@@ -199,5 +199,5 @@ def test_clock_running_backwards(flight, tmp_path):
 
 
 def test_import_quadtcn_leaves_rosbags_unloaded():
-    code = "import sys, quadtcn, quadtcn.formats.rosbag; assert not [m for m in sys.modules if m.startswith('rosbags')]"
+    code = "import sys, quadtcn, quadtcn.data.formats.rosbag; assert not [m for m in sys.modules if m.startswith('rosbags')]"
     subprocess.run([sys.executable, "-c", code], check=True)

@@ -13,9 +13,9 @@ from conftest import real_log
 from logflight import log_flight
 from scipy.spatial.transform import Rotation, Slerp
 
-from quadtcn import formats, streams
+from quadtcn.data import formats, streams
 from quadtcn.errors import ConfigError, DataError
-from quadtcn.formats import ulog
+from quadtcn.data.formats import ulog
 
 pytest.importorskip("pyulog")
 import write_ulog as W  # noqa: E402  (pyulog's writer)
@@ -254,7 +254,7 @@ def test_a_clock_that_runs_backwards_is_one_line_error(tmp_path, flight):
 
 
 def test_import_does_not_load_pyulog():
-    code = "import sys, quadtcn, quadtcn.formats.ulog; assert 'pyulog' not in sys.modules"
+    code = "import sys, quadtcn, quadtcn.data.formats.ulog; assert 'pyulog' not in sys.modules"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

@@ -10,9 +10,10 @@ import write_dataflash
 import write_rosbag
 import write_ulog
 from logflight import log_flight
-from quadtcn import cli, formats, readers
+from quadtcn import cli
+from quadtcn.data import formats, readers
 from quadtcn.errors import ConfigError
-from quadtcn.formats import streammap
+from quadtcn.data.formats import streammap
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from quadtcn import models, windowing
+from quadtcn import models
+from quadtcn.data import windowing
 from quadtcn.models import frames
 
 

@@ -5,7 +5,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from quadtcn import aero, identify, sim, train, vehicles, windowing
+from quadtcn import aero, identify, sim, train, vehicles
+from quadtcn.data import windowing
 from quadtcn.errors import DataError
 
 # A 250-class quadrotor with ESC pulse-width commands: nothing like the Pelican's 0..200 map.
@@ -90,7 +91,8 @@ def test_too_little_data_is_one_line():
 
 @pytest.mark.heavy
 def test_cli_identify_writes_a_vehicle_that_loads(simulated, tmp_path, capsys):
-    from quadtcn import cli, readers
+    from quadtcn import cli
+    from quadtcn.data import readers
 
     flights, truth = simulated
     readers.write_csv(flights, tmp_path / "logs")

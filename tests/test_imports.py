@@ -21,7 +21,7 @@ EXPERIMENTS = "experiments"  # the programs above the library, beside it in the 
 # layers' modules only. Each entry is a module or a package (every module under it).
 LAYERS = (
     ("base", ("errors", "fileio", "recipes", "metrics", "distributed", "provenance")),
-    ("data", ("flight", "columns", "segments", "streams", "logs", "windowing", "readers", "formats", "columnmaps")),
+    ("data", ("data",)),
     ("physics and tcn", ("vehicles", "physics", "aero", "cascade", "sim", "plantfloor", "conv", "tcn")),
     ("models", ("models", "ensemble", "evaluate", "predictor", "control", "flying")),
     ("train", ("fitting", "train", "identify", "saving", "export")),
@@ -223,7 +223,7 @@ LIGHT_COMMANDS = {"help": ["--help"], "train help": ["train", "--help"], "inspec
 def light(tmp_path_factory) -> dict[str, str]:
     """{command: its stdout} of the light commands, run one after another in one fresh interpreter
     (which then holds none of the heavy libraries): one start for all of them."""
-    from quadtcn import readers
+    from quadtcn.data import readers
 
     csv = tmp_path_factory.mktemp("light") / "csv"
     readers.write_csv([build_flight(120, 0.01, seed, f"f{seed}") for seed in range(2)], csv)
@@ -253,10 +253,10 @@ def test_every_module_resolves_from_the_front_door_and_the_backend_stays_unstart
     both checks: each needs a fresh one, and the second holds after the first)."""
     names = sorted({m.split(".")[1] for m in module_files() if m.count(".") >= 1 and m.startswith("quadtcn.")
                     and not m.split(".")[1].startswith("_")})
-    assert {"models", "train", "metrics", "readers", "formats", "streams"} <= set(names)
+    assert {"models", "train", "metrics", "data"} <= set(names)
     # every module is listed and, importing a light one and the issue's four, resolves on first use
     code = (f"import quadtcn; names = {names!r}; assert set(names) <= set(dir(quadtcn)), set(names) - set(dir(quadtcn)); "
-            "quadtcn.models, quadtcn.train, quadtcn.metrics, quadtcn.readers, quadtcn.streams.resample; "
+            "quadtcn.models, quadtcn.train, quadtcn.metrics, quadtcn.data.readers, quadtcn.data.streams.resample; "
             "assert callable(quadtcn.gather) and callable(quadtcn.fit_normalization)\n"
             "quadtcn.models.frames, quadtcn.sim, quadtcn.cli" + BACKEND)
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
@@ -268,10 +268,10 @@ LOG_LIBRARIES = ("pyulog", "pymavlink", "rosbags")
 
 def test_reading_a_csv_loads_no_log_library(tmp_path):
     """The log formats' libraries are optional extras: only a log of their format imports them."""
-    from quadtcn import readers
+    from quadtcn.data import readers
 
     readers.write_csv([build_flight(50)], tmp_path)
-    code = (f"import sys, quadtcn, quadtcn.formats, quadtcn.streams; quadtcn.load_flights({str(tmp_path)!r}); "
+    code = (f"import sys, quadtcn, quadtcn.data.formats, quadtcn.data.streams; quadtcn.load_flights({str(tmp_path)!r}); "
             f"loaded = [m for m in {LOG_LIBRARIES!r} if m in sys.modules]; assert not loaded, loaded")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert result.returncode == 0, result.stderr[-2000:]

@@ -1,5 +1,5 @@
-"""Real logs as they come (quadtcn.logs, quadtcn.columns): NanoBench-layout CSVs built here, column
-maps, segments, cuts, copies, and group splits (quadtcn.windowing.group_flights)."""
+"""Real logs as they come (quadtcn.data.logs, quadtcn.data.columns): NanoBench-layout CSVs built here, column
+maps, segments, cuts, copies, and group splits (quadtcn.data.windowing.group_flights)."""
 
 import shutil
 
@@ -7,10 +7,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from quadtcn import cli, columns, logs, runspec, windowing
+from quadtcn import cli, runspec
+from quadtcn.data import columns, logs, windowing
 from quadtcn.errors import ConfigError, DataError
-from quadtcn.flight import COLUMNS
-from quadtcn.readers import load_flights
+from quadtcn.data.flight import COLUMNS
+from quadtcn.data.readers import load_flights
 
 NANOBENCH_HEADER = (
     "t,px,py,pz,qx,qy,qz,qw,roll,pitch,yaw,vx,vy,vz,wx_vicon,wy_vicon,wz_vicon,imu_acc_x,imu_acc_y,imu_acc_z,"

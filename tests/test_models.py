@@ -15,8 +15,7 @@ from quadtcn import physics
 from quadtcn.errors import ConfigError, DataError
 from quadtcn import fileio, vehicles
 from quadtcn.tcn import TCNConfig
-from quadtcn.models import (MODEL_NAMES, PhysicsPrior, build, config_from_dict, config_to_dict, default_config, end2end,
-                            hybrid, param_count, untrained, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle)
+from quadtcn.models import MODEL_NAMES, PhysicsPrior, build, config_from_dict, config_to_dict, default_config, end2end, hybrid, param_count, untrained, vehicle_of, with_dt, with_physics, with_tcn, with_vehicle
 
 TCN_FIELDS = {f.name for f in dataclasses.fields(TCNConfig)}
 PRIOR_FIELDS = {f.name for f in dataclasses.fields(PhysicsPrior)}

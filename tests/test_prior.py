@@ -6,7 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from quadtcn import identify, train, vehicles, windowing
+from quadtcn import identify, train, vehicles
+from quadtcn.data import windowing
 from quadtcn.models import build, default_config, with_physics, with_vehicle
 from quadtcn.vehicles import PELICAN
 

@@ -1,4 +1,4 @@
-"""Dataset readers and writers (quadtcn.readers): round trips and every bad-input message."""
+"""Dataset readers and writers (quadtcn.data.readers): round trips and every bad-input message."""
 
 import os
 
@@ -8,10 +8,10 @@ import pytest
 import scipy.io
 
 from conftest import random_table
-from quadtcn.formats import pelican as pelican_format
+from quadtcn.data.formats import pelican as pelican_format
 from quadtcn.errors import DataError
-from quadtcn.flight import COLUMNS, from_table
-from quadtcn.readers import channel_ranges, load_flights, read_pelican_mat, write_csv, write_npz
+from quadtcn.data.flight import COLUMNS, from_table
+from quadtcn.data.readers import channel_ranges, load_flights, read_pelican_mat, write_csv, write_npz
 
 
 def assert_same_flights(got, want):

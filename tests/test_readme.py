@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 from conftest import shared_sim_cache
 
-from quadtcn import readers, recipes, sim
+from quadtcn import recipes, sim
+from quadtcn.data import readers
 
 README = Path(__file__).resolve().parents[1] / "README.md"
 

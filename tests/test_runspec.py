@@ -8,7 +8,8 @@ import pytest
 from conftest import build_flight
 
 import quadtcn
-from quadtcn import cli, evaluate, identify, readers, recipes, runspec, windowing
+from quadtcn import cli, evaluate, identify, recipes, runspec
+from quadtcn.data import readers, windowing
 from experiments import common
 from quadtcn.runspec import RunSpec, SplitSpec, prepare
 

@@ -13,7 +13,8 @@ import pytest
 
 import quadtcn
 from conftest import tiny_fit_data
-from quadtcn import ensemble, fileio, models, saving, train, windowing
+from quadtcn import ensemble, fileio, models, saving, train
+from quadtcn.data import windowing
 from quadtcn.errors import ConfigError, DataError
 from quadtcn.models import end2end
 from quadtcn.models.base import Model

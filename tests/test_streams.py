@@ -6,10 +6,10 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from logflight import log_flight
-from quadtcn import readers, streams, windowing
+from quadtcn.data import readers, streams, windowing
 from quadtcn.errors import DataError
-from quadtcn.flight import COLUMNS
-from quadtcn.streams import Stream, Streams
+from quadtcn.data.flight import COLUMNS
+from quadtcn.data.streams import Stream, Streams
 
 
 def _streams(flight, rates=None, jitter=0.0, seed=0, **overrides) -> Streams:

@@ -13,7 +13,8 @@ import pytest
 from orbax.checkpoint._src.handlers.json_checkpoint_handler import JsonCheckpointHandler
 
 from conftest import build_flight, production_settings
-from quadtcn import ensemble, fileio, recipes, train, windowing
+from quadtcn import ensemble, fileio, recipes, train
+from quadtcn.data import windowing
 from quadtcn.train import checkpoint, loop, selection
 from quadtcn.errors import ConfigError, DataError, DivergenceError, Interrupted
 from quadtcn.models import default_config, end2end, with_tcn

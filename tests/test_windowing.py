@@ -8,21 +8,7 @@ import numpy as np
 import pytest
 
 from quadtcn.errors import ConfigError, DataError
-from quadtcn.windowing import (
-    Split,
-    WindowSpec,
-    epoch_permutation,
-    evaluation_starts,
-    evaluation_windows,
-    fit_normalization,
-    gather,
-    iterate_batches,
-    make_batch,
-    make_windows,
-    parse_steps,
-    split_flights,
-    subsample,
-)
+from quadtcn.data.windowing import Split, WindowSpec, epoch_permutation, evaluation_starts, evaluation_windows, fit_normalization, gather, iterate_batches, make_batch, make_windows, parse_steps, split_flights, subsample
 
 BATCH_KEYS = {"inputs", "past_states", "past_commands", "future_commands", "last_state", "future_states", "targets"}
 
@@ -283,7 +269,7 @@ def test_fit_normalization(flights, make_flight):
 
 
 def test_concatenate_keeps_every_window_and_its_flight(flights):
-    from quadtcn import windowing
+    from quadtcn.data import windowing
 
     spec = WindowSpec(8, 5)
     a, b = make_windows(flights[:1], spec), make_windows(flights[1:], spec)

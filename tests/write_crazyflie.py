@@ -20,7 +20,7 @@ import numpy as np
 from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation
 
-from quadtcn.flight import Flight
+from quadtcn.data.flight import Flight
 
 PWM_MAX = 65535
 PERIOD_S = 0.00988  # the fixed-frequency log's step in real logs (about 101 Hz)

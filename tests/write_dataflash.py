@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-from quadtcn.flight import Flight
+from quadtcn.data.flight import Flight
 
 # DataFlash format character -> (struct code, scale: the stored integer is value * scale)
 CHARS = {"b": ("b", None), "B": ("B", None), "M": ("b", None), "h": ("h", None), "H": ("H", None),

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from quadtcn.flight import Flight
-from quadtcn.streams import from_ned_frd, quaternion_from_euler
+from quadtcn.data.flight import Flight
+from quadtcn.data.streams import from_ned_frd, quaternion_from_euler
 
 EPOCH = 1_700_000_000  # s: header stamps look like wall-clock times
 FLOAT32_ARRAY = "std_msgs/msg/Float32MultiArray"

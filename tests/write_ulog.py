@@ -17,8 +17,8 @@ import numpy as np
 from pyulog import ULog
 from scipy.spatial.transform import Rotation, Slerp
 
-from quadtcn.flight import Flight
-from quadtcn.streams import quaternion_from_euler
+from quadtcn.data.flight import Flight
+from quadtcn.data.streams import quaternion_from_euler
 
 BOOT_US = 20_000_000  # the flight's t = 0 on the log's clock (us since boot)
 PWM = (1000.0, 2000.0)  # PWM of u = 0 and u = 1

@@ -1,6 +1,6 @@
 """The one model interface every predictor shares.
 
-A batch is a plain dict of arrays in SI units (see ``quadtcn.windowing.gather``):
+A batch is a plain dict of arrays in SI units (see ``quadtcn.data.windowing.gather``):
     inputs           [B, P+F, 16]  augmented sequence: states (12) and commands (4); future state slots 0
     past_states      [B, P, 12]    euler, pos, body_rate, vel at t0-P+1 .. t0
     past_commands    [B, P, 4]     commands at t0-P+1 .. t0

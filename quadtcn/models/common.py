@@ -11,8 +11,8 @@ import jax.numpy as jnp
 
 from .. import fileio, physics, vehicles
 from ..errors import ConfigError, DataError
-from ..flight import BODY_RATE, VEL
-from ..windowing import channel_norm
+from ..data.flight import BODY_RATE, VEL
+from ..data.windowing import channel_norm
 
 NORM_KEYS = ("state_mean", "state_std", "command_mean", "command_std", "target_mean", "target_std")
 NORM_SHAPES = {"state": 12, "command": 4, "target": 6}

@@ -13,7 +13,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from .. import windowing
+from ..data import windowing
 from ..tcn import TCN, TCNConfig
 from ..errors import ConfigError
 from . import common, frames

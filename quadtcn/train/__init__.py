@@ -20,8 +20,7 @@ from ..fileio import to_jsonable
 from ..fileio import write_json as write_json_atomic
 from .checkpoint import CHECKPOINT_DIR, CHECKSUM_FILE, LOCK_FILE, RUN_FILE
 from .loop import fit
-from .step import (StepProgram, eval_step, loss_weights, make_optimizer, make_schedule, per_window_loss,
-                   step_program, train_step)
+from .step import StepProgram, eval_step, loss_weights, make_optimizer, make_schedule, per_window_loss, step_program, train_step
 
 __all__ = [
     "CHECKPOINT_DIR", "CHECKSUM_FILE", "HORIZON_WEIGHTINGS", "LOCK_FILE", "LOSSES", "RUN_FILE", "SCHEDULES",

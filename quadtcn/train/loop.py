@@ -27,7 +27,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from .. import distributed
-from .. import windowing
+from ..data import windowing
 from ..errors import ConfigError, DataError, DivergenceError
 from ..fitting import FitData, FitResult, TrainConfig
 from ..models.base import Model, Variables

@@ -9,7 +9,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 import numpy as np
 
-from .. import distributed, windowing
+from .. import distributed
+from ..data import windowing
 from ..fitting import TrainConfig
 from ..models.base import Variables
 from . import checkpoint

@@ -1,7 +1,7 @@
 """Timestamped streams to uniformly sampled flights: the one path every log format takes.
 
 A log holds several streams, each at its own rate and on its own clock: attitude, position,
-velocity, body rates and motor commands. A reader (``quadtcn.formats``) turns a file into a
+velocity, body rates and motor commands. A reader (``quadtcn.data.formats``) turns a file into a
 ``Streams``: one ``Stream`` per channel, already in quadtcn's units and frames (SI; world x y z
 with z up, body x forward, z up: see ``from_ned_frd`` for logs in NED / FRD). ``resample`` puts
 them on one grid at ``rate_hz``:
@@ -24,7 +24,7 @@ from typing import Mapping
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 from .flight import BODY_RATE, DT_TOLERANCE, EULER, POS, VEL, Flight, from_table, is_uniform
 from .segments import CutRules, Note, cut_log
 

@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import streams as st
-from ..errors import DataError
+from ...errors import DataError
 from . import LACKING
 from .streammap import StreamMap, resolve
 

@@ -48,7 +48,7 @@ from pathlib import Path
 import numpy as np
 
 from .. import streams
-from ..errors import ConfigError, DataError
+from ...errors import ConfigError, DataError
 from ..logs import one_line
 from . import LACKING, require
 from .dflayout import layout

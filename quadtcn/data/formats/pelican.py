@@ -12,7 +12,7 @@ from typing import Iterator
 
 import numpy as np
 
-from ..errors import DataError
+from ...errors import DataError
 from ..flight import Flight, from_table
 from ..logs import Item, attempt, one_line
 

@@ -1,4 +1,4 @@
-"""CSV flight logs: quadtcn's own layout, and any log a column map describes (``quadtcn.columns``).
+"""CSV flight logs: quadtcn's own layout, and any log a column map describes (``quadtcn.data.columns``).
 
 A mapped log is taken as it comes from the vehicle, and cut rather than rejected:
     - leading / trailing idle rows (every command <= the map's range low end: on the ground) are trimmed;
@@ -19,7 +19,7 @@ from typing import Callable, Mapping, NamedTuple
 import numpy as np
 
 from . import columns as cmaps, streams
-from .errors import DataError
+from ..errors import DataError
 from .flight import COLUMNS, Flight, check_finite, check_increasing, from_table, is_uniform
 from .segments import CutRules, Note, cut_log
 

@@ -18,7 +18,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..errors import DataError
+from ...errors import DataError
 from .streammap import applies
 
 # format -> (module in this package, the extra that installs its library, or None)

@@ -1,6 +1,6 @@
 """Stream maps: which stream of a flight-controller log or a bag becomes which quadtcn channel.
 
-A small TOML file, like a column map (``quadtcn.columns``) but for logs of timestamped streams::
+A small TOML file, like a column map (``quadtcn.data.columns``) but for logs of timestamped streams::
 
     format = "rosbag"              # optional: the formats it is for (a name or a list; default: all)
     [streams]                      # channel = topic (ROS), topic (ULog) or message (DataFlash)
@@ -32,10 +32,10 @@ from pathlib import Path
 from typing import Mapping
 
 from ..columns import bool_field, choice_field, range_field
-from ..errors import ConfigError
+from ...errors import ConfigError
 from ..streams import CHANNELS, GAP_FACTOR
 
-# the log formats (``quadtcn.formats.FORMATS`` keys) a map may say it is for
+# the log formats (``quadtcn.data.formats.FORMATS`` keys) a map may say it is for
 FORMAT_NAMES = ("ulog", "dataflash", "rosbag", "crazyflie")
 WORLDS = ("enu", "ned")
 CLOCKS = ("header", "log")
@@ -69,7 +69,7 @@ class StreamMap:
     motors: tuple[int, ...] = (0, 1, 2, 3)
     clock: str = "header"
     max_gap_factor: float = GAP_FACTOR
-    formats: tuple[str, ...] = ()  # the log formats it is for (``quadtcn.formats.FORMATS``); () all
+    formats: tuple[str, ...] = ()  # the log formats it is for (``quadtcn.data.formats.FORMATS``); () all
 
 
 def read_stream_map(path, base: StreamMap) -> StreamMap:

@@ -44,7 +44,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from .errors import ConfigError, DataError
+from ..errors import ConfigError, DataError
 from .flight import COLUMNS
 
 CHANNEL_GROUPS = {
@@ -167,8 +167,8 @@ def column_map_from_dict(data: Mapping, name: str) -> ColumnMap:
 
 
 def builtin_map(stem: str) -> ColumnMap:
-    """A map shipped in ``quadtcn/columnmaps/<stem>.toml``."""
-    text = resources.files("quadtcn.columnmaps").joinpath(f"{stem}.toml").read_text(encoding="utf-8")
+    """A map shipped in ``quadtcn/data/columnmaps/<stem>.toml``."""
+    text = resources.files("quadtcn.data.columnmaps").joinpath(f"{stem}.toml").read_text(encoding="utf-8")
     return column_map_from_dict(tomllib.loads(text), f"builtin:{stem}")
 
 

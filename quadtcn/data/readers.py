@@ -5,7 +5,7 @@
                 a byte- or content-identical copy of an earlier file is dropped (with a note)
     ``.csv``    quadtcn's own layout (header ``flight.COLUMNS``) or a log a column map describes:
                 given (``column_map=``) or recognised from its header (``columns.recognise``:
-                NanoBench); mapped logs are trimmed, cut and split into segments (``quadtcn.logs``)
+                NanoBench); mapped logs are trimmed, cut and split into segments (``quadtcn.data.logs``)
     ``.npz``    one flight (keys = ``flight.COLUMNS``) or many flights written by ``write_npz``
                 (keys ``"<name>/<column>"`` plus ``"__flights__"``, the names in order)
     ``.mat``    the WAVE Lab AscTec Pelican dataset (``formats.pelican``)
@@ -30,8 +30,8 @@ import numpy as np
 
 from . import formats, logs, streams
 from .formats import pelican
-from .fileio import atomic_write
-from .errors import DataError
+from ..fileio import atomic_write
+from ..errors import DataError
 from .flight import COLUMNS, COMMAND_COLUMNS, STATE_COLUMNS, Flight, check_same_rate, from_table
 from .logs import Item as _Item, Note, attempt, one_line as _one_line
 
@@ -80,7 +80,7 @@ def load_flights(path, *, skip_bad: bool = False, min_samples: int = 0, column_m
 
     Args:
         path: a folder (every ``*.csv``, ``*.npz`` and log in it), a ``.csv``, an ``.npz``, a Pelican
-            ``.mat``, or a log of timestamped streams (``quadtcn.formats``: PX4 ULog, DataFlash,
+            ``.mat``, or a log of timestamped streams (``quadtcn.data.formats``: PX4 ULog, DataFlash,
             ROS 1 / 2 bags and MCAP, Crazyflie micro-SD).
         skip_bad: record bad flights in ``skipped`` instead of raising (a missing path or a
             dataset with no usable flight still raises); a truncated log gives what it holds up to

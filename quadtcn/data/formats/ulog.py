@@ -47,7 +47,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, DataError
+from ...errors import ConfigError, DataError
 from ..streams import CHANNELS, Stream, Streams, body_to_world, from_ned_frd, quaternion_from_ned_frd, rate_hz
 from . import LACKING, ULOG_MAGIC, require
 from .streammap import StreamMap, resolve

@@ -10,7 +10,7 @@ import struct
 from pathlib import Path
 from typing import Callable
 
-from ..errors import DataError
+from ...errors import DataError
 
 
 def salvage(path: Path, why: str, wanted: set) -> tuple[list, Callable, float, str]:

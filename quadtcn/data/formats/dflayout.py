@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import DataError
+from ...errors import DataError
 from . import DATAFLASH_MAGIC
 
 # Flash that was never written reads 0xFF (or 0x00 once erased): padding, not data.

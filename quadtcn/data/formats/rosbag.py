@@ -31,7 +31,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..errors import DataError
+from ...errors import DataError
 from ..streams import CHANNELS, Stream, Streams, body_to_world, from_ned_frd, quaternion_from_ned_frd, rate_hz
 from . import bagsalvage, require
 from .streammap import StreamMap, resolve

@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .errors import ConfigError, DataError
+from ..errors import ConfigError, DataError
 from .flight import BODY_RATE, COMMAND_DIM, STATE_DIM, VEL, Flight, check_same_rate
 
 # Smallest std a normalisation statistic may have; a channel at or below it (relative to its

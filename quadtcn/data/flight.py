@@ -16,7 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
-from .errors import DataError
+from ..errors import DataError
 
 EULER = slice(0, 3)
 POS = slice(3, 6)

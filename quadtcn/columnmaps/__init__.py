@@ -1,1 +1,0 @@
-"""Built-in column maps (TOML files read by ``quadtcn.columns``)."""

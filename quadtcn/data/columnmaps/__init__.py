@@ -1,0 +1,1 @@
+"""Built-in column maps (TOML files read by ``quadtcn.data.columns``)."""
