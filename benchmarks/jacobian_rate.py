@@ -69,10 +69,10 @@ def report(out: dict) -> str:
 def main(argv=None) -> dict:
     parser = common.parser(__doc__, "fewer timed calls")
     parser.add_argument("--models", default=",".join(MODELS), help="comma-separated name or name@size")
-    parser.add_argument("--budget", type=float, default=None,
+    parser.add_argument("--seconds", type=float, default=None,
                         help="seconds of timed calls per function, at least 3 calls (default 2, quick 0.5)")
     args = parser.parse_args(argv)
-    out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, budget_s=args.budget)
+    out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, budget_s=args.seconds)
     return common.finish(out, report, "jacobian_rate", argv, args.json)
 
 

@@ -79,11 +79,11 @@ def main(argv=None) -> dict:
     parser.add_argument("--batches", default=",".join(map(str, BATCHES)), help="comma-separated batch sizes")
     parser.add_argument("--models", default=",".join(HYBRIDS), help="comma-separated hybrids (physics always runs)")
     parser.add_argument("--sizes", default=",".join(HYBRID_SIZES), help="comma-separated hybrid sizes")
-    parser.add_argument("--budget", type=float, default=None,
+    parser.add_argument("--seconds", type=float, default=None,
                         help="seconds of timed calls per case, at least 3 calls (default 4, quick 1)")
     args = parser.parse_args(argv)
     out = run(common.comma_list(args.batches, int), quick=args.quick, hybrids=common.comma_list(args.models),
-              sizes=common.comma_list(args.sizes), future=args.future, past=args.past, budget_s=args.budget)
+              sizes=common.comma_list(args.sizes), future=args.future, past=args.past, budget_s=args.seconds)
     return common.finish(out, report, "rollout_rate", argv, args.json)
 
 

@@ -51,7 +51,7 @@ def with_flown(setup: common.Setup, flights) -> tuple[windowing.Windows, int]:
     return windowing.concatenate([setup.train] + [flown] * repeat), repeat
 
 
-def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int, fly, score) -> tuple[dict, list[dict]]:
+def run(setup: common.Setup, settings, samples: int, model, variables, rounds: int, fly, score) -> tuple[dict, list[dict]]:
     """(refitted variables, one record per round, round 0 = before aggregation).
 
     fly(variables, courses, samples) -> traces flies MPPI with the model (courses None: the held-out
@@ -64,11 +64,11 @@ def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int
                 "train_windows": len(setup.train), "refit_steps": 0, "refit_seconds": 0.0}]
     flights, long_enough = [], max(samples, setup.window.window_steps)
     for r in range(1, rounds + 1):
-        flown = fly(variables, training_courses(setup, budget.courses, r, long_enough), long_enough)
+        flown = fly(variables, training_courses(setup, settings.courses, r, long_enough), long_enough)
         flights += [flying.to_flight(t, f"mpc_round{r}_{i}", setup.dt) for i, t in enumerate(flown)
                     if len(t["measured"]) >= setup.window.window_steps]
         train, repeat = with_flown(setup, flights)
-        train_config = dataclasses.replace(setup.run.train, seed=setup.args.seed + r, steps=budget.refit_steps)
+        train_config = dataclasses.replace(setup.run.train, seed=setup.args.seed + r, steps=settings.refit_steps)
         start = time.perf_counter()
         outcome = run_model(setup._replace(train=train), "end2end_tcn", model.config, train_config,
                             tag=f"end2end_tcn_round{r}", members=1, init_variables=variables)
@@ -77,7 +77,7 @@ def run(setup: common.Setup, budget, samples: int, model, variables, rounds: int
         traces = fly(variables, None)
         entry = score(variables, traces, outcome.entry["mse_velocity"])  # run_model scored the test windows
         history.append({"round": r, "entry": entry, "traces": traces, "flights_added": len(flights),
-                        "repeat": repeat, "train_windows": len(train), "refit_steps": budget.refit_steps,
+                        "repeat": repeat, "train_windows": len(train), "refit_steps": settings.refit_steps,
                         "refit_seconds": seconds})
     return variables, history
 

@@ -1,6 +1,6 @@
 """Closed loop: MPC (``quadtcn.control``) with each predictor flies the built-in truth plant.
 
-    python -m experiments.closed_loop [--budget quick|paper|test] [--aggregate N] [--controllers a,b]
+    python -m experiments.closed_loop [--recipe quick|paper|test] [--aggregate N] [--controllers a,b]
         [--models-from RUN_DIR] [--command-excitation STD]
 
 The truth plant of the built-in flights (``quadtcn.sim``) flies the references of held-out test
@@ -18,7 +18,7 @@ every row its compute per control step on this machine.
 ``--aggregate N`` (``experiments.aggregation``): N rounds of flying training references with MPPI
 and End2End-TCN, adding the flown flights to its training set and refitting from where it was;
 the rounds table gives each round's tracking and errors. Models come from a table1_comparison run
-(``--models-from RUN_DIR``) or are trained here on the budget; hybrids are built on the trained
+(``--models-from RUN_DIR``) or are trained here on the recipe; hybrids are built on the trained
 physics_sysid, as in Table I.
 """
 
@@ -49,7 +49,7 @@ class LoopBudget:
     refit_steps: int  # optimiser steps of each aggregation round's refit
 
 
-LOOP_BUDGETS = {"quick": LoopBudget(2, 10.0, 128, 2, 1000), "paper": LoopBudget(None, 60.0, 1024, 8, 5000),
+LOOP_SETTINGS = {"quick": LoopBudget(2, 10.0, 128, 2, 1000), "paper": LoopBudget(None, 60.0, 1024, 8, 5000),
                 "test": LoopBudget(1, 0.4, 8, 1, 4)}
 
 
@@ -60,9 +60,9 @@ def main(argv=None) -> int:
     p.add_argument("--aggregate", type=int, default=0, metavar="N",
                    help="rounds of data aggregation for End2End-TCN (fly with MPPI, add the flights, refit; default 0)")
     p.add_argument("--models-from", metavar="RUN_DIR", help="a table1_comparison output folder: use its RUN_DIR/models/<name>")
-    p.add_argument("--samples", type=int, help="MPPI candidates K (default by budget: quick 128, paper 1024, test 8)")
-    p.add_argument("--seconds", type=float, help="simulated seconds per flight (default by budget: quick 10, paper 60)")
-    p.add_argument("--flights", type=int, help="held-out flights flown (default by budget: quick 2, paper all)")
+    p.add_argument("--samples", type=int, help="MPPI candidates K (default by recipe: quick 128, paper 1024, test 8)")
+    p.add_argument("--seconds", type=float, help="simulated seconds per flight (default by recipe: quick 10, paper 60)")
+    p.add_argument("--flights", type=int, help="held-out flights flown (default by recipe: quick 2, paper all)")
     p.add_argument("--mppi", action="append", default=[], metavar="FIELD=VALUE",
                    help="override an MPPIConfig field for every MPPI row (repeatable), e.g. noise_std=0.05, "
                         "disturbance_gain=0")
@@ -75,19 +75,19 @@ def main(argv=None) -> int:
     overrides = mppi_overrides(args.mppi)  # a bad flag fails before any work
     if args.aggregate and "end2end_tcn" not in names:
         raise ConfigError("closed_loop: --aggregate refits End2End-TCN; add end2end_tcn to --controllers")
-    budget = LOOP_BUDGETS[args.budget]
-    budget = dataclasses.replace(budget, **{k: v for k, v in (("samples", args.samples), ("seconds", args.seconds),
+    settings = LOOP_SETTINGS[args.recipe]
+    settings = dataclasses.replace(settings, **{k: v for k, v in (("samples", args.samples), ("seconds", args.seconds),
                                                               ("flights", args.flights)) if v is not None})
     models_from = Path(args.models_from) if args.models_from else None
     setup = common.prepare(args, "closed_loop", fit_vehicle=models_from is None and set(names) != {"cascaded", "physics"})
     test_errors = {}  # predictor -> its test-window velocity MSE, computed once (both ensemble rows share one)
     setup = with_prior(setup, names, models_from, test_errors)
     config = setup.sim_config
-    samples = min(int(round(budget.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
-    test = aggregation.flight_indices(setup.split.test)[: budget.flights]
+    samples = min(int(round(settings.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
+    test = aggregation.flight_indices(setup.split.test)[: settings.flights]
     loop = {"samples": samples, "courses": [flying.course(config, i, samples, setup.window.future_steps) for i in test]}
     hold = max(1, int(round(0.02 / setup.dt)))
-    mppi_config = control.MPPIConfig(samples=budget.samples, horizon=setup.window.future_steps, hold=hold,
+    mppi_config = control.MPPIConfig(samples=settings.samples, horizon=setup.window.future_steps, hold=hold,
                                      **overrides)
     traces, entries, rounds = {}, {}, None
     for name in names:
@@ -101,7 +101,7 @@ def main(argv=None) -> int:
         row_config = dataclasses.replace(mppi_config, risk_weight=risk)
         fly, score = flyer(setup, loop, model, members, row_config, args.seed)
         if name == "end2end_tcn" and args.aggregate:
-            variables, rounds = aggregation.run(setup, budget, samples, model, variables, args.aggregate, fly, score)
+            variables, rounds = aggregation.run(setup, settings, samples, model, variables, args.aggregate, fly, score)
             flown, entry = rounds[-1]["traces"], rounds[-1]["entry"]
         else:
             flown = fly(variables)
@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     record["closed_loop"] = {"flights": [f"sim_{i:02d}" for i in test], "seconds": samples * setup.dt,
                              "control_hz": 1.0 / (hold * setup.dt), "mppi": dataclasses.asdict(mppi_config),
                              "crash_distance_m": flying.CRASH_DISTANCE_M, "machine": provenance.machine(),
-                             "loop_budget": dataclasses.asdict(budget)}
+                             "loop_budget": dataclasses.asdict(settings)}
     if rounds is not None:
         record["aggregation"] = [{k: v for k, v in r.items() if k != "traces"} for r in rounds]
     common.write_outputs(setup, record, tables(record))

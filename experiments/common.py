@@ -16,14 +16,14 @@ from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
 from quadtcn.cli import read_flags, read_options, run_main, set_flag  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
 
-BUDGETS = recipes.NAMES  # --budget NAME picks one of quadtcn.recipes.RECIPES
+RECIPES = recipes.NAMES  # --recipe NAME picks one of quadtcn.recipes.RECIPES
 
 
 class Setup(NamedTuple):
     """Everything an experiment needs after parsing its flags."""
 
     args: argparse.Namespace
-    budget: recipes.Recipe  # the recipe --budget names
+    recipe: recipes.Recipe  # the recipe --recipe names
     run: RunSpec  # what the flags asked for (``run_spec``)
     source: str
     dt: float
@@ -58,7 +58,7 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", help="dataset: CSV folder, .npz file/folder or the Pelican .mat (default: built-in synthetic flights)")
     p.add_argument("--out", help=f"output folder (default runs/{experiment}-<timestamp>/)")
-    p.add_argument("--budget", default=recipes.DEFAULT.name, choices=BUDGETS,
+    p.add_argument("--recipe", default=recipes.DEFAULT.name, choices=RECIPES,
                    help=f"the recipe (quadtcn.recipes) of data, model size and training (default {recipes.DEFAULT.name}): "
                    "quick: about 15 min on a 2-core CPU; paper: the paper's settings, for a GPU; test: seconds")
     p.add_argument("--past", default=recipes.PAST,
@@ -66,7 +66,7 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     p.add_argument("--future", default=recipes.FUTURE,
                    help=f"prediction horizon: steps (90) or seconds (default {recipes.FUTURE})")
     p.add_argument("--seeds", type=int, default=1, help="ensemble members trained together per model (default 1)")
-    p.add_argument("--steps", type=int, help="optimiser steps of every trained model (default: the budget's, "
+    p.add_argument("--steps", type=int, help="optimiser steps of every trained model (default: the recipe's, "
                    "quadtcn.recipes)")
     p.add_argument("--seed", type=int, default=0, help="seed of the initialisation and the order of the training "
                    "windows (members of --seeds N use seed * 1000 + i)")
@@ -94,14 +94,14 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
 
 
 def run_spec(args: argparse.Namespace, experiment: str, *, fit_vehicle: bool = True) -> RunSpec:
-    """The RunSpec of an experiment's flags: the --budget recipe's, with the data, split, window,
+    """The RunSpec of an experiment's flags: the --recipe recipe's, with the data, split, window,
     vehicle, seeds and steps the flags give."""
     for flag, given in (("--command-excitation", args.command_excitation), ("--plant", args.plant != "pelican")):
         if args.data and given:
             raise ConfigError(f"{experiment}: {flag} shapes the built-in flights; drop it with --data")
     split = SplitSpec(seed=args.split_seed, split_by=args.split_by,
                       test_names=tuple(args.test_flights.split(",")) if args.test_flights else None)
-    spec = RunSpec.from_recipe(args.budget, split=split, seed=args.seed, train={"steps": args.steps} if args.steps else None,
+    spec = RunSpec.from_recipe(args.recipe, split=split, seed=args.seed, train={"steps": args.steps} if args.steps else None,
                                data=args.data, read=read_options(args), skip_bad=args.skip_bad, past=args.past,
                                future=args.future, identify=fit_vehicle, members=args.seeds,
                                vehicle=args.vehicle or (None if args.data or args.plant == "pelican" else args.plant))
@@ -132,12 +132,12 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
             + f", motor delay {fit.delay_steps} samples, lag {fit.tau_s:g} s")
     out_dir = Path(args.out or f"runs/{experiment}-{_dt.datetime.now():%Y%m%d-%H%M%S}")
     out_dir.mkdir(parents=True, exist_ok=True)
-    window, dataset, budget = data.window, data.dataset, recipes.recipe(args.budget)
+    window, dataset, recipe = data.window, data.dataset, recipes.recipe(args.recipe)
     log(f"data: {dataset.source}: {len(dataset.flights)} flights at {1 / dataset.dt:.0f} Hz; "
         f"P={window.past_steps}, F={window.future_steps}; train {len(data.split.train)} flights ({len(data.train)} windows), "
         f"val {len(data.split.val)} ({len(data.val)} windows), test {len(data.split.test)} ({len(data.test)} windows, "
-        f"stride {budget.test_stride})")
-    return Setup(args, budget, spec, dataset.source, dataset.dt, window, data.split, data.train, data.val, data.test,
+        f"stride {recipe.test_stride})")
+    return Setup(args, recipe, spec, dataset.source, dataset.dt, window, data.split, data.train, data.val, data.test,
                  data.norm, out_dir, data.truth_test, None if args.data else spec.sim, dataset.plant, data.groups,
                  data.vehicle, fit, started, git_at_start)
 
@@ -159,7 +159,7 @@ def dataset_record(setup: Setup) -> dict:
         **_group_record(setup),
         "n_train_windows": len(setup.train),
         "n_test_windows": len(setup.test),
-        "test_stride": setup.budget.test_stride,
+        "test_stride": setup.recipe.test_stride,
     }
 
 

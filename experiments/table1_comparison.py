@@ -1,6 +1,6 @@
 """Table I: every model on the same test flights, MSE at 0.01 s, 0.45 s and 0.90 s.
 
-    python -m experiments.table1_comparison [--data PATH] [--budget quick|paper] [--models a,b] [--seeds N]
+    python -m experiments.table1_comparison [--data PATH] [--recipe quick|paper] [--models a,b] [--seeds N]
 
 Trains End2End-TCN, the Motor-, AccelError- and Combined-Hybrid, the LSTM-Hybrid and the fitted
 physics model (system identification), evaluates them with the nominal physics model and

@@ -1,12 +1,12 @@
 """Table II: End2End-TCN at the paper's four sizes (5, 8, 10, 12 blocks).
 
-    python -m experiments.table2_scaling [--data PATH] [--budget quick|paper] [--sizes 5,8,10,12]
+    python -m experiments.table2_scaling [--data PATH] [--recipe quick|paper] [--sizes 5,8,10,12]
 
 For each size: parameters and batch-1 forward-pass rate (Hz, median after warm-up, on this
 machine's device) at the paper's full width, and MSE at 0.45 s and 0.90 s after training.
-The quick budget trains each depth with its widths divided by ``WIDTH_DIVISOR`` (a 2-core CPU
+The quick recipe trains each depth with its widths divided by ``WIDTH_DIVISOR`` (a 2-core CPU
 cannot train 18.5 M parameters in minutes), ``STEPS`` steps each, and says so in the table; the
-paper budget trains the full sizes.
+paper recipe trains the full sizes.
 """
 
 from __future__ import annotations
@@ -26,8 +26,8 @@ from . import common
 from .runner import run_model
 
 SIZES = ("5", "8", "10", "12")
-# Per budget: each size's widths divided by this for training (1: the paper's), and its steps
-# (absent: the budget's; --steps overrides both).
+# Per recipe: each size's widths divided by this for training (1: the paper's), and its steps
+# (absent: the recipe's; --steps overrides both).
 WIDTH_DIVISOR = {"quick": 8, "test": 32}
 STEPS = {"quick": 400, "test": 2}
 
@@ -47,9 +47,9 @@ def forward_rate_hz(name: str, config, setup: common.Setup, *, calls: int = 50) 
     return 1.0 / statistics.median(times)
 
 
-def trained_config(size: str, budget: Recipe):
+def trained_config(size: str, recipe: Recipe):
     full = models.default_config("end2end_tcn", size=size)
-    d = WIDTH_DIVISOR.get(budget.name, 1)
+    d = WIDTH_DIVISOR.get(recipe.name, 1)
     return models.with_tcn(full, widths=tuple(max(4, w // d) for w in full.tcn.widths))
 
 
@@ -59,14 +59,14 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     sizes = common.parse_models(args.sizes, SIZES, flag="--sizes")
     setup = common.prepare(args, "table2_scaling", fit_vehicle=False)  # End2End-TCN only: no physics
-    budget = setup.budget
+    recipe = setup.recipe
     entries, rows = {}, []
     for size in sizes:
         full = models.default_config("end2end_tcn", size=size)
-        calls = 50 if budget.name != "test" else 3
+        calls = 50 if recipe.name != "test" else 3
         hz = forward_rate_hz("end2end_tcn", full, setup, calls=calls)
-        config = trained_config(size, budget)
-        steps = args.steps or STEPS.get(budget.name, setup.run.train.steps)
+        config = trained_config(size, recipe)
+        steps = args.steps or STEPS.get(recipe.name, setup.run.train.steps)
         outcome = run_model(setup, "end2end_tcn", config, dataclasses.replace(setup.run.train, steps=steps),
                             tag=f"end2end_tcn_{size}")
         entry = dict(outcome.entry)
@@ -89,8 +89,8 @@ def scaling_table(rows: list[dict], setup: common.Setup) -> str:
         cells = [str(r["layers"]), f"{r['params_full_size']:,}", f"{r['forward_hz_batch1_full_size']:.1f}", f"{r['params_trained']:,}"]
         cells += [f"{r[f'mse_{q}'][k]:.4g}" for k in steps for q in ("velocity", "body_rate")]
         lines.append("| " + " | ".join(cells) + " |")
-    note = (f"\nForward rate on {jax.devices()[0].platform}; training budget '{setup.budget.name}'"
-            + (f" (widths divided by {WIDTH_DIVISOR[setup.budget.name]})" if setup.budget.name in WIDTH_DIVISOR else ""))
+    note = (f"\nForward rate on {jax.devices()[0].platform}; recipe '{setup.recipe.name}'"
+            + (f" (widths divided by {WIDTH_DIVISOR[setup.recipe.name]})" if setup.recipe.name in WIDTH_DIVISOR else ""))
     return "\n".join(lines) + "\n" + note
 
 

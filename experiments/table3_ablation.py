@@ -1,8 +1,8 @@
 """Table III: ablation of End2End-TCN's design (BN, dropout, SG, WL2, L1).
 
-    python -m experiments.table3_ablation [--data PATH] [--budget quick|paper] [--rows plain,bn_l1]
+    python -m experiments.table3_ablation [--data PATH] [--recipe quick|paper] [--rows plain,bn_l1]
 
-The paper's six rows, all at the comparison size and training budget:
+The paper's six rows, all at the comparison size and recipe:
     plain     no batch norm, L2 loss
     bn        batch norm, L2 loss
     bn_drop   batch norm + dropout 0.2, L2 loss
@@ -30,7 +30,7 @@ from . import common, configs
 from .runner import run_model
 
 WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
-# Steps of every row per budget (absent: the budget's; --steps overrides).
+# Steps of every row per recipe (absent: the recipe's; --steps overrides).
 STEPS = {"quick": 600}
 # What every row starts from: the paper's End2End-TCN (quadtcn's additions off).
 PAPER_MODEL = dict(anchored=False, frame="world", linear_head=False)
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     rows = common.parse_models(args.rows, tuple(ROWS))
     setup = common.prepare(args, "table3_ablation", fit_vehicle=False)  # End2End-TCN only: no physics
     base_model, base_train = configs.for_model("end2end_tcn", setup)
-    base_train = dataclasses.replace(base_train, steps=args.steps or STEPS.get(setup.budget.name, base_train.steps))
+    base_train = dataclasses.replace(base_train, steps=args.steps or STEPS.get(setup.recipe.name, base_train.steps))
     entries = {}
     for row in rows:
         change = ROWS[row]

@@ -3,7 +3,7 @@
 A recipe is how much data and compute a run spends and how it trains. ``quick`` fits a whole
 Table I into about 15 minutes on a 2-core CPU, ``paper`` is the paper's settings (for a GPU) and
 ``test`` takes seconds (the end-to-end tests). ``TrainConfig()`` takes its values from
-``DEFAULT``; ``quadtcn train --recipe NAME`` and the experiments' ``--budget NAME`` read the same
+``DEFAULT``; ``quadtcn train --recipe NAME`` and the experiments' ``--recipe NAME`` read the same
 table. This module imports nothing heavy: the CLI reads it before jax loads.
 """
 

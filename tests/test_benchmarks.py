@@ -77,7 +77,7 @@ def test_forward_rate_json(tmp_path, capsys):
 def test_rollout_rate_json(tmp_path, capsys):
     path = tmp_path / "rollout.json"
     rollout_rate.main(["--batches", "1,3", "--models", "motor_hybrid", "--sizes", "tiny", "--quick",
-                       "--budget", "0.05", "--json", str(path), *TINY_WINDOW])
+                       "--seconds", "0.05", "--json", str(path), *TINY_WINDOW])
     out = read(path)
     assert {"machine", "device", "rollouts"} <= set(out)
     rows = out["rollouts"]
@@ -89,7 +89,7 @@ def test_rollout_rate_json(tmp_path, capsys):
 
 def test_jacobian_rate_json(tmp_path, capsys):
     path = tmp_path / "jacobian.json"
-    jacobian_rate.main(["--models", "physics,end2end_tcn@tiny", "--quick", "--budget", "0.05", "--json", str(path),
+    jacobian_rate.main(["--models", "physics,end2end_tcn@tiny", "--quick", "--seconds", "0.05", "--json", str(path),
                         *TINY_WINDOW])
     rows = read(path)["jacobians"]
     assert [r["model"] for r in rows] == ["physics", "end2end_tcn@tiny"]

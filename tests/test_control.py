@@ -210,7 +210,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     monkeypatch.setenv("QUADTCN_CACHE", shared_sim_cache(tmp_path_factory))
     out = tmp_path / "cl"
     # the smallest run that still flies every controller: K = 4, 0.2 s (10 MPPI steps), P = 4, F = 6
-    assert closed_loop.main(["--budget", "test", "--out", str(out), "--no-progress", "--past", "4",
+    assert closed_loop.main(["--recipe", "test", "--out", str(out), "--no-progress", "--past", "4",
                              "--future", "6", "--seconds", "0.2", "--samples", "4", "--aggregate", "1",
                              "--controllers", "cascaded,physics,end2end_tcn,end2end_ensemble,end2end_ensemble_risk"]) == 0
     record = json.loads((out / "results.json").read_text())
@@ -228,7 +228,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     # End2End-TCN is the ensemble's member 0 (one training for both); flown again from the saved run
     # with an MPPI setting overridden, it takes member 0 again and the setting reaches the record
     again = tmp_path / "again"
-    assert closed_loop.main(["--budget", "test", "--out", str(again), "--no-progress", "--past", "4", "--future", "6",
+    assert closed_loop.main(["--recipe", "test", "--out", str(again), "--no-progress", "--past", "4", "--future", "6",
                              "--seconds", "0.2", "--samples", "4", "--controllers", "end2end_tcn",
                              "--models-from", str(out), "--mppi", "noise_std=0.05", "--mppi", "disturbance_gain=0"]) == 0
     second = json.loads((again / "results.json").read_text())
@@ -239,7 +239,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     table1 = tmp_path / "t1"
     shutil.copytree(out / "models" / "end2end_ensemble", table1 / "models" / "end2end_tcn")
     third = tmp_path / "third"
-    assert closed_loop.main(["--budget", "test", "--out", str(third), "--no-progress", "--past", "4", "--future", "6",
+    assert closed_loop.main(["--recipe", "test", "--out", str(third), "--no-progress", "--past", "4", "--future", "6",
                              "--seconds", "0.2", "--samples", "4", "--controllers", "end2end_tcn,end2end_ensemble",
                              "--models-from", str(table1)]) == 0
     rows = json.loads((third / "results.json").read_text())["controllers"]
@@ -247,7 +247,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     assert rows["mppi_end2end_ensemble"]["test_mse_velocity"] == record["controllers"]["mppi_end2end_ensemble"][
         "test_mse_velocity"]
     with pytest.raises(Exception, match="--mppi"):
-        closed_loop.main(["--budget", "test", "--out", str(tmp_path / "bad"), "--mppi", "samples=3"])
+        closed_loop.main(["--recipe", "test", "--out", str(tmp_path / "bad"), "--mppi", "samples=3"])
     for entry in record["controllers"].values():
         assert {"position_rmse_m", "max_error_m", "saturated_fraction", "crashes", "ms_per_step"} <= set(entry)
         assert entry["max_error_m"] >= entry["position_rmse_m"] >= 0 and 0 <= entry["saturated_fraction"] <= 1

@@ -45,7 +45,7 @@ def _check_schema(out, experiment, models):
 
 def test_reference(tmp_path):
     out = tmp_path / "ref"
-    assert baselines.main(["--budget", "test", "--out", str(out), "--no-progress"]) == 0
+    assert baselines.main(["--recipe", "test", "--out", str(out), "--no-progress"]) == 0
     _check_schema(out, "baselines", baselines.MODELS)
 
 
@@ -53,7 +53,7 @@ def test_plant_residuals_on_two_plants_side_by_side_in_the_report(tmp_path, caps
     runs = []
     for plant in ("pelican", "crazyflie"):
         out = tmp_path / plant
-        assert plant_residuals.main(["--budget", "test", "--plant", plant, "--out", str(out), "--no-progress"]) == 0
+        assert plant_residuals.main(["--recipe", "test", "--plant", plant, "--out", str(out), "--no-progress"]) == 0
         record = _check_schema(out, "plant_residuals", ("physics_sysid", "hold"))
         stats = record["residuals"]
         assert record["vehicle"]["name"] == plant
@@ -68,14 +68,14 @@ def test_plant_residuals_on_two_plants_side_by_side_in_the_report(tmp_path, caps
     assert text.count("## Built-in plants beside real flights") == 1
     assert all(f"`{r}` | {p} |" in text for r, p in zip(runs, ("pelican", "crazyflie")))
     with pytest.raises(quadtcn.errors.ConfigError, match="--plant shapes the built-in flights"):
-        plant_residuals.main(["--budget", "test", "--plant", "crazyflie", "--data", str(tmp_path)])
+        plant_residuals.main(["--recipe", "test", "--plant", "crazyflie", "--data", str(tmp_path)])
 
 
 @pytest.mark.heavy
 def test_table1_every_code_path_figures_and_saved_models(tmp_path):
     out = tmp_path / "t1"
     assert set(TABLE1_MODELS) < set(table1_comparison.MODELS)
-    assert table1_comparison.main(["--budget", "test", "--out", str(out), "--no-progress", "--seeds", "2",
+    assert table1_comparison.main(["--recipe", "test", "--out", str(out), "--no-progress", "--seeds", "2",
                                    "--future", "0.3s", "--hybrid-frame", "heading", "--models", ",".join(TABLE1_MODELS)]) == 0
     record = _check_schema(out, "table1_comparison", TABLE1_MODELS)
     assert record["future_steps"] == 30
@@ -140,17 +140,17 @@ def test_provenance_names_the_commit_a_run_started_from(tmp_path):
 
 def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time():
     quick = recipes.RECIPES["quick"]
-    spec = common.run_spec(common.parser("table1_comparison", "").parse_args(["--budget", "quick"]), "table1_comparison")
-    setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
+    spec = common.run_spec(common.parser("table1_comparison", "").parse_args(["--recipe", "quick"]), "table1_comparison")
+    setup = SimpleNamespace(recipe=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
     steps = {name: configs.for_model(name, setup)[1].steps for name in recipes.STEP_SECONDS}
     assert set(steps.values()) == {quick.steps}  # equal steps and batch: the same training windows
     assert quick.steps * sum(recipes.STEP_SECONDS.values()) <= recipes.QUICK_TRAIN_SECONDS
     assert (quick.steps + 100) * sum(recipes.STEP_SECONDS.values()) > recipes.QUICK_TRAIN_SECONDS  # no slack left
     assert recipes.steps_within(10.0, {"a": 0.5, "b": 0.5}, multiple=5) == 10
     assert recipes.steps_within(0.1, {"a": 1.0}) == 100  # never below one multiple
-    args = common.parser("table1_comparison", "").parse_args(["--budget", "quick", "--steps", "7"])
+    args = common.parser("table1_comparison", "").parse_args(["--recipe", "quick", "--steps", "7"])
     spec = common.run_spec(args, "table1_comparison")
-    setup = SimpleNamespace(budget=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
+    setup = SimpleNamespace(recipe=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
     assert configs.for_model("motor_hybrid", setup)[1].steps == 7  # --steps reaches every model
     assert spec.train == quadtcn.TrainConfig.from_recipe(quick, seed=0, steps=7)
 
@@ -159,7 +159,7 @@ def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time(
 def test_table2_scaling(tmp_path, capsys):
     out = tmp_path / "t2"
     # every size runs the same code, so the smallest; the paper's sizes grow as its Table II
-    assert table2_scaling.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
+    assert table2_scaling.main(["--recipe", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
                                 "--sizes", "5"]) == 0
     record = _check_schema(out, "table2_scaling", ["end2end_tcn_5"])
     row = record["models"]["end2end_tcn_5"]
@@ -168,7 +168,7 @@ def test_table2_scaling(tmp_path, capsys):
     assert row["params_trained"] < row["params_full_size"]  # the test budget divides the widths
     params = [quadtcn.models.param_count("end2end_tcn", quadtcn.default_config("end2end_tcn", s)) for s in table2_scaling.SIZES]
     assert params == sorted(params) and len(set(params)) == 4
-    assert run_main(table2_scaling.main, ["--budget", "test", "--out", str(out), "--sizes", "5,7"]) == 2
+    assert run_main(table2_scaling.main, ["--recipe", "test", "--out", str(out), "--sizes", "5,7"]) == 2
     assert "--sizes: unknown 7" in capsys.readouterr().err
 
 
@@ -177,7 +177,7 @@ def test_table3_ablation(tmp_path):
     # every row trains through the same code: the paper's first (no batch norm, L2) and quadtcn's
     # default (heading frame, anchor, linear head, L1); every row's configs are checked below
     rows = ("plain", "bn_l1_anchored_heading_linear")
-    assert table3_ablation.main(["--budget", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
+    assert table3_ablation.main(["--recipe", "test", "--out", str(out), "--no-progress", "--future", "0.2s",
                                  "--rows", ",".join(rows)]) == 0
     _check_schema(out, "table3_ablation", rows)
 
@@ -210,14 +210,14 @@ def test_table3_every_row_makes_a_model_and_a_train_config():
 
 
 def test_bad_data_is_one_line_and_exit_2(tmp_path, capsys):
-    code = run_main(table1_comparison.main, ["--data", str(tmp_path / "missing"), "--budget", "test"])
+    code = run_main(table1_comparison.main, ["--data", str(tmp_path / "missing"), "--recipe", "test"])
     err = capsys.readouterr().err
     assert code == 2
     assert err.startswith("error: ") and err.count("\n") == 1 and "missing" in err
 
 
 def test_unknown_model_is_rejected(tmp_path, capsys):
-    code = run_main(table1_comparison.main, ["--models", "end2end_tcn,transformer", "--budget", "test",
+    code = run_main(table1_comparison.main, ["--models", "end2end_tcn,transformer", "--recipe", "test",
                                              "--out", str(tmp_path)])
     assert code == 2 and "transformer" in capsys.readouterr().err
 
@@ -234,7 +234,7 @@ def test_table1_on_a_folder_of_logs_at_a_rate_asked_for(tmp_path):
     for i, flight in enumerate(flights):  # the Pelican's commands 0..200 as the deck's PWM 0..65535
         write_crazyflie.write_log(tmp_path / "logs" / f"log{i:02d}", flight, seed=i, command_scale=65535 / 200)
     out = tmp_path / "t1_50hz"
-    assert table1_comparison.main(["--data", str(tmp_path / "logs"), "--rate", "50", "--budget", "test",
+    assert table1_comparison.main(["--data", str(tmp_path / "logs"), "--rate", "50", "--recipe", "test",
                                    "--out", str(out), "--no-progress", "--models", "end2end_tcn,physics,hold"]) == 0
     record = _check_schema(out, "table1_comparison", ("end2end_tcn", "physics", "hold"))
     assert (record["past_steps"], record["future_steps"]) == (32, 45)

@@ -268,7 +268,7 @@ def test_flags_and_results_record_groups():
     groups = {"a_rep1": "a", "a_rep2": "a", "b_rep1": "b", "c_rep1": "c"}
     split = windowing.split_flights(list(groups), groups=groups, seed=0)
     setup = SimpleNamespace(source="s", dt=0.01, split=split, groups=groups, train=[], test=[],
-                            budget=SimpleNamespace(test_stride=10))
+                            recipe=SimpleNamespace(test_stride=10))
     record = common.dataset_record(setup)
     assert record["groups"] == {"a": ["a_rep1", "a_rep2"], "b": ["b_rep1"], "c": ["c_rep1"]}
     assert sorted(sum(record["group_split"].values(), [])) == ["a", "b", "c"]

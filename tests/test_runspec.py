@@ -67,7 +67,7 @@ def test_the_cli_and_the_experiments_translate_their_flags_into_one_spec():
     assert (spec.split.train_stride, spec.split.eval_stride) == (30, max(30, test.test_stride))
     plain = cli.train_spec(cli._parser().parse_args(["train", "--model", "end2end_tcn", "--out", "o", "--recipe", "test"]))
     assert not plain.identify and plain.size == test.end2end_size and plain.train.steps == test.steps
-    flags = common.parser("table1_comparison", "").parse_args(["--budget", "test", "--seed", "4", "--split-seed", "2",
+    flags = common.parser("table1_comparison", "").parse_args(["--recipe", "test", "--seed", "4", "--split-seed", "2",
                                                                "--test-flights", "a,b", "--seeds", "3"])
     run = common.run_spec(flags, "table1_comparison")
     assert run.split.test_names == ("a", "b") and run.split.seed == run.sim.seed == 2
@@ -138,7 +138,7 @@ def test_set_changes_any_field_of_the_spec_and_names_a_wrong_one():
 
 
 def test_the_cli_and_the_experiments_take_set_alike():
-    experiment = common.parser("table1_comparison", "").parse_args(["--budget", "test", "--set", "train.select=best"])
+    experiment = common.parser("table1_comparison", "").parse_args(["--recipe", "test", "--set", "train.select=best"])
     train_args = cli._parser().parse_args(["train", "--model", "end2end_tcn", "--data", "d", "--out", "o",
                                            "--set", "train.select=best"])
     assert common.run_spec(experiment, "table1_comparison").train.select == "best"
