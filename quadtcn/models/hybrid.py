@@ -9,8 +9,8 @@ The rigid body, its integration and the output scales are ``HybridConfig.physics
 ``common.PhysicsPrior``, shared with LSTM-Hybrid). ``physics.step`` integrates one sample interval. Prediction rolls forward freely with
 ``lax.scan``: the TCN cache is warmed on the past window and every step evaluates ONE position
 (``quadtcn.tcn.TCN.step``) on the predicted state. Training runs one causal pass over the true
-sequence and integrates from TRUE states: one step from each (the paper's teacher forcing) or
-segments of ``segment_steps`` (the default), or it backpropagates through the free rollout
+sequence and integrates from TRUE states: one step from each (the paper's teacher forcing, the
+default) or segments of ``segment_steps``, or it backpropagates through the free rollout
 (``HybridConfig.train_mode``). The heads start at zero,
 so an untrained hybrid predicts exactly like the nominal physics model.
 """
@@ -50,9 +50,12 @@ class HybridConfig:
     #       TRUE start state with the components' outputs of the teacher-forced pass: multiple
     #       shooting without continuity terms (KNODE's sample-and-grow, Rao et al.'s 10-step
     #       unroll). One step's error is mostly recording noise; over K steps a model error grows
-    #       K-fold while the noise does not, at one parallel TCN pass and K batched physics steps;
+    #       K-fold while the noise does not, at one parallel TCN pass and K batched physics steps.
+    #       Not the default: on the built-in flights it halves AccelError- and Combined-Hybrid's
+    #       0.45 s velocity error, but on real flights (NanoBench) the terms it learns from true
+    #       states diverge in the free rollout (docs/results.md);
     #   "multi_step": backpropagation through the free rollout (the TCN sequential, F steps).
-    train_mode: str = "segments"
+    train_mode: str = "single_step"
     # Steps per segment of "segments" (1 is "single_step"; F integrates the whole future from t0
     # with the teacher-forced components).
     segment_steps: int = 10
