@@ -7,6 +7,7 @@ knows nothing of training or of orbax, so either side can use it.
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import jax
@@ -101,7 +102,7 @@ class Predictor:
         """[B, F, 6] ensemble-mean prediction."""
         return self.predict_with_spread(batch)[0]
 
-    @property
+    @functools.cached_property
     def spread_scale(self) -> np.ndarray | None:
         """[F, 6] scale of the members' spread fitted on the validation windows when the ensemble
         was saved (``evaluate.calibrate_spread``); None for one member or a model saved without it."""

@@ -60,6 +60,8 @@ def keep_start_unless_consistent(state, run: checkpoint.Run, start: Variables, v
                                   train_config: TrainConfig, placement) -> tuple[dict, checkpoint.Run, tuple[str, ...]]:
     """The state with each member's best replaced by its start where ``consistent_gain`` says the
     gain is not consistent over the validation flights; notes naming those members."""
+    if not any(e > 0 for e in run.best_epoch):  # every member kept its start already: nothing to judge
+        return state, run, ()
     batch_size = train_config.eval_batch_size or train_config.batch_size
     best = {"params": state["best"]["params"], "batch_stats": state["best"]["batch_stats"], "consts": state["consts"]}
     if placement is not None:
