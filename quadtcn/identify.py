@@ -74,18 +74,22 @@ def least_squares(flights: list[Flight], start: Vehicle, dt: float) -> Identifie
     layout = (start.rotor_angles_deg, start.spin)
     if unknown:  # the motor order, from the fit at a typical small-quadrotor delay and lag
         signals = _signals(static, dt, *LAYOUT_DYNAMICS)
-        thrust, _ = _fit_thrust(signals)
+        thrust, _, _ = _fit_thrust(signals, command_range)
         layout = min(_layouts(start), key=lambda lay: _layout_loss(_fit_torques(signals, thrust, *lay)))
+    shape = None if unknown else np.asarray(start.thrust_coeffs) / start.mass_kg
     best = None
     for delay, tau in itertools.product(DELAY_STEPS, LAG_TAUS_S):
         signals = _signals(static, dt, delay, tau)
-        thrust, r2_z = _fit_thrust(signals)
+        thrust, r2_z, scaled = _fit_thrust(signals, command_range, shape)
         torque = _fit_torques(signals, thrust, *layout)
         loss = (1 - r2_z) + torque["loss"]
         if best is None or loss < best[0]:
-            best = (loss, delay, tau, thrust, torque, r2_z, len(signals.force))
-    _, delay, tau, thrust, torque, r2_z, samples = best
+            best = (loss, delay, tau, thrust, torque, r2_z, len(signals.force), scaled)
+    _, delay, tau, thrust, torque, r2_z, samples, scaled = best
     vehicle = _to_vehicle(start, thrust, torque, command_range, delay * dt, tau)
+    if scaled:
+        vehicle = dataclasses.replace(vehicle, identified=vehicle.identified + (
+            f"; the free thrust map was not increasing over the command range, so {start.name}'s map was scaled"))
     r2 = {"vertical": r2_z, **{f"{axis}": torque["r2"][i] for i, axis in enumerate(("roll", "pitch", "yaw"))}}
     return Identified(vehicle, r2, delay, tau, samples)
 
@@ -155,14 +159,36 @@ def _lstsq(a: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, float]:
     return coef, r2
 
 
-def _fit_thrust(s: _Signals) -> tuple[np.ndarray, float]:
-    """(a, b, c) / m and k_t from the body-z and body-xy specific force; R^2 of the z rows."""
+def _fit_thrust(s: _Signals, command_range, shape: np.ndarray | None = None) -> tuple[np.ndarray, float, bool]:
+    """(a, b, c) / m and k_t from the body-z and body-xy specific force, R^2 of the z rows, and
+    whether the start's shape was scaled.
+
+    Where the commands explain little of the vertical force (few flights, or a noisy command
+    channel), the free quadratic can come out flat or falling over the command range. Given the
+    start vehicle's (a, b, c) / m ``shape`` [3], the fit then keeps that shape and finds only its
+    scale: one well-posed number instead of a map no motor has.
+    """
     total = s.basis.sum(axis=1)  # [N, 3]
-    z_rows = np.concatenate([total, -s.vel_body[:, 2:3]], axis=1)
-    xy_rows = np.concatenate([np.zeros((2 * len(total), 3)), -s.vel_body[:, :2].T.reshape(-1, 1)], axis=1)
+    coef, r2 = _thrust_lstsq(s, total)
+    if shape is None or _increasing(coef[:3], command_range):
+        return coef, r2, False
+    scale, r2 = _thrust_lstsq(s, total @ shape[:, None])
+    return np.concatenate([scale[0] * shape, scale[1:]]), r2, True
+
+
+def _thrust_lstsq(s: _Signals, thrust_columns: np.ndarray) -> tuple[np.ndarray, float]:
+    """Least squares of the body-z rows (thrust columns [N, k] and drag) and body-xy rows (drag only)."""
+    z_rows = np.concatenate([thrust_columns, -s.vel_body[:, 2:3]], axis=1)
+    k = thrust_columns.shape[1]
+    xy_rows = np.concatenate([np.zeros((2 * len(z_rows), k)), -s.vel_body[:, :2].T.reshape(-1, 1)], axis=1)
     coef, _ = _lstsq(np.concatenate([z_rows, xy_rows]), np.concatenate([s.force[:, 2], s.force[:, :2].T.reshape(-1)]))
     r2 = 1.0 - float(np.mean((z_rows @ coef - s.force[:, 2]) ** 2) / max(np.var(s.force[:, 2]), 1e-12))
     return coef, r2
+
+
+def _increasing(abc: np.ndarray, command_range) -> bool:
+    """Whether T(u) = a u^2 + b u + c rises over the whole command range (its slope at both ends)."""
+    return all(2 * abc[0] * u + abc[1] > 0 for u in command_range)
 
 
 def _fit_torques(s: _Signals, thrust: np.ndarray, angles, spin) -> dict:

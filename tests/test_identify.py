@@ -106,3 +106,31 @@ def test_cli_identify_writes_a_vehicle_that_loads(simulated, tmp_path, capsys):
     assert vehicle.command_unit == "unknown" and "gradient fit" in vehicle.identified
     # identified on the training flights only: the test flights' MSE is reported against hold
     assert vehicle.command_range[0] >= truth.command_range[0]
+
+
+def _signals_with_vertical_force(u: np.ndarray, force_z: np.ndarray) -> identify._Signals:
+    """Regression data of hover-like samples: one command ``u`` [N] on all four rotors, no motion but
+    the vertical specific force ``force_z`` [N]."""
+    n = len(u)
+    basis = np.repeat(np.stack([u * u, u, np.ones_like(u)], axis=-1)[:, None, :], 4, axis=1)
+    force = np.zeros((n, 3))
+    force[:, 2] = force_z
+    zeros = np.zeros((n, 3))
+    return identify._Signals(force, zeros, zeros, zeros, basis)
+
+
+def test_a_flat_free_thrust_map_falls_back_to_the_start_shape_scaled():
+    u = np.random.default_rng(0).uniform(0.0, 1.0, 2000)
+    shape = np.array([1.0, 0.1, 0.05])
+    # a vertical force that rises with the command and then falls: the free quadratic falls at the top
+    falling = _signals_with_vertical_force(u, 4 * (u - 0.9 * u * u))
+    free, _, free_scaled = identify._fit_thrust(falling, (0.0, 1.0))
+    assert not free_scaled and not identify._increasing(free[:3], (0.0, 1.0))
+    coef, _, scaled = identify._fit_thrust(falling, (0.0, 1.0), shape)
+    assert scaled and identify._increasing(coef[:3], (0.0, 1.0))
+    np.testing.assert_allclose(coef[:3] / coef[0], shape / shape[0], rtol=1e-9)
+    # a force the free map explains keeps the free map, start shape or not
+    rising = _signals_with_vertical_force(u, 3 * (0.5 * u * u + 0.4 * u + 0.1))
+    coef, _, scaled = identify._fit_thrust(rising, (0.0, 1.0), shape)
+    assert not scaled
+    np.testing.assert_allclose(coef[:3], 3 * np.array([0.5, 0.4, 0.1]) / 4, rtol=1e-6)
