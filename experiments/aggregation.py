@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import time
 
-from quadtcn import ensemble, flying
+from quadtcn import ensemble, flying, workflows
 from quadtcn.data import windowing
 from quadtcn.evaluate import score
 
@@ -27,7 +27,7 @@ AGGREGATE_SHARE = 0.25  # of the training windows, the flown flights' (repeated)
 def test_mse(setup: common.Setup, model, variables) -> list[float]:
     """[F] velocity MSE, (m/s)^2, of the members' mean on the test windows (the cascade's flights)."""
     predict = functools.partial(ensemble.member_predictions, model, variables)
-    return score(predict, setup.test, batch_size=common.eval_batch_size(setup)).entry["mse_velocity"]
+    return score(predict, setup.test, batch_size=workflows.eval_batch_size(setup.as_prepared())).entry["mse_velocity"]
 
 
 def flight_indices(names) -> list[int]:

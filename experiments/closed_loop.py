@@ -32,7 +32,7 @@ from quadtcn import control, flying, provenance, sim
 from quadtcn.errors import ConfigError
 
 from . import aggregation, common
-from .mpc_rows import ENSEMBLE, figure, flyer, mppi_overrides, predictor_for, predictor_name, tables, with_prior
+from .mpc_rows import ENSEMBLE, figure, flyer, mppi_overrides, predictor_for, predictor_name, tables
 
 MPPI_MODELS = ("physics", "physics_sysid", "end2end_tcn", "lstm_hybrid", "motor_hybrid", "accel_error_hybrid",
                "combined_hybrid", ENSEMBLE, ENSEMBLE + "_risk")
@@ -81,7 +81,6 @@ def main(argv=None) -> int:
     models_from = Path(args.models_from) if args.models_from else None
     setup = common.prepare(args, "closed_loop", fit_vehicle=models_from is None and set(names) != {"cascaded", "physics"})
     test_errors = {}  # predictor -> its test-window velocity MSE, computed once (both ensemble rows share one)
-    setup = with_prior(setup, names, models_from, test_errors)
     config = setup.sim_config
     samples = min(int(round(settings.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
     test = aggregation.flight_indices(setup.split.test)[: settings.flights]

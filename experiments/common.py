@@ -12,7 +12,7 @@ from typing import Callable, NamedTuple
 
 from quadtcn import fileio, identify, provenance, recipes, runspec, sim, vehicles
 from quadtcn.data import windowing
-from quadtcn.runspec import HYBRIDS, RunSpec, SplitSpec, vehicle_for
+from quadtcn.runspec import RunSpec, SplitSpec, vehicle_for
 from quadtcn.cli import read_flags, read_options, run_main, set_flag  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
 
@@ -42,14 +42,17 @@ class Setup(NamedTuple):
     identified: identify.Identified | None = None  # stage-1 identification from it on the training flights
     started: float | None = None  # time.time() when the experiment started
     git_at_start: tuple[str, bool] | None = None  # (commit, dirty) when it started: the code it imported
-    prior: vehicles.Vehicle | None = None  # the run's trained physics_sysid: what every hybrid corrects
+    prepared: runspec.Prepared | None = None  # what runspec.prepare gave (the windows above are its)
 
     def vehicle_for(self, model_name: str) -> vehicles.Vehicle | None:
-        """The vehicle ``model_name`` integrates (``runspec.vehicle_for``): a hybrid the run's
-        trained ``physics_sysid`` once it is there (``prior``), else the least-squares fit."""
-        if self.prior is not None and model_name in HYBRIDS:
-            return self.prior
+        """The vehicle ``model_name`` integrates before training (``runspec.vehicle_for``: the given
+        one or its least-squares fit; a hybrid's prior is ``workflows.hybrid_prior``'s)."""
         return vehicle_for(model_name, self.vehicle, self.identified.vehicle if self.identified else self.vehicle)
+
+    def as_prepared(self) -> runspec.Prepared:
+        """The run's data as the library takes it, with this setup's windows (an experiment may
+        replace them: aggregation adds flown flights to the training windows)."""
+        return self.prepared._replace(train=self.train, val=self.val, test=self.test)
 
 
 def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
@@ -139,13 +142,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
         f"stride {recipe.test_stride})")
     return Setup(args, recipe, spec, dataset.source, dataset.dt, window, data.split, data.train, data.val, data.test,
                  data.norm, out_dir, data.truth_test, None if args.data else spec.sim, dataset.plant, data.groups,
-                 data.vehicle, fit, started, git_at_start)
-
-
-def eval_batch_size(setup: Setup, most: int = 512) -> int:
-    """Windows per prediction batch: ``most``, or fewer when the test and val windows are fewer (each
-    call pads its last batch to this size, so one compiled shape serves both)."""
-    return max(1, min(most, max(len(setup.test), len(setup.val))))
+                 data.vehicle, fit, started, git_at_start, data)
 
 
 def dataset_record(setup: Setup) -> dict:
@@ -186,7 +183,6 @@ def results_record(setup: Setup, experiment: str, entries: dict) -> dict:
         "identification": {"r2": setup.identified.r2, "delay_steps": setup.identified.delay_steps, "tau_s": setup.identified.tau_s,
                            "samples": setup.identified.samples} if setup.identified else None,
         "seeds": {"seed": setup.args.seed, "split_seed": setup.args.split_seed, "members": setup.args.seeds},
-        "prior_vehicle": vehicles.to_dict(setup.prior) if setup.prior else None,
         "models": entries,
     }
 

@@ -10,11 +10,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, fileio, flying, identify, models, runspec, saving, sim
+from quadtcn import control, fileio, flying, models, saving, sim
+from quadtcn.data.windowing import gather
 from quadtcn.errors import ConfigError
 
-from . import aggregation, common, configs
-from .baselines import untrained_model
+from . import aggregation, common
 from .runner import run_model
 
 ENSEMBLE = "end2end_ensemble"
@@ -27,6 +27,11 @@ def predictor_name(controller: str) -> str:
     return ENSEMBLE if controller.startswith(ENSEMBLE) else controller
 
 
+def saved(path: Path) -> bool:
+    """Whether ``path`` holds a saved model (a run's workdir, or an older run's model folder)."""
+    return (saving.model_dir(path) / saving.MODEL_FILE).is_file()
+
+
 def predictor_for(setup: common.Setup, name: str, models_from: Path | None, names=(), test_errors=None):
     """(model, stacked variables, members) of ``name``: loaded, trained, or (physics) initialised.
 
@@ -36,16 +41,16 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
     trained here leaves its test-window velocity error in ``test_errors[name]`` (run_model scored it).
     """
     member0 = (any(n.startswith(ENSEMBLE) for n in names) if models_from is None else
-               not (models_from / "models" / name).is_dir() and (models_from / "models" / ENSEMBLE).is_dir())
+               not saved(models_from / "models" / name) and saved(models_from / "models" / ENSEMBLE))
     if name == "end2end_tcn" and member0:
         model, variables, _ = predictor_for(setup, ENSEMBLE, models_from, test_errors=test_errors)
         return model, jax.tree.map(lambda x: x[:1], variables), 1
-    if name == ENSEMBLE and models_from is not None and not (models_from / "models" / name).is_dir():
+    if name == ENSEMBLE and models_from is not None and not saved(models_from / "models" / name):
         name_in_run = "end2end_tcn"  # a table1_comparison run with --seeds N: its End2End-TCN is an ensemble
     else:
         name_in_run = name
-    source = models_from if models_from is not None and (models_from / "models" / name_in_run).is_dir() else setup.out_dir
-    if (source / "models" / name_in_run).is_dir():
+    source = models_from if models_from is not None and saved(models_from / "models" / name_in_run) else setup.out_dir
+    if saved(source / "models" / name_in_run):
         loaded = saving.load(source / "models" / name_in_run)
         if name != ENSEMBLE and loaded.members > 1:  # a single model's row flies member 0
             return loaded.model, jax.tree.map(lambda x: x[:1], loaded.variables), 1
@@ -54,25 +59,16 @@ def predictor_for(setup: common.Setup, name: str, models_from: Path | None, name
                               f"a table1_comparison run with --seeds 2 or more")
         return loaded.model, loaded.variables, loaded.members
     if name in UNTRAINED:
-        model, variables = untrained_model(setup, name)
+        model, variables = models.untrained(name, gather(setup.test, np.arange(1)), dt_s=setup.dt,
+                                            vehicle=setup.vehicle_for(name), norm=setup.norm, seed=setup.args.seed)
         return model, jax.tree.map(lambda x: jnp.asarray(x)[None], variables), 1
     if models_from is not None:
         raise ConfigError(f"closed_loop: {models_from / 'models' / name} not found (train it with table1_comparison)")
     model_name = "end2end_tcn" if name == ENSEMBLE else name
-    config, train_config = configs.for_model(model_name, setup)
-    outcome = run_model(setup, model_name, config, train_config, tag=name,
-                        members=ENSEMBLE_MEMBERS if name == ENSEMBLE else None)
+    outcome = run_model(setup, model_name, tag=name, members=ENSEMBLE_MEMBERS if name == ENSEMBLE else None)
     if test_errors is not None:
         test_errors[name] = outcome.entry["mse_velocity"]
-    return models.build(model_name, config), outcome.variables, ENSEMBLE_MEMBERS if name == ENSEMBLE else 1
-
-
-def with_prior(setup: common.Setup, names, models_from: Path | None, test_errors: dict) -> common.Setup:
-    """The setup whose hybrids correct the run's physics_sysid (trained first), as Table I's do."""
-    if models_from is not None or not set(names) & set(runspec.HYBRIDS):
-        return setup
-    model, variables, _ = predictor_for(setup, "physics_sysid", None, test_errors=test_errors)
-    return setup._replace(prior=identify.vehicle_from_variables(model.config.physics.vehicle, variables, member=0))
+    return outcome.model, outcome.variables, ENSEMBLE_MEMBERS if name == ENSEMBLE else 1
 
 
 def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, seed: int):

@@ -18,12 +18,11 @@ import functools
 import jax
 import numpy as np
 
-from quadtcn import ensemble, evaluate, metrics, models
+from quadtcn import ensemble, evaluate, metrics
 from quadtcn.data import windowing
 from quadtcn.data.windowing import WindowSpec
 
-from . import common, configs, floors, seeds
-from .baselines import evaluate_untrained
+from . import common, floors, seeds
 from .runner import run_model
 
 # Frequency bands (Hz) of the residual's power; the last ends at Nyquist.
@@ -35,11 +34,9 @@ QUANTITIES = {"body_rate": slice(0, 3), "velocity": slice(3, 6)}
 def main(argv=None) -> int:
     args = common.parser("plant_residuals", __doc__).parse_args(argv)
     setup = common.prepare(args, "plant_residuals")
-    config, train_config = configs.for_model("physics_sysid", setup)
-    outcome = run_model(setup, "physics_sysid", config, train_config, members=1)
-    entries = {"physics_sysid": outcome.entry, "hold": evaluate_untrained(setup, "hold")}
-    model = models.build("physics_sysid", config)
-    one = one_step_residuals(jax.jit(functools.partial(model.predict, ensemble.member(outcome.variables, 0))),
+    outcome = run_model(setup, "physics_sysid", members=1)
+    entries = {"physics_sysid": outcome.entry, "hold": run_model(setup, "hold").entry}
+    one = one_step_residuals(jax.jit(functools.partial(outcome.model.predict, ensemble.member(outcome.variables, 0))),
                              setup.test)
     stats = {**residual_stats(one, setup.dt), **ratio_stats(entries, setup)}
     record = common.results_record(setup, "plant_residuals", entries)

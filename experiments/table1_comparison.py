@@ -11,17 +11,16 @@ results.json, table.md, the figures and every trained model (loadable with quadt
 from __future__ import annotations
 
 import dataclasses
+import functools
 
-from quadtcn import identify, metrics, models, runspec
+from quadtcn import metrics, runspec, vehicles
 from quadtcn.models import hybrid
 
-from . import common, configs, floors, seeds, table1_figures
-from .baselines import evaluate_untrained
+from . import common, floors, seeds, table1_figures
 from .runner import run_model
 
 MODELS = ("end2end_tcn", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid",
           "physics", "physics_sysid", "hold")
-UNTRAINED = models.UNTRAINED
 
 
 def main(argv=None) -> int:
@@ -39,20 +38,11 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     names = common.parse_models(args.models, MODELS)
     setup = common.prepare(args, "table1_comparison")
-    entries, outcomes = {}, {}
+    entries, outcomes, prior = {}, {}, None
     for name in training_order(names):
-        if name in UNTRAINED:
-            entries[name] = evaluate_untrained(setup, name)
-            continue
-        config, train_config = configs.for_model(name, setup)
-        if hasattr(config, "train_mode"):
-            config = dataclasses.replace(config, train_mode=args.hybrid_train_mode,
-                                         segment_steps=args.hybrid_segment_steps)
-        if hasattr(config, "frame") and name != "end2end_tcn":
-            config = dataclasses.replace(config, frame=args.hybrid_frame)
-        outcome = run_model(setup, name, config, train_config)
-        if name == "physics_sysid":  # every hybrid after it corrects this fit, and starts as it
-            setup = setup._replace(prior=identify.vehicle_from_variables(config.physics.vehicle, outcome.variables, member=0))
+        outcome = run_model(setup, name, configure=functools.partial(hybrid_options, args, name))
+        if name in runspec.HYBRIDS:  # each corrects the physics_sysid trained first, and starts as it
+            prior = outcome.vehicle
         if name in names:
             entries[name], outcomes[name] = outcome.entry, outcome
     entries = {name: entries[name] for name in names}  # the table in the order asked for
@@ -64,6 +54,7 @@ def main(argv=None) -> int:
     if notes:
         table += "\n\n" + notes
     record = common.results_record(setup, "table1_comparison", entries)
+    record["prior_vehicle"] = vehicles.to_dict(prior) if prior else None
     table += "\n\n" + "\n".join(seeds.summary_lines(record))
     if noise is not None:
         record["noise_floor"] = noise
@@ -74,10 +65,18 @@ def main(argv=None) -> int:
     return 0
 
 
+def hybrid_options(args, name: str, config):
+    """``config`` with the --hybrid-* flags: the TCN hybrids' training mode, the networks' frame."""
+    if hasattr(config, "train_mode"):
+        config = dataclasses.replace(config, train_mode=args.hybrid_train_mode, segment_steps=args.hybrid_segment_steps)
+    if hasattr(config, "frame") and name != "end2end_tcn":
+        config = dataclasses.replace(config, frame=args.hybrid_frame)
+    return config
+
+
 def training_order(names: tuple[str, ...]) -> tuple[str, ...]:
     """``names`` with physics_sysid first whenever a hybrid is among them (added if missing): the
-    hybrids are built on its fit. Its members are alike (its start and data order do not depend on
-    the member seed), so member 0 is the fit."""
+    hybrids correct its fit (``workflows.hybrid_prior``), so its row is theirs."""
     if not set(names) & set(runspec.HYBRIDS):
         return names
     return ("physics_sysid",) + tuple(n for n in names if n != "physics_sysid")

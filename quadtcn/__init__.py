@@ -41,7 +41,7 @@ _EXPORTS = {
     "Vehicle": "vehicles",
     "RunSpec": "runspec",
     "prepare": "runspec",
-    "train_run": "workflows",
+    "train_and_evaluate": "workflows",
     "score": "evaluate",
 }
 __all__ = sorted(_EXPORTS)

@@ -320,13 +320,18 @@ def _train(args) -> int:
     if lead:
         _notes(prepared.notes, prepared.dataset.skipped)
     out = Path(args.out)
-    result = workflows.train_run(spec, prepared, out, resume=args.resume, progress=lead and not args.no_progress,
-                                 data_parallel=args.data_parallel, shard=args.shard)
+    run = workflows.train_and_evaluate(spec, out, prepared, resume=args.resume, progress=lead and not args.no_progress,
+                                       data_parallel=args.data_parallel, shard=args.shard)
     if lead:
-        _notes(result.notes)
-        print(f"trained {args.model} on {len(prepared.train)} windows in {result.train_seconds:.0f} s; "
-              f"saved to {out / 'model'}")
-        print(f"load it with: quadtcn.load({str(out / 'model')!r})")
+        from .evaluate import beside_hold, hold_entry
+
+        _notes(run.notes)
+        print(f"trained {args.model} on {len(prepared.train)} windows in {run.entry['train_seconds']:.0f} s; "
+              f"saved to {out / workflows.MODEL_DIR}")
+        if len(prepared.test):
+            print(f"on the {len(prepared.test)} test windows ({out / workflows.EVALUATION_FILE}):")
+            print(beside_hold(args.model, run.entry, hold_entry(prepared.test), dt=prepared.dt))
+        print(f"load it with: quadtcn.load({str(out / workflows.MODEL_DIR)!r})")
     return 0
 
 
@@ -347,7 +352,7 @@ def train_spec(args):
                                        skip_bad=args.skip_bad, past=args.past, future=args.future, vehicle=args.vehicle,
                                        model=args.model, members=args.seeds)
     split = dataclasses.replace(spec.split, train_stride=stride, eval_stride=max(stride, recipe.test_stride))
-    spec = dataclasses.replace(spec, split=split, size=args.size or spec.size, prior_steps=spec.train.steps or spec.prior_steps,
+    spec = dataclasses.replace(spec, split=split, size=args.size or spec.size,
                                identify=workflows.needs_identification(args.model, spec.given_vehicle()))
     return runspec.with_settings(spec, args.settings)
 

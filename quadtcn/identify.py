@@ -89,7 +89,7 @@ def least_squares(flights: list[Flight], start: Vehicle, dt: float) -> Identifie
     vehicle = _to_vehicle(start, thrust, torque, command_range, delay * dt, tau)
     if scaled:
         vehicle = dataclasses.replace(vehicle, identified=vehicle.identified + (
-            f"; the free thrust map was not increasing over the command range, so {start.name}'s map was scaled"))
+            f"; the free thrust map gave no more thrust at the top of the command range than at the bottom, so {start.name}'s map was scaled"))
     r2 = {"vertical": r2_z, **{f"{axis}": torque["r2"][i] for i, axis in enumerate(("roll", "pitch", "yaw"))}}
     return Identified(vehicle, r2, delay, tau, samples)
 
@@ -164,13 +164,14 @@ def _fit_thrust(s: _Signals, command_range, shape: np.ndarray | None = None) -> 
     whether the start's shape was scaled.
 
     Where the commands explain little of the vertical force (few flights, or a noisy command
-    channel), the free quadratic can come out flat or falling over the command range. Given the
+    channel), the free quadratic can give no more thrust at the top of the command range than at
+    the bottom, which no vehicle may (``vehicles.check_vehicle``). Given the
     start vehicle's (a, b, c) / m ``shape`` [3], the fit then keeps that shape and finds only its
     scale: one well-posed number instead of a map no motor has.
     """
     total = s.basis.sum(axis=1)  # [N, 3]
     coef, r2 = _thrust_lstsq(s, total)
-    if shape is None or _increasing(coef[:3], command_range):
+    if shape is None or _rises(coef[:3], command_range):
         return coef, r2, False
     scale, r2 = _thrust_lstsq(s, total @ shape[:, None])
     return np.concatenate([scale[0] * shape, scale[1:]]), r2, True
@@ -186,9 +187,11 @@ def _thrust_lstsq(s: _Signals, thrust_columns: np.ndarray) -> tuple[np.ndarray, 
     return coef, r2
 
 
-def _increasing(abc: np.ndarray, command_range) -> bool:
-    """Whether T(u) = a u^2 + b u + c rises over the whole command range (its slope at both ends)."""
-    return all(2 * abc[0] * u + abc[1] > 0 for u in command_range)
+def _rises(abc: np.ndarray, command_range) -> bool:
+    """Whether T(u) = a u^2 + b u + c gives more thrust at the top of the command range than at the
+    bottom (what ``vehicles.check_vehicle`` asks of every vehicle)."""
+    lo, hi = command_range
+    return abc[0] * (hi * hi - lo * lo) + abc[1] * (hi - lo) > 0
 
 
 def _fit_torques(s: _Signals, thrust: np.ndarray, angles, spin) -> dict:

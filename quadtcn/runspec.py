@@ -55,7 +55,7 @@ class RunSpec:
     """Everything a run is made of. ``data`` None: the built-in simulated flights (``sim``, by default
     ``SimConfig(seed=split.seed)``); ``vehicle`` None: ``default_vehicle(data)``; ``past`` / ``future``
     in steps, or seconds with an s suffix; ``seed`` is the initialisation's and the training order's
-    (members use seed * 1000 + i); ``prior_steps``: the gradient fit of the physics a hybrid corrects."""
+    (members use seed * 1000 + i)."""
 
     data: str | None = None
     read: readers.ReadOptions = readers.ReadOptions()
@@ -71,7 +71,6 @@ class RunSpec:
     train: TrainConfig = TrainConfig()
     members: int = 1
     seed: int = 0
-    prior_steps: int = 1000
 
     @classmethod
     def from_recipe(cls, recipe: "str | recipes.Recipe", *, split: SplitSpec | None = None, seed: int = 0,
@@ -84,8 +83,7 @@ class RunSpec:
                                     max_train_windows=recipe.max_train_windows, max_val_windows=recipe.max_val_windows)
         built_in = sim.SimConfig(n_flights=recipe.sim_flights, seconds=recipe.sim_seconds, seed=split.seed)
         fields = dict(sim=built_in, split=split, past=recipe.past, future=recipe.future, size=recipe.end2end_size,
-                      train=TrainConfig.from_recipe(recipe, seed=seed, **(train or {})), seed=seed,
-                      prior_steps=recipe.steps or 1000)
+                      train=TrainConfig.from_recipe(recipe, seed=seed, **(train or {})), seed=seed)
         return cls(**{**fields, **changes})
 
     def given_vehicle(self) -> vehicles.Vehicle:

@@ -98,9 +98,20 @@ def _primary_checkpointer() -> ocp.StandardCheckpointer:
     return ocp.StandardCheckpointer(multiprocessing_options=only_primary)
 
 
+def model_dir(path: str | os.PathLike) -> Path:
+    """``path`` itself, or where it is a run's workdir (``workflows.train_and_evaluate``: model/,
+    checkpoints/, evaluation.json) the saved model in its model/."""
+    path = Path(path)
+    if not (path / MODEL_FILE).is_file() and (path / "model" / MODEL_FILE).is_file():
+        return path / "model"
+    return path
+
+
 def read_metadata(path: str | os.PathLike) -> dict[str, Any]:
-    """The parsed ``model.json`` of a saved model directory (DataError if missing or foreign)."""
-    file = Path(path) / MODEL_FILE
+    """The parsed ``model.json`` of a saved model directory or a run's workdir (``model_dir``;
+    DataError if missing or foreign)."""
+    path = model_dir(path)
+    file = path / MODEL_FILE
     try:
         metadata = json.loads(file.read_text())
     except FileNotFoundError:
@@ -140,12 +151,12 @@ def _abstract_variables(path: Path) -> Any:
 
 
 def load(path: str | os.PathLike, *, model: Model | None = None) -> Predictor:
-    """Load a directory written by ``save``.
+    """Load a directory written by ``save``, or the one in a run's workdir (``model_dir``).
 
     ``model`` overrides the model rebuilt from ``model.json`` (needed for models that are not in
     the ``quadtcn.models`` registry).
     """
-    path = Path(path).absolute()
+    path = model_dir(path).absolute()
     metadata = read_metadata(path)
     if model is None:
         from . import models as models_lib

@@ -77,25 +77,40 @@ def needs_identification(model_name: str, given: vehicles.Vehicle) -> bool:
     return model_name != "physics" or given.command_unit == "unknown"
 
 
-def model_setup(spec: RunSpec, prepared: Prepared, *, progress: bool = False):
-    """(config of ``spec.model`` at ``spec.size``, the vehicle recorded with it): the config
-    integrates the vehicle the model needs (``vehicle_for``: the given one, or its least-squares fit
-    in ``prepared``); a hybrid corrects ``physics_sysid`` trained ``spec.prior_steps`` steps from
-    that fit (``identify.refine``; 0: the fit itself), so it starts as the best physics there is.
-    The vehicle recorded is the one integrated, else the one given."""
-    from . import identify, models, train
+def model_setup(spec: RunSpec, prepared: Prepared, *, prior_dir, reuse_prior: bool = True, progress: bool = False):
+    """(config of ``spec.model`` at ``spec.size``, the vehicle it integrates, or the given one): the
+    vehicle the model needs (``vehicle_for``: the given one, or its least-squares fit in
+    ``prepared``); a hybrid's is ``hybrid_prior``'s."""
+    from . import models
 
     given = prepared.vehicle
     identified = prepared.identified
     if identified is None and needs_identification(spec.model, given):  # a spec made with identify=False
         identified = identify_vehicle(prepared.dataset, prepared.split, given)
     vehicle = vehicle_for(spec.model, given, identified.vehicle if identified else given)
-    if spec.model in HYBRIDS and spec.prior_steps > 0:
-        fit_data = train.FitData(prepared.train, prepared.val, prepared.norm)
-        vehicle, _ = identify.refine(vehicle, fit_data, dt=prepared.dt, steps=spec.prior_steps, seed=spec.seed,
-                                     progress=progress)
+    if spec.model in HYBRIDS:
+        vehicle = hybrid_prior(spec, prepared._replace(identified=identified), prior_dir, reuse=reuse_prior,
+                               progress=progress)
     config = models.default_config(spec.model, size=spec.size, dt_s=prepared.dt, vehicle=vehicle)
     return config, vehicle or given
+
+
+def hybrid_prior(spec: RunSpec, prepared: Prepared, prior_dir, *, reuse: bool = True,
+                 progress: bool = False) -> vehicles.Vehicle:
+    """The one rule for the physics a hybrid corrects and starts as: ``physics_sysid`` trained as
+    ``spec.train`` on the same data from the least-squares fit (member 0; its members are alike,
+    as neither its start nor its data order depends on the member seed), the best physics there is.
+
+    The one saved in ``prior_dir`` (a ``train_and_evaluate`` workdir: Table I's physics_sysid row) is
+    taken with ``reuse``; otherwise it is trained there first."""
+    from . import identify, saving
+
+    prior_dir = Path(prior_dir)
+    if not (reuse and (prior_dir / MODEL_DIR / saving.MODEL_FILE).is_file()):
+        sysid = dataclasses.replace(spec, model="physics_sysid", members=1)
+        train_and_evaluate(sysid, prior_dir, prepared, progress=progress)
+    loaded = saving.load(prior_dir / MODEL_DIR)
+    return identify.vehicle_from_variables(loaded.config.physics.vehicle, loaded.variables, member=0)
 
 
 def member_seeds(seed: int, members: int) -> list[int]:
@@ -106,42 +121,157 @@ def member_seeds(seed: int, members: int) -> list[int]:
 
 def fit_and_save(model, config, data: "train.FitData", train_config: "train.TrainConfig", *, seed: int,
                  members: int, model_dir, checkpoint_dir, split: windowing.Split, extra: dict, resume: bool = False,
-                 progress: bool = True, **fit_options) -> "train.FitResult":
+                 progress: bool = True, **fit_options) -> tuple["train.FitResult", list | None]:
     """Fit an ensemble of ``members`` (``member_seeds(seed, members)``) with checkpoints in
-    ``checkpoint_dir`` and save it to ``model_dir`` with its split and ``extra``; returns the FitResult.
-    An ensemble keeps its spread's calibration on the validation windows (extra "spread_scale",
-    ``Predictor.spread_scale``), which ``evaluate_model`` and ``predict_with_spread`` use.
+    ``checkpoint_dir`` (``train.fit``'s out_dir) and save it to ``model_dir`` with its split and ``extra``; returns the FitResult
+    and, for an ensemble, its spread's calibration on the validation windows (extra "spread_scale",
+    ``Predictor.spread_scale``, which ``evaluate_model`` and ``predict_with_spread`` use).
 
     ``model`` is a model name (built with ``config``) or a built Model (``config`` None);
-    ``fit_options`` go to ``train.fit`` (data_parallel, shard).
+    ``fit_options`` go to ``train.fit`` (data_parallel, shard, init_variables).
     """
     from . import saving, train
 
     result = train.fit(model, config, data, train_config, member_seeds(seed, members), out_dir=checkpoint_dir,
                        resume=resume, progress=progress, **fit_options)
+    scale = None
     if members > 1 and data.val is not None and len(data.val):
         from .evaluate import calibrate_spread
 
-        extra = dict(extra, spread_scale=calibrate_spread(result.predictor().predict_members, data.val).tolist())
+        scale = calibrate_spread(result.predictor().predict_members, data.val).tolist()
+        extra = dict(extra, spread_scale=scale)
     saving.save(model_dir, result, split=split.to_dict(), overwrite=True, extra=extra)
-    return result
+    return result, scale
 
 
-def train_run(spec: RunSpec, prepared: Prepared, out, *, resume: bool = False, progress: bool = True,
-              **fit_options) -> "train.FitResult":
-    """Fit ``spec.model`` (``model_setup``; ``spec.members`` from ``spec.seed``, trained as
-    ``spec.train``) on ``prepared`` and save it to ``out``/model, checkpoints in ``out``/checkpoints;
-    ``fit_options`` go to ``train.fit`` (data_parallel, shard)."""
+MODEL_DIR, CHECKPOINT_DIR, EVALUATION_FILE = "model", "checkpoints", "evaluation.json"
+
+
+class Trained(NamedTuple):
+    """What ``train_and_evaluate`` made: ``entry`` is results.json's model entry (test errors per
+    horizon step, parameters, training steps and seconds), ``scored`` the test predictions
+    (``evaluate.Scored``), ``model`` and its stacked ``variables`` (leading member axis), the
+    vehicle it integrates (None: none), its FitResult (None: untrained) and notes."""
+
+    entry: dict
+    scored: object
+    model: object
+    variables: dict
+    vehicle: vehicles.Vehicle | None
+    result: "train.FitResult | None"
+    notes: tuple[str, ...] = ()
+
+
+def train_and_evaluate(spec: RunSpec, workdir, prepared: Prepared | None = None, *, config=None, configure=None,
+                       prior_dir=None, resume: bool = False, progress: bool = True, **fit_options) -> Trained:
+    """One model from ``spec`` (``spec.model``, ``spec.members`` from ``spec.seed``, ``spec.train``):
+    trained (an untrained one, ``models.UNTRAINED``, is built), scored on the test windows beside
+    hold-last-state, its ensemble spread calibrated on validation, saved. ``prepared``: the run's
+    data (default ``prepare(spec)``); ``config``: the model's config (default ``model_setup``'s),
+    then ``configure(config)``; ``prior_dir``: where a hybrid's prior is (default ``workdir``/prior).
+
+    Layout of ``workdir``: model/ (``quadtcn.load``), checkpoints/ with run.json (``resume``
+    continues there), evaluation.json (the entry with hold's errors and the ratio to them)."""
+    from . import models
+
+    prepared = prepared or prepare(spec)
+    workdir = Path(workdir)
+    if spec.model in models.UNTRAINED:
+        return _evaluate_untrained(spec, prepared, workdir)
+    vehicle = None
+    if config is None:
+        config, vehicle = model_setup(spec, prepared, prior_dir=prior_dir or workdir / "prior", reuse_prior=resume
+                                      or prior_dir is not None, progress=progress)
+    config = configure(config) if configure else config
+    physics = getattr(config, "physics", None)
+    vehicle = physics.vehicle if physics is not None else vehicle
+    model = models.build(spec.model, config)
+    extra = {"source": prepared.dataset.source if prepared.dataset else None,
+             "groups": windowing.groups_listing(prepared.groups), "vehicle": vehicles.to_dict(vehicle or prepared.vehicle)}
+    data = _fit_data(prepared)
+    result, scale = fit_and_save(model, None, data, spec.train, seed=spec.seed, members=spec.members,
+                                 model_dir=workdir / MODEL_DIR, checkpoint_dir=workdir,
+                                 split=prepared.split, extra=extra, resume=resume and (workdir / CHECKPOINT_DIR).exists(),
+                                 progress=progress, **fit_options)
+    from . import ensemble
+
+    predict = functools.partial(ensemble.member_predictions, model, result.variables)
+    entry, scored = _scored_entry(predict, prepared, spread_scale=scale)
+    entry = {"params": count_params(result.variables, spec.members), "train_seconds": float(result.train_seconds),
+             "train_steps": int(result.history[-1]["step"]) if result.history else 0,
+             "batch_size": spec.train.batch_size, "members": spec.members, "best_epoch": list(result.best_epoch),
+             "initial_val_loss": result.initial_val_loss, "best_val_loss": _best_val(result), **entry}
+    _write_evaluation(workdir, entry, prepared)
+    return Trained(entry, scored, model, result.variables, vehicle, result, result.notes)
+
+
+def _evaluate_untrained(spec: RunSpec, prepared: Prepared, workdir: Path) -> Trained:
+    """hold-last-state or the nominal physics (``models.untrained``) scored as ``train_and_evaluate`` does."""
+    import jax
+    import numpy as np
+
+    from . import models
+
+    given = prepared.vehicle
+    vehicle = vehicle_for(spec.model, given, prepared.identified.vehicle if prepared.identified else given)
+    model, variables = models.untrained(spec.model, windowing.gather(prepared.test, np.arange(1)), dt_s=prepared.dt,
+                                        vehicle=vehicle, norm=prepared.norm, seed=spec.seed)
+    predict = functools.partial(jax.jit(model.predict), variables)  # variables an argument, not constants
+    entry, scored = _scored_entry(predict, prepared)
+    entry = {"params": 0, "train_seconds": 0.0, "train_steps": 0, **entry}
+    _write_evaluation(workdir, entry, prepared)
+    return Trained(entry, scored, model, variables, vehicle, None)
+
+
+def _fit_data(prepared: Prepared) -> "train.FitData":
     from . import train
 
-    out = Path(out)
-    config, vehicle = model_setup(spec, prepared, progress=progress)
-    extra = {"source": prepared.dataset.source, "groups": windowing.groups_listing(prepared.groups),
-             "vehicle": vehicles.to_dict(vehicle)}
-    return fit_and_save(spec.model, config, train.FitData(prepared.train, prepared.val, prepared.norm), spec.train,
-                        seed=spec.seed, members=spec.members, model_dir=out / "model",
-                        checkpoint_dir=out / "checkpoints", split=prepared.split, extra=extra, resume=resume,
-                        progress=progress, **fit_options)
+    return train.FitData(prepared.train, prepared.val, prepared.norm)
+
+
+def _scored_entry(predict, prepared: Prepared, *, spread_scale=None):
+    """(errors on the test windows with "eval_seconds", ``evaluate.Scored``)."""
+    import time
+
+    from .evaluate import score
+
+    start = time.perf_counter()
+    scored = score(predict, prepared.test, spread_scale=spread_scale, batch_size=eval_batch_size(prepared))
+    return {"eval_seconds": time.perf_counter() - start, **scored.entry}, scored
+
+
+def _write_evaluation(workdir: Path, entry: dict, prepared: Prepared) -> None:
+    from .evaluate import hold_entry, ratio_to
+
+    hold = hold_entry(prepared.test)
+    workdir.mkdir(parents=True, exist_ok=True)
+    fileio.write_json(workdir / EVALUATION_FILE, {**entry, "n_windows": len(prepared.test), "hold": hold,
+                                                  "ratio_to_hold": ratio_to(entry, hold, dt=prepared.dt)})
+
+
+def eval_batch_size(prepared: Prepared, most: int = 512) -> int:
+    """Windows per prediction batch: ``most``, or fewer when the test and val windows are fewer (each
+    call pads its last batch to this size, so one compiled shape serves both)."""
+    return max(1, min(most, max(len(prepared.test), len(prepared.val))))
+
+
+def count_params(variables, members: int) -> int:
+    """Trainable parameters of one ensemble member of stacked ``variables``."""
+    import jax
+    import numpy as np
+
+    return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])) // max(members, 1))
+
+
+def _best_val(result) -> list[float] | None:
+    """Each member's validation error of its kept variables: the lowest it scored, from before the
+    first step on (None: no validation)."""
+    import numpy as np
+
+    if result.initial_val_loss is None:
+        return None
+    scores = [result.initial_val_loss] + [h["val_loss_members"] for h in result.history if h["val_loss_members"]]
+    return np.min(np.asarray(scores, np.float64), axis=0).tolist()
 
 
 def check_vehicle_matches(predictor, vehicle, where) -> None:

@@ -93,6 +93,10 @@ def test_train_then_evaluate(sim_dir, tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
     args = train_args(sim_dir, out)
     assert cli.main(args) == 0
+    trained = json.loads((out / "evaluation.json").read_text())  # scored on the test windows beside hold
+    assert "| hold |" in capsys.readouterr().out and trained["n_windows"] > 0
+    assert trained["ratio_to_hold"]["vel 0.20 s"] == pytest.approx(trained["mse_velocity"][19] / trained["hold"]["mse_velocity"][19])
+    bars.clear()
     saved_config = json.loads((out / "model" / "model.json").read_text())["train_config"]
     test = recipes.RECIPES["test"]
     assert (saved_config["epochs"], saved_config["batch_size"]) == (1, 8)  # the flags override the recipe ...
@@ -194,6 +198,23 @@ def test_ctrl_c_in_train_is_one_line_and_exit_130(sim_dir, tmp_path, capsys, mon
     assert "--resume" in err and not (out / "model").exists()
     monkeypatch.setattr(train, "fit", real_fit)
     assert cli.main(args + ["--resume"]) == 0 and (out / "model" / "model.json").exists()
+
+
+@pytest.mark.heavy
+def test_a_hybrid_trained_alone_corrects_physics_sysid_trained_as_it_is(sim_dir, tmp_path):
+    """The one prior rule (``workflows.hybrid_prior``): without a Table I row to take, ``quadtcn
+    train`` first trains physics_sysid into out/prior with the run's training, and the hybrid
+    integrates its member 0."""
+    from quadtcn import identify, saving
+
+    out = tmp_path / "hybrid"
+    args = [a if a != "end2end_tcn" else "motor_hybrid" for a in train_args(sim_dir, out)]
+    assert cli.main(args) == 0
+    prior = saving.load(out / "prior")
+    assert prior.metadata["model_name"] == "physics_sysid"
+    assert prior.metadata["train_config"] == saving.load(out).metadata["train_config"]  # trained as the run trains
+    expected = identify.vehicle_from_variables(prior.config.physics.vehicle, prior.variables, member=0)
+    assert saving.load(out).vehicle == expected
 
 
 # ---------------------------------------------------------------- inspect on logs of streams

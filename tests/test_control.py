@@ -224,7 +224,7 @@ def test_closed_loop_experiment(tmp_path, tmp_path_factory, monkeypatch, quick_c
     assert rounds[1]["train_windows"] > rounds[0]["train_windows"] and rounds[1]["refit_steps"] > 0
     assert rounds[1]["entry"] == record["controllers"]["mppi_end2end_tcn"]
     assert (out / "models" / "end2end_tcn_round1").is_dir()
-    assert json.loads((out / "models" / "end2end_ensemble" / "model.json").read_text())["members"] == 3
+    assert json.loads((out / "models" / "end2end_ensemble" / "model" / "model.json").read_text())["members"] == 3
     # End2End-TCN is the ensemble's member 0 (one training for both); flown again from the saved run
     # with an MPPI setting overridden, it takes member 0 again and the setting reaches the record
     again = tmp_path / "again"

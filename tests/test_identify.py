@@ -122,12 +122,12 @@ def _signals_with_vertical_force(u: np.ndarray, force_z: np.ndarray) -> identify
 def test_a_flat_free_thrust_map_falls_back_to_the_start_shape_scaled():
     u = np.random.default_rng(0).uniform(0.0, 1.0, 2000)
     shape = np.array([1.0, 0.1, 0.05])
-    # a vertical force that rises with the command and then falls: the free quadratic falls at the top
-    falling = _signals_with_vertical_force(u, 4 * (u - 0.9 * u * u))
+    # a vertical force that rises with the command and then falls below its start: the free map falls
+    falling = _signals_with_vertical_force(u, 4 * (u - 1.2 * u * u))
     free, _, free_scaled = identify._fit_thrust(falling, (0.0, 1.0))
-    assert not free_scaled and not identify._increasing(free[:3], (0.0, 1.0))
+    assert not free_scaled and not identify._rises(free[:3], (0.0, 1.0))
     coef, _, scaled = identify._fit_thrust(falling, (0.0, 1.0), shape)
-    assert scaled and identify._increasing(coef[:3], (0.0, 1.0))
+    assert scaled and identify._rises(coef[:3], (0.0, 1.0))
     np.testing.assert_allclose(coef[:3] / coef[0], shape / shape[0], rtol=1e-9)
     # a force the free map explains keeps the free map, start shape or not
     rising = _signals_with_vertical_force(u, 3 * (0.5 * u * u + 0.4 * u + 0.1))

@@ -69,6 +69,7 @@ def test_readme_run_spec_snippet_runs_as_written(tmp_path, monkeypatch, logs):
     monkeypatch.chdir(tmp_path)
     scope: dict = {}
     exec(compile("import quadtcn\n" + code, str(README), "exec"), scope)
-    entry, prepared = scope["entry"], scope["prepared"]
+    entry, prepared = scope["run"].entry, scope["prepared"]
     assert len(entry["mse_velocity"]) == prepared.window.future_steps == 90 and np.isfinite(entry["mse_velocity"]).all()
     assert (tmp_path / "run" / "model" / "model.json").exists() and (tmp_path / "run" / "checkpoints").is_dir()
+    assert (tmp_path / "run" / "evaluation.json").is_file()
