@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import datetime as _dt
 import json
 import time
@@ -12,8 +11,9 @@ from typing import Callable, NamedTuple
 
 from quadtcn import fileio, identify, provenance, recipes, runspec, sim, vehicles
 from quadtcn.data import windowing
-from quadtcn.runspec import RunSpec, SplitSpec, vehicle_for
-from quadtcn.cli import read_flags, read_options, run_main, set_flag  # noqa: F401  every experiment's __main__ runs through it
+from quadtcn.runspec import RunSpec, vehicle_for
+from quadtcn import cli
+from quadtcn.cli import read_flags, run_main, set_flag  # noqa: F401  every experiment's __main__ runs through it
 from quadtcn.errors import ConfigError
 
 RECIPES = recipes.NAMES  # --recipe NAME picks one of quadtcn.recipes.RECIPES
@@ -96,21 +96,11 @@ def parser(experiment: str, doc: str) -> argparse.ArgumentParser:
     return p
 
 
-def run_spec(args: argparse.Namespace, experiment: str, *, fit_vehicle: bool = True) -> RunSpec:
-    """The RunSpec of an experiment's flags: the --recipe recipe's, with the data, split, window,
-    vehicle, seeds and steps the flags give."""
-    for flag, given in (("--command-excitation", args.command_excitation), ("--plant", args.plant != "pelican")):
-        if args.data and given:
-            raise ConfigError(f"{experiment}: {flag} shapes the built-in flights; drop it with --data")
-    split = SplitSpec(seed=args.split_seed, split_by=args.split_by,
-                      test_names=tuple(args.test_flights.split(",")) if args.test_flights else None)
-    spec = RunSpec.from_recipe(args.recipe, split=split, seed=args.seed, train={"steps": args.steps} if args.steps else None,
-                               data=args.data, read=read_options(args), skip_bad=args.skip_bad, past=args.past,
-                               future=args.future, identify=fit_vehicle, members=args.seeds,
-                               vehicle=args.vehicle or (None if args.data or args.plant == "pelican" else args.plant))
-    built_in = sim.class_config(args.plant, n_flights=spec.sim.n_flights, seconds=spec.sim.seconds, seed=spec.sim.seed,
-                                command_excitation=args.command_excitation)
-    return runspec.with_settings(dataclasses.replace(spec, sim=built_in), args.settings)
+def run_spec(args: argparse.Namespace, *, fit_vehicle: bool = True) -> RunSpec:
+    """The RunSpec of an experiment's flags (``cli.run_spec``, the one translator); --vehicle by
+    default: the built-in flights' plant class, else the data's default."""
+    vehicle = args.vehicle or (None if args.data or args.plant == "pelican" else args.plant)
+    return cli.run_spec(argparse.Namespace(**{**vars(args), "vehicle": vehicle}), identify=fit_vehicle)
 
 
 def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None] = print, *,
@@ -118,7 +108,7 @@ def prepare(args: argparse.Namespace, experiment: str, log: Callable[[str], None
     """``runspec.prepare`` of the flags' ``run_spec`` and the output folder; with ``fit_vehicle``
     (experiments with physics-based models) the least-squares fit of --vehicle on the training flights."""
     started, git_at_start = time.time(), provenance.git_state()
-    spec = run_spec(args, experiment, fit_vehicle=fit_vehicle)
+    spec = run_spec(args, fit_vehicle=fit_vehicle)
     spec.given_vehicle()  # a bad file fails before any work
     if not args.data:
         log(f"data: built-in synthetic flights ({spec.sim.n_flights} x {spec.sim.seconds:.0f} s, "

@@ -14,13 +14,14 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import os
 import sys
 from pathlib import Path
 from typing import Callable
 
 from . import recipes
-from .errors import QuadtcnError
+from .errors import ConfigError, QuadtcnError
 
 VEHICLE_HELP = "vehicle: a preset (pelican, crazyflie, generic) or a TOML file (default: pelican for the built-in flights, else generic, identified from the training flights)"
 COLUMN_MAP_HELP = "TOML column map for CSV logs (default: quadtcn's layout or a recognised log, NanoBench)"
@@ -286,13 +287,9 @@ def _print_flights(result, readers) -> None:
 
 def _identify(args) -> int:
     from . import vehicles
-    from .runspec import RunSpec, SplitSpec
     from .workflows import identify_run
 
-    split = SplitSpec(seed=args.seed, split_by=args.split_by, train_stride=recipes.DEFAULT.train_stride,
-                      eval_stride=recipes.DEFAULT.test_stride)
-    spec = RunSpec(data=args.data, read=read_options(args), split=split, past=args.past, future=args.future,
-                   vehicle=args.vehicle, seed=args.seed)
+    spec = run_spec(argparse.Namespace(**vars(args), split_seed=args.seed))  # its --seed is the split's too
     report = identify_run(spec, args.out, steps=args.steps, progress=not args.no_progress)
     _notes(report.notes)
     fit = report.identified
@@ -314,7 +311,7 @@ def _train(args) -> int:
     from . import distributed, runspec, workflows
 
     info = distributed.initialize_from_env_or_args(args.coordinator, args.num_processes, args.process_id)
-    spec = train_spec(args)
+    spec = run_spec(args)
     lead = info.process_id == 0
     prepared = runspec.prepare(spec)
     if lead:
@@ -335,26 +332,40 @@ def _train(args) -> int:
     return 0
 
 
-def train_spec(args):
-    """The RunSpec of ``quadtcn train``'s flags: the --recipe's, with what the flags give (a flag left
-    out keeps the recipe's value; --epochs without --steps asks for passes, not the recipe's steps)."""
-    from . import runspec, workflows
+def run_spec(args, **fields):
+    """The one translator from flags to a ``RunSpec``, for ``quadtcn train``, ``identify`` and every
+    experiment: the --recipe's spec (default quick) with what the flags give. A flag a command does
+    not have, or leaves out, keeps the recipe's value (--epochs without --steps asks for passes, not
+    the recipe's steps); ``fields`` are the ones the command fixes; --set comes last."""
+    from . import runspec, sim, workflows
 
-    recipe = recipes.recipe(args.recipe)
-    given = {"epochs": args.epochs, "batch_size": args.batch_size, "learning_rate": args.learning_rate,
-             "steps": args.steps}
-    train = {k: v for k, v in given.items() if v is not None}
-    if args.epochs and not args.steps:
+    flag = functools.partial(getattr, args)
+    recipe = recipes.recipe(getattr(args, "recipe", None) or recipes.DEFAULT.name)
+    train = {k: getattr(args, k) for k in ("epochs", "batch_size", "learning_rate", "steps") if getattr(args, k, None)}
+    if getattr(args, "epochs", None) and not getattr(args, "steps", None):
         train["steps"] = None
-    stride = args.stride or recipe.train_stride
-    spec = runspec.RunSpec.from_recipe(recipe, split=runspec.SplitSpec(seed=args.split_seed, split_by=args.split_by),
-                                       seed=args.seed, train=train, data=args.data, read=read_options(args),
-                                       skip_bad=args.skip_bad, past=args.past, future=args.future, vehicle=args.vehicle,
-                                       model=args.model, members=args.seeds)
-    split = dataclasses.replace(spec.split, train_stride=stride, eval_stride=max(stride, recipe.test_stride))
-    spec = dataclasses.replace(spec, split=split, size=args.size or spec.size,
-                               identify=workflows.needs_identification(args.model, spec.given_vehicle()))
-    return runspec.with_settings(spec, args.settings)
+    tests = getattr(args, "test_flights", None)
+    split = runspec.SplitSpec(seed=flag("split_seed", 0), split_by=flag("split_by", None),
+                              test_names=tuple(tests.split(",")) if tests else None)
+    spec = runspec.RunSpec.from_recipe(recipe, split=split, seed=flag("seed", 0), train=train, data=args.data,
+                                       read=read_options(args), skip_bad=bool(flag("skip_bad", False)),
+                                       past=flag("past", recipe.past), future=flag("future", recipe.future),
+                                       vehicle=flag("vehicle", None), model=flag("model", None),
+                                       members=flag("seeds", 1), size=flag("size", None) or recipe.end2end_size)
+    stride = flag("stride", None)
+    if stride:
+        spec = dataclasses.replace(spec, split=dataclasses.replace(spec.split, train_stride=stride,
+                                                                   eval_stride=max(stride, recipe.test_stride)))
+    plant, excitation = flag("plant", "pelican"), flag("command_excitation", 0.0)
+    for name, given in (("--command-excitation", excitation), ("--plant", plant != "pelican")):
+        if args.data and given:
+            raise ConfigError(f"{name} shapes the built-in flights; drop it with --data")
+    if plant != "pelican" or excitation:
+        spec = dataclasses.replace(spec, sim=sim.class_config(plant, n_flights=spec.sim.n_flights, seconds=spec.sim.seconds,
+                                                              seed=spec.sim.seed, command_excitation=excitation))
+    if spec.model and "identify" not in fields:  # one model: fit the vehicle only where it needs the fit
+        fields["identify"] = workflows.needs_identification(spec.model, spec.given_vehicle())
+    return runspec.with_settings(dataclasses.replace(spec, **fields), flag("settings", ()))
 
 
 def _evaluate(args) -> int:

@@ -140,7 +140,7 @@ def test_provenance_names_the_commit_a_run_started_from(tmp_path):
 
 def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time():
     quick = recipes.RECIPES["quick"]
-    spec = common.run_spec(common.parser("table1_comparison", "").parse_args(["--recipe", "quick"]), "table1_comparison")
+    spec = common.run_spec(common.parser("table1_comparison", "").parse_args(["--recipe", "quick"]))
     setup = SimpleNamespace(recipe=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
     steps = {name: configs.for_model(name, setup)[1].steps for name in recipes.STEP_SECONDS}
     assert set(steps.values()) == {quick.steps}  # equal steps and batch: the same training windows
@@ -149,7 +149,7 @@ def test_quick_budget_gives_every_model_the_same_steps_within_its_training_time(
     assert recipes.steps_within(10.0, {"a": 0.5, "b": 0.5}, multiple=5) == 10
     assert recipes.steps_within(0.1, {"a": 1.0}) == 100  # never below one multiple
     args = common.parser("table1_comparison", "").parse_args(["--recipe", "quick", "--steps", "7"])
-    spec = common.run_spec(args, "table1_comparison")
+    spec = common.run_spec(args)
     setup = SimpleNamespace(recipe=quick, dt=0.01, vehicle_for=lambda name: None, run=spec)
     assert configs.for_model("motor_hybrid", setup)[1].steps == 7  # --steps reaches every model
     assert spec.train == quadtcn.TrainConfig.from_recipe(quick, seed=0, steps=7)

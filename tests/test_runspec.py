@@ -61,19 +61,19 @@ def test_the_cli_and_the_experiments_translate_their_flags_into_one_spec():
     test = recipes.RECIPES["test"]
     args = cli._parser().parse_args(["train", "--model", "motor_hybrid", "--out", "o", "--recipe", "test",
                                      "--epochs", "2", "--stride", "30", "--size", "quick", "--seed", "4"])
-    spec = cli.train_spec(args)
+    spec = cli.run_spec(args)
     assert spec.model == "motor_hybrid" and spec.size == "quick" and spec.identify  # a hybrid needs the fit
     assert (spec.train.epochs, spec.train.steps, spec.train.seed) == (2, None, 4)  # --epochs asks for passes
     assert (spec.split.train_stride, spec.split.eval_stride) == (30, max(30, test.test_stride))
-    plain = cli.train_spec(cli._parser().parse_args(["train", "--model", "end2end_tcn", "--out", "o", "--recipe", "test"]))
+    plain = cli.run_spec(cli._parser().parse_args(["train", "--model", "end2end_tcn", "--out", "o", "--recipe", "test"]))
     assert not plain.identify and plain.size == test.end2end_size and plain.train.steps == test.steps
     flags = common.parser("table1_comparison", "").parse_args(["--recipe", "test", "--seed", "4", "--split-seed", "2",
                                                                "--test-flights", "a,b", "--seeds", "3"])
-    run = common.run_spec(flags, "table1_comparison")
+    run = common.run_spec(flags)
     assert run.split.test_names == ("a", "b") and run.split.seed == run.sim.seed == 2
     assert run.train == RunSpec.from_recipe("test", seed=4).train and run.members == 3
     with pytest.raises(quadtcn.errors.ConfigError, match="command-excitation"):
-        common.run_spec(common.parser("x", "").parse_args(["--data", "d", "--command-excitation", "0.1"]), "x")
+        common.run_spec(common.parser("x", "").parse_args(["--data", "d", "--command-excitation", "0.1"]))
 
 
 def _windows(n: int = 24, future: int = 5):
@@ -141,6 +141,6 @@ def test_the_cli_and_the_experiments_take_set_alike():
     experiment = common.parser("table1_comparison", "").parse_args(["--recipe", "test", "--set", "train.select=best"])
     train_args = cli._parser().parse_args(["train", "--model", "end2end_tcn", "--data", "d", "--out", "o",
                                            "--set", "train.select=best"])
-    assert common.run_spec(experiment, "table1_comparison").train.select == "best"
-    assert cli.train_spec(train_args).train.select == "best"
+    assert common.run_spec(experiment).train.select == "best"
+    assert cli.run_spec(train_args).train.select == "best"
     assert cli.main(["train", "--model", "end2end_tcn", "--data", "d", "--out", "o", "--set", "train.lr=1"]) == 2
