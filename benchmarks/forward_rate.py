@@ -21,7 +21,7 @@ if __package__ in (None, ""):  # run as a script: make the repository root impor
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks import common  # noqa: E402
-from quadtcn.models import build, default_config, end2end  # noqa: E402
+from quadtcn.models import build, default_config, param_count  # noqa: E402
 
 SIZES = ("5", "8", "10", "12")
 BATCH = 256
@@ -49,7 +49,7 @@ def measure_size(size: str, matmul, *, batch1_calls: int, batch256_calls: int, b
     forward = jax.jit(lambda v, b: model.predict(v, b))
     fn1, flops = common.compile_with_flops(forward, variables, one)
     t1 = common.time_calls(lambda: fn1(variables, one), batch1_calls, warmup=3)
-    row = {"name": size, "params": end2end.param_count(config), "flops_per_window": flops,
+    row = {"name": size, "params": param_count("end2end_tcn", config), "flops_per_window": flops,
            "batch1_hz_median": 1.0 / common.median(t1), "batch1_ms_median": 1e3 * common.median(t1),
            "batch1_p99_ms": 1e3 * common.p99(t1), "batch1_calls": batch1_calls,
            "batch256_windows_per_s": None, "batch256_gflops": None, "matmul_gflops_adjacent": None,

@@ -1,7 +1,7 @@
 """Data aggregation for MPC: the model learns where its own controller flies.
 
 Round r flies ``courses`` training references (never the held-out ones) with MPPI and the current
-End2End-TCN, adds the flown flights (measured states and the commands sent, ``flying.to_flight``)
+End2End-TCN, adds the flown flights (measured states and the commands sent, ``closedloop.to_flight``)
 to the training windows and refits the model from its current variables (a warm start: another
 cosine cycle of the recipe's learning rate, ``refit_steps`` steps); then the held-out courses are
 flown again. The flown windows are repeated to make up ``AGGREGATE_SHARE`` of the training
@@ -14,7 +14,7 @@ import dataclasses
 import functools
 import time
 
-from quadtcn import ensemble, flying, workflows
+from quadtcn import ensemble, closedloop, workflows
 from quadtcn.data import windowing
 from quadtcn.evaluate import score
 
@@ -31,15 +31,15 @@ def test_mse(setup: common.Setup, model, variables) -> list[float]:
 
 
 def flight_indices(names) -> list[int]:
-    """The built-in flights' indices (``sim_07`` -> 7), what ``flying.course`` takes."""
+    """The built-in flights' indices (``sim_07`` -> 7), what ``closedloop.course`` takes."""
     return [int(n.split("_")[1]) for n in names]
 
 
-def training_courses(setup: common.Setup, count: int, round_: int, samples: int) -> list[flying.Course]:
+def training_courses(setup: common.Setup, count: int, round_: int, samples: int) -> list[closedloop.Course]:
     """Round ``round_``'s (1, 2, ...) ``count`` training references, new ones each round."""
     train = sorted(flight_indices(setup.split.train))
     pick = [train[((round_ - 1) * count + i) % len(train)] for i in range(count)]
-    return [flying.course(setup.sim_config, i, samples, setup.window.future_steps) for i in pick]
+    return [closedloop.course(setup.sim_config, i, samples, setup.window.future_steps) for i in pick]
 
 
 def with_flown(setup: common.Setup, flights) -> tuple[windowing.Windows, int]:
@@ -65,7 +65,7 @@ def run(setup: common.Setup, settings, samples: int, model, variables, rounds: i
     flights, long_enough = [], max(samples, setup.window.window_steps)
     for r in range(1, rounds + 1):
         flown = fly(variables, training_courses(setup, settings.courses, r, long_enough), long_enough)
-        flights += [flying.to_flight(t, f"mpc_round{r}_{i}", setup.dt) for i, t in enumerate(flown)
+        flights += [closedloop.to_flight(t, f"mpc_round{r}_{i}", setup.dt) for i, t in enumerate(flown)
                     if len(t["measured"]) >= setup.window.window_steps]
         train, repeat = with_flown(setup, flights)
         train_config = dataclasses.replace(setup.run.train, seed=setup.args.seed + r, steps=settings.refit_steps)

@@ -4,7 +4,7 @@
         [--models-from RUN_DIR] [--command-excitation STD]
 
 The truth plant of the built-in flights (``quadtcn.sim``) flies the references of held-out test
-flights with their gusts, wind and recording noise (``quadtcn.flying``). Rows: ``cascaded``, the
+flights with their gusts, wind and recording noise (``quadtcn.closedloop``). Rows: ``cascaded``, the
 simulator's own controller (nominal parameters, 100 Hz), and ``mppi_<predictor>``: MPPI at 50 Hz
 (commands held two 100 Hz samples) with physics, physics_sysid, a learned model, or
 ``end2end_ensemble`` (End2End-TCN, ``ENSEMBLE_MEMBERS`` members trained together) flown without
@@ -28,7 +28,7 @@ import dataclasses
 import time
 from pathlib import Path
 
-from quadtcn import control, flying, provenance, sim
+from quadtcn import control, closedloop, provenance, sim
 from quadtcn.errors import ConfigError
 
 from . import aggregation, common
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
     config = setup.sim_config
     samples = min(int(round(settings.seconds / setup.dt)), int(round(config.seconds / config.dt)) - 1)
     test = aggregation.flight_indices(setup.split.test)[: settings.flights]
-    loop = {"samples": samples, "courses": [flying.course(config, i, samples, setup.window.future_steps) for i in test]}
+    loop = {"samples": samples, "courses": [closedloop.course(config, i, samples, setup.window.future_steps) for i in test]}
     hold = max(1, int(round(0.02 / setup.dt)))
     mppi_config = control.MPPIConfig(samples=settings.samples, horizon=setup.window.future_steps, hold=hold,
                                      **overrides)
@@ -92,8 +92,8 @@ def main(argv=None) -> int:
     for name in names:
         started = time.perf_counter()
         if name == "cascaded":
-            flown = [flying.fly(config, c, samples, flying.cascaded_policy(config, c)) for c in loop["courses"]]
-            traces[name], entries[name] = flown, flying.summarize(flown, sim.sim_vehicle(config).command_range)
+            flown = [closedloop.fly(config, c, samples, closedloop.cascaded_policy(config, c)) for c in loop["courses"]]
+            traces[name], entries[name] = flown, closedloop.summarize(flown, sim.sim_vehicle(config).command_range)
             continue
         model, variables, members = predictor_for(setup, predictor_name(name), models_from, names, test_errors)
         risk = mppi_config.risk_weight if name.endswith("_risk") else 0.0
@@ -116,7 +116,7 @@ def main(argv=None) -> int:
     record["controllers"] = entries
     record["closed_loop"] = {"flights": [f"sim_{i:02d}" for i in test], "seconds": samples * setup.dt,
                              "control_hz": 1.0 / (hold * setup.dt), "mppi": dataclasses.asdict(mppi_config),
-                             "crash_distance_m": flying.CRASH_DISTANCE_M, "machine": provenance.machine(),
+                             "crash_distance_m": closedloop.CRASH_DISTANCE_M, "machine": provenance.machine(),
                              "loop_budget": dataclasses.asdict(settings)}
     if rounds is not None:
         record["aggregation"] = [{k: v for k, v in r.items() if k != "traces"} for r in rounds]

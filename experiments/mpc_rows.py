@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, fileio, flying, models, saving, sim
+from quadtcn import control, fileio, closedloop, models, saving, sim
 from quadtcn.data.windowing import gather
 from quadtcn.errors import ConfigError
 
@@ -81,13 +81,13 @@ def flyer(setup: common.Setup, loop: dict, model, members: int, mppi_config, see
 
     def fly(variables, courses=None, samples=None):
         courses = loop["courses"] if courses is None else courses
-        return [flying.fly(setup.sim_config, c, samples or loop["samples"],
-                           flying.mppi_policy(mppi, variables, c, past, hover, jax.random.PRNGKey(seed + i)))
+        return [closedloop.fly(setup.sim_config, c, samples or loop["samples"],
+                           closedloop.mppi_policy(mppi, variables, c, past, hover, jax.random.PRNGKey(seed + i)))
                 for i, c in enumerate(courses)]
 
     def score(variables, traces, test_mse=None):
-        entry = flying.summarize(traces, vehicle.command_range)
-        entry.update(flying.prediction_error(model, variables, traces, past, future, hover) or {})
+        entry = closedloop.summarize(traces, vehicle.command_range)
+        entry.update(closedloop.prediction_error(model, variables, traces, past, future, hover) or {})
         entry["test_mse_velocity"] = test_mse or aggregation.test_mse(setup, model, variables)
         return entry
 
@@ -133,7 +133,7 @@ def tables(record: dict) -> str:
     return text
 
 
-def figure(traces: dict[str, list[flying.Trace]], entries: dict, dt: float, path: Path) -> Path:
+def figure(traces: dict[str, list[closedloop.Trace]], entries: dict, dt: float, path: Path) -> Path:
     """Top view of the first flight, position error over time, each predictor's velocity MSE along its flights."""
     import matplotlib
 

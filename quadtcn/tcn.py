@@ -40,7 +40,7 @@ from .conv import DECODE_MODES, TORCH_INIT, CausalConv, causal_conv, ring_length
 from .errors import ConfigError
 
 __all__ = ["TCNConfig", "TemporalBlock", "TCNTrunk", "TCNNet", "TCN", "CausalConv", "causal_conv",
-           "receptive_field", "count_params", "width_for_budget"]
+           "receptive_field", "tree_size", "width_for_params"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,12 +298,12 @@ class TCN:
         return total
 
 
-def count_params(tree) -> int:
+def tree_size(tree) -> int:
     """Total number of scalars in a pytree of arrays or ShapeDtypeStructs."""
     return int(sum(math.prod(leaf.shape) for leaf in jax.tree_util.tree_leaves(tree)))
 
 
-def width_for_budget(target_params: int, make_tcn, *, lo: int = 1, hi: int = 4096) -> int:
+def width_for_params(target_params: int, make_tcn, *, lo: int = 1, hi: int = 4096) -> int:
     """The constant width whose parameter count is closest to ``target_params``.
 
     make_tcn(width) -> object with ``param_count()`` (or an int count); counts grow with width.

@@ -193,11 +193,11 @@ def train_and_evaluate(spec: RunSpec, workdir, prepared: Prepared | None = None,
                                  model_dir=workdir / MODEL_DIR, checkpoint_dir=workdir,
                                  split=prepared.split, extra=extra, resume=resume and (workdir / CHECKPOINT_DIR).exists(),
                                  progress=progress, **fit_options)
-    from . import ensemble
+    from . import ensemble, tcn
 
     predict = functools.partial(ensemble.member_predictions, model, result.variables)
     entry, scored = _scored_entry(predict, prepared, spread_scale=scale)
-    entry = {"params": count_params(result.variables, spec.members), "train_seconds": float(result.train_seconds),
+    entry = {"params": tcn.tree_size(result.variables["params"]) // spec.members, "train_seconds": float(result.train_seconds),
              "train_steps": int(result.history[-1]["step"]) if result.history else 0,
              "batch_size": spec.train.batch_size, "members": spec.members, "best_epoch": list(result.best_epoch),
              "initial_val_loss": result.initial_val_loss, "best_val_loss": _best_val(result), **entry}
@@ -253,14 +253,6 @@ def eval_batch_size(prepared: Prepared, most: int = 512) -> int:
     """Windows per prediction batch: ``most``, or fewer when the test and val windows are fewer (each
     call pads its last batch to this size, so one compiled shape serves both)."""
     return max(1, min(most, max(len(prepared.test), len(prepared.val))))
-
-
-def count_params(variables, members: int) -> int:
-    """Trainable parameters of one ensemble member of stacked ``variables``."""
-    import jax
-    import numpy as np
-
-    return int(sum(np.size(x) for x in jax.tree_util.tree_leaves(variables["params"])) // max(members, 1))
 
 
 def _best_val(result) -> list[float] | None:

@@ -45,8 +45,8 @@ def test_forward_rate_json(tmp_path, capsys):
     (row,) = out["sizes"]
     assert {"name", "params", "flops_per_window", "batch1_hz_median", "batch1_p99_ms", "batch256_windows_per_s",
             "fraction_of_matmul"} <= set(row)
-    assert row["name"] == "tiny" and row["params"] == forward_rate.end2end.param_count(
-        forward_rate.default_config("end2end_tcn", size="tiny"))
+    assert row["name"] == "tiny" and row["params"] == forward_rate.param_count(
+        "end2end_tcn", forward_rate.default_config("end2end_tcn", size="tiny"))
     # XLA counts at least the convolutions' multiply-adds over the taps inside the sequence (not the
     # causal zero padding): "tiny" is blocks of width 8, kernel 5, dilations 1, 2, 4, 8, on 12 positions
     valid = {d: sum(min(5, t // d + 1) for t in range(12)) for d in (1, 2, 4, 8)}

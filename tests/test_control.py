@@ -305,18 +305,18 @@ def test_reference_tilt_points_the_thrust_along_the_reference_acceleration():
 
 
 def test_a_flown_course_becomes_a_flight_to_train_on():
-    from quadtcn import flying, sim
+    from quadtcn import closedloop, sim
 
     config = sim.SimConfig(n_flights=2, seconds=2.0)
-    course = flying.course(config, 1, 60, 10)
-    trace = flying.fly(config, course, 60, flying.cascaded_policy(config, course))
+    course = closedloop.course(config, 1, 60, 10)
+    trace = closedloop.fly(config, course, 60, closedloop.cascaded_policy(config, course))
     assert not trace["crashed"] and trace["truth"].shape == (61, 12) and trace["commands"].shape == (61, 4)
-    flight = flying.to_flight(trace, "flown", config.dt)
+    flight = closedloop.to_flight(trace, "flown", config.dt)
     np.testing.assert_array_equal(flight.states, trace["measured"])
     np.testing.assert_array_equal(flight.u, trace["commands"])
     assert len(flight) == 61 and flight.dt == config.dt
     # the same course under the cascade again: the same flight (disturbances are the course's)
-    again = flying.fly(config, course, 60, flying.cascaded_policy(config, course))
+    again = closedloop.fly(config, course, 60, closedloop.cascaded_policy(config, course))
     np.testing.assert_array_equal(again["measured"], trace["measured"])
 
 

@@ -23,7 +23,7 @@ LAYERS = (
     ("base", ("errors", "fileio", "recipes", "metrics", "distributed", "provenance")),
     ("data", ("data",)),
     ("physics and tcn", ("vehicles", "physics", "aero", "cascade", "sim", "plantfloor", "conv", "tcn")),
-    ("models", ("models", "ensemble", "evaluate", "predictor", "control", "flying")),
+    ("models", ("models", "ensemble", "evaluate", "predictor", "control", "closedloop")),
     ("train", ("fitting", "train", "identify", "saving", "export")),
     ("workflows", ("runspec", "workflows")),
     ("cli", ("cli", "__main__")),

@@ -106,13 +106,13 @@ def test_vmapped_init_and_apply_shapes(name, batch):
 def test_table2_parameter_counts(size):
     config = default_config("end2end_tcn", size)
     assert len(config.tcn.widths) == int(size)
-    count = end2end.param_count(config)  # from the shapes: nothing allocated
+    count = param_count("end2end_tcn", config)  # from the shapes: nothing allocated
     assert abs(count / end2end.PAPER_PARAMS[size] - 1) < 0.05
 
 
 @pytest.mark.parametrize("name", ["motor_hybrid", "accel_error_hybrid", "combined_hybrid"])
 def test_hybrid_budget_matches_end2end(name):
-    e2e = end2end.param_count(default_config("end2end_tcn", "quick"))
+    e2e = param_count("end2end_tcn", default_config("end2end_tcn", "quick"))
     assert 50_000 < e2e < 120_000
     assert abs(param_count(name, default_config(name, "quick")) / e2e - 1) < 0.05
 

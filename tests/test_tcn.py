@@ -214,9 +214,9 @@ def test_block_and_trunk_compose_into_a_user_flax_model_that_trains():
         assert all(jax.tree_util.tree_leaves(moved)), name
 
 
-def test_width_for_budget_hits_target():
+def test_width_for_params_hits_target():
     make = lambda w: tcn.TCN(tcn.TCNConfig(widths=(w,) * 3), 16, 6)  # noqa: E731
-    width = tcn.width_for_budget(50_000, make)
+    width = tcn.width_for_params(50_000, make)
     assert abs(make(width).param_count() - 50_000) <= abs(make(width + 1).param_count() - 50_000)
     assert abs(make(width).param_count() - 50_000) <= abs(make(width - 1).param_count() - 50_000)
 
@@ -227,7 +227,7 @@ def test_width_for_budget_hits_target():
     (tcn.TCNConfig(widths=(6, 4, 6), kernel_size=1, dilations=(1,), skip_every=3), 3)])
 def test_param_count_matches_allocation(config, out_dim):
     net = tcn.TCN(config, IN_DIM, out_dim)
-    assert net.param_count() == tcn.count_params(jax.eval_shape(net.init, jax.random.PRNGKey(0))["params"])
+    assert net.param_count() == tcn.tree_size(jax.eval_shape(net.init, jax.random.PRNGKey(0))["params"])
 
 
 def test_eval_network_has_forward_mode_and_second_derivatives():

@@ -71,7 +71,7 @@ def _sized_config(name: str, size: str | None):
     if name == "end2end_tcn":
         return e2e
     if name in HYBRID_KINDS:
-        return hybrid.HybridConfig(tcn=e2e.tcn, target_params=end2end.param_count(e2e))
+        return hybrid.HybridConfig(tcn=e2e.tcn, target_params=param_count("end2end_tcn", e2e))
     return lstm.LSTMConfig(**LSTM_SIZES.get(size, {}))
 
 
@@ -125,14 +125,18 @@ def untrained(name: str, example: dict, *, dt_s: float, vehicle=None, norm: dict
 
 
 def param_count(name: str, config=None) -> int:
-    """Trainable parameters of ``name`` with ``config`` (no allocation for the TCN models)."""
+    """Trainable parameters of ``name`` with ``config``, counted from the shapes its TCNs declare
+    (``TCN.param_count``: nothing allocated). End2End-TCN's learned anchor gate adds F x 6 more
+    (F x 12 with its learned gain), its linear head F x LINEAR_FEATURES x 6."""
     _check_name(name)
     config = config if config is not None else CONFIG_CLASSES[name]()
     if name == "end2end_tcn":
-        return end2end.param_count(config)
-    if name in HYBRID_KINDS:
-        return hybrid.param_count(config, HYBRID_KINDS[name])
-    raise ConfigError(f"param_count: only end2end_tcn and the TCN hybrids are counted without a batch; got {name}")
+        networks = end2end.networks(config)
+    elif name in HYBRID_KINDS:
+        networks = hybrid.networks(config, HYBRID_KINDS[name]).values()
+    else:
+        raise ConfigError(f"param_count: only end2end_tcn and the TCN hybrids are counted without a batch; got {name}")
+    return sum(net.param_count() for net in networks)
 
 
 __all__ = ["MODEL_NAMES", "SIZES", "UNTRAINED", "Model", "PhysicsPrior", "build", "untrained", "default_config", "config_from_dict",

@@ -119,12 +119,6 @@ def networks(config: End2EndConfig) -> tuple[TCN, ...]:
     return first, second
 
 
-def param_count(config: End2EndConfig) -> int:
-    """Trainable TCN parameters (no allocation); the learned anchor gate adds F x 6 more
-    (F x 12 with its learned gain), the linear head F x LINEAR_FEATURES x 6."""
-    return sum(net.param_count() for net in networks(config))
-
-
 LINEAR_LAGS = 8  # commands up to step k the linear head reads
 LINEAR_FEATURES = 8 + 4 * LINEAR_LAGS + 12 + 1
 

@@ -113,7 +113,7 @@ def component_widths(config: HybridConfig, kind: str, name: str) -> tuple[int, .
     else:  # the second component takes what the first left, so the total lands on the target
         first = component_widths(config, kind, names[0])
         share = config.target_params - make(names[0], first[0]).param_count()
-    width = tcn.width_for_budget(share, lambda w: make(name, w))
+    width = tcn.width_for_params(share, lambda w: make(name, w))
     return (width,) * blocks
 
 
@@ -121,10 +121,6 @@ def networks(config: HybridConfig, kind: str) -> dict[str, tcn.TCN]:
     return {name: tcn.TCN(dataclasses.replace(config.tcn, widths=component_widths(config, kind, name)), IN_DIM,
                           COMPONENT_OUT[name], zero_head=True)
             for name in component_names(kind)}
-
-
-def param_count(config: HybridConfig, kind: str) -> int:
-    return sum(net.param_count() for net in networks(config, kind).values())
 
 
 def batched_step(physics_params: dict, states, thrusts, accel_error, prior: common.PhysicsPrior) -> jax.Array:
