@@ -4,13 +4,14 @@ trained, or End2End-TCN as the ensemble's member 0), the flyer that flies and sc
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from quadtcn import control, fileio, closedloop, models, saving, sim
+from quadtcn import closedloop, control, fileio, models, runspec, saving, sim
 from quadtcn.data.windowing import gather
 from quadtcn.errors import ConfigError
 
@@ -106,19 +107,14 @@ def table(entries: dict, dt: float, future: int) -> str:
 
 
 def mppi_overrides(items: list[str]) -> dict:
-    """{field: value} from --mppi FIELD=VALUE flags, each value parsed as its field's default is typed."""
-    defaults, out = control.MPPIConfig(), {}
-    for item in items:
-        field, sep, text = item.partition("=")
-        if not sep or not hasattr(defaults, field) or field in ("samples", "horizon", "hold"):
-            raise ConfigError(f"closed_loop: --mppi {item!r}: expected FIELD=VALUE with an MPPIConfig field other than "
-                              "samples, horizon and hold (--samples sets K)")
-        default = getattr(defaults, field)
-        try:
-            out[field] = tuple(float(v) for v in text.split(",")) if isinstance(default, tuple) else type(default)(text)
-        except ValueError:
-            raise ConfigError(f"closed_loop: --mppi {item!r}: {text!r} is not a {type(default).__name__}") from None
-    return out
+    """{field: value} from --mppi FIELD=VALUE flags (``runspec.with_settings`` on an MPPIConfig)."""
+    fixed = [item for item in items if item.partition("=")[0].strip() in ("samples", "horizon", "hold")]
+    if fixed:
+        raise ConfigError(f"--mppi {fixed[0]!r}: samples, horizon and hold follow the run (--samples sets K)")
+    defaults = control.MPPIConfig()
+    changed = runspec.with_settings(defaults, items, flag="--mppi")
+    return {f.name: getattr(changed, f.name) for f in dataclasses.fields(changed)
+            if getattr(changed, f.name) != getattr(defaults, f.name)}
 
 
 def tables(record: dict) -> str:

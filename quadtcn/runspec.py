@@ -254,20 +254,21 @@ def window_flights(flights: list[Flight], window: windowing.WindowSpec, source: 
     return kept, notes
 
 
-def with_settings(spec: RunSpec, settings: Sequence[str] = ()) -> RunSpec:
-    """``spec`` with each "PATH=VALUE" of ``settings`` set (``--set train.learning_rate=1e-3``,
-    ``--set split.tail_fraction=0.1``): PATH names a field of the RunSpec or of a config inside it,
-    VALUE a Python literal (a bare word is a string). ConfigError naming the setting when the path
+def with_settings(spec, settings: Sequence[str] = (), *, flag: str = "--set"):
+    """``spec`` (a RunSpec, or any frozen dataclass config) with each "PATH=VALUE" of ``settings`` set
+    (``--set train.learning_rate=1e-3``, ``--set split.tail_fraction=0.1``, the closed loop's
+    ``--mppi noise_std=0.05``): PATH names a field of ``spec`` or of a config inside it, VALUE a
+    Python literal (a bare word is a string; "1,2" a tuple). ConfigError naming ``flag`` and the setting when the path
     or the value is wrong."""
     for setting in settings:
         path, sep, text = setting.partition("=")
         if not sep or not path.strip():
-            raise ConfigError(f"--set {setting!r}: expected PATH=VALUE, e.g. train.learning_rate=1e-3")
+            raise ConfigError(f"{flag} {setting!r}: expected PATH=VALUE, e.g. train.learning_rate=1e-3")
         try:
             value = ast.literal_eval(text.strip())
         except (ValueError, SyntaxError):
             value = text.strip()
-        spec = _set_field(spec, path.strip().split("."), value, setting)
+        spec = _set_field(spec, path.strip().split("."), value, f"{flag} {setting}")
     return spec
 
 
@@ -276,7 +277,7 @@ def _set_field(config, names: list[str], value, setting: str):
     fields = {f.name for f in dataclasses.fields(config)} if dataclasses.is_dataclass(config) else set()
     if names[0] not in fields:
         kind = type(config).__name__
-        raise ConfigError(f"--set {setting}: {kind} has no field {names[0]!r}"
+        raise ConfigError(f"{setting}: {kind} has no field {names[0]!r}"
                           + (f" (fields: {', '.join(sorted(fields))})" if fields else f" ({kind} has no fields)"))
     current = getattr(config, names[0])
     if len(names) > 1:
@@ -288,7 +289,7 @@ def _set_field(config, names: list[str], value, setting: str):
     try:
         return dataclasses.replace(config, **{names[0]: value})
     except TypeError as err:
-        raise ConfigError(f"--set {setting}: {err}") from None
+        raise ConfigError(f"{setting}: {err}") from None
 
 
 def default_vehicle(path: str | None) -> str:
