@@ -83,13 +83,13 @@ def p99(times) -> float:
     return float(np.percentile(np.asarray(times), 99))
 
 
-def time_budget(fn: Callable[[], Any], *, min_calls: int = 3, max_calls: int = 50, budget_s: float = 2.0,
+def time_within(fn: Callable[[], Any], *, min_calls: int = 3, max_calls: int = 50, seconds: float = 2.0,
                 warmup: int = 1) -> np.ndarray:
-    """Seconds per call over at least ``min_calls`` calls, more while within ``budget_s`` (at most max_calls)."""
+    """Seconds per call over at least ``min_calls`` calls, more while within ``seconds`` (at most max_calls)."""
     for _ in range(warmup):
         block(fn())
     out, start = [], time.perf_counter()
-    while len(out) < max_calls and (len(out) < min_calls or time.perf_counter() - start < budget_s):
+    while len(out) < max_calls and (len(out) < min_calls or time.perf_counter() - start < seconds):
         t = time.perf_counter()
         block(fn())
         out.append(time.perf_counter() - t)

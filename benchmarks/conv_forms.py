@@ -63,7 +63,7 @@ def form(name: str, kernel_size: int, dilation: int, padded: bool):
 
 
 def measure(shape: str, batch: int, steps: int, padded: bool, width: int, kernel_size: int, dilation: int,
-            matmul: float, budget_s: float) -> list[dict]:
+            matmul: float, call_seconds: float) -> list[dict]:
     """Rows of every form at one shape; the forms' outputs are checked equal to nwc's."""
     rng = np.random.default_rng(0)
     history = 0 if padded else (kernel_size - 1) * dilation
@@ -79,8 +79,8 @@ def measure(shape: str, batch: int, steps: int, padded: bool, width: int, kernel
         out = np.swapaxes(out, 1, 2) if name == "ncw" else out
         reference = out if reference is None else reference
         np.testing.assert_allclose(out, reference, rtol=1e-3, atol=1e-3 * float(np.abs(reference).max()))
-        seconds = common.median(common.time_budget(lambda: compiled(*args), min_calls=10, max_calls=2000,
-                                                   budget_s=budget_s, warmup=3))
+        seconds = common.median(common.time_within(lambda: compiled(*args), min_calls=10, max_calls=2000,
+                                                   seconds=call_seconds, warmup=3))
         rows.append({"shape": shape, "form": name, "batch": batch, "steps": steps, "ms": 1e3 * seconds,
                      "gflops": flops / seconds / 1e9, "fraction_of_matmul": flops / seconds / 1e9 / matmul})
     return rows

@@ -28,7 +28,7 @@ from quadtcn.models import build, default_config  # noqa: E402
 MODELS = ("physics", "end2end_tcn@quick", "end2end_tcn@5", "motor_hybrid@quick", "lstm_hybrid@quick")
 
 
-def measure(label: str, *, budget_s: float, past: int, future: int) -> dict:
+def measure(label: str, *, seconds: float, past: int, future: int) -> dict:
     """One row: ms/call of predict, jacfwd and jacrev for the model ``label`` (``name[@size]``)."""
     name, _, size = label.partition("@")
     model = build(name, default_config(name, size=size or None))
@@ -42,7 +42,7 @@ def measure(label: str, *, budget_s: float, past: int, future: int) -> dict:
     fns = {"predict": jax.jit(predict), "jacfwd": jax.jit(jax.jacfwd(predict)), "jacrev": jax.jit(jax.jacrev(predict))}
     row = {"model": label, "name": name, "size": size or None}
     for key, fn in fns.items():
-        times = common.time_budget(lambda: fn(u), min_calls=3, max_calls=100, budget_s=budget_s, warmup=1)
+        times = common.time_within(lambda: fn(u), min_calls=3, max_calls=100, seconds=seconds, warmup=1)
         row[f"{key}_ms"] = 1e3 * common.median(times)
     row["jac_max_abs_diff"] = float(np.abs(np.asarray(fns["jacfwd"](u)) - np.asarray(fns["jacrev"](u))).max())
     return row
@@ -53,10 +53,10 @@ COLUMNS = [("model", "model", "s"), ("predict_ms", "predict ms", ".2f"), ("jacfw
 
 
 def run(models=MODELS, *, quick: bool = False, past: int = common.PAST_STEPS, future: int = common.FUTURE_STEPS,
-        budget_s: float | None = None) -> dict:
+        seconds: float | None = None) -> dict:
     out = common.window_header(past, future, quick)
-    budget = budget_s if budget_s is not None else (0.5 if quick else 2.0)
-    out["jacobians"] = [measure(m, budget_s=budget, past=past, future=future) for m in models]
+    seconds = seconds if seconds is not None else (0.5 if quick else 2.0)
+    out["jacobians"] = [measure(m, seconds=seconds, past=past, future=future) for m in models]
     return out
 
 
@@ -72,7 +72,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--seconds", type=float, default=None,
                         help="seconds of timed calls per function, at least 3 calls (default 2, quick 0.5)")
     args = parser.parse_args(argv)
-    out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, budget_s=args.seconds)
+    out = run(common.comma_list(args.models), quick=args.quick, past=args.past, future=args.future, seconds=args.seconds)
     return common.finish(out, report, "jacobian_rate", argv, args.json)
 
 

@@ -68,8 +68,8 @@ def predictor_cost(predict, variables, k: int, past: int, future: int, *, quick:
     args = (variables, *shared_window(k, past, future))
     lowered = jax.jit(lambda *a: predict(*a)[0]).lower(*args)
     compiled = lowered.compile()
-    times = common.time_budget(lambda: compiled(*args), min_calls=5, max_calls=50 if quick else 300,
-                               budget_s=1.0 if quick else 5.0, warmup=2)
+    times = common.time_within(lambda: compiled(*args), min_calls=5, max_calls=50 if quick else 300,
+                               seconds=1.0 if quick else 5.0, warmup=2)
     looped = "stablehlo.while" in lowered.as_text()
     return {"predictor_gflop": None if looped else float(lowered.cost_analysis()["flops"]) / 1e9,
             "predictor_ms": 1e3 * common.median(times)}
@@ -90,8 +90,8 @@ def measure(model, variables, predict, k: int, past: int, future: int, *, quick:
         u, state[0], _ = mppi.step(variables, state[0], past_s, past_u, reference)
         return u
 
-    times = common.time_budget(one, min_calls=5 if quick else 20, max_calls=50 if quick else 300,
-                               budget_s=2.0 if quick else 10.0, warmup=2)
+    times = common.time_within(one, min_calls=5 if quick else 20, max_calls=50 if quick else 300,
+                               seconds=2.0 if quick else 10.0, warmup=2)
     return {"steps_per_s": 1.0 / common.median(times), "p50_ms": 1e3 * common.median(times),
             "p99_ms": 1e3 * common.p99(times), "calls": int(len(times))}
 

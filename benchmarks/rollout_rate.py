@@ -4,7 +4,7 @@
 
 Models: ``physics`` (diffrax RK4, one interval per step) and the hybrids motor, accel_error,
 combined (stepped TCN: one position per rollout step, warmed on the past window) and lstm, each
-at the "quick" size and at Table II's 5-layer budget (size "5"), labelled ``name@size``.
+at the "quick" size and at Table II's 5-layer size ("5"), labelled ``name@size``.
 windows/s = batch / median seconds per ``predict`` call. ``--quick`` skips batch 4096 for the
 hybrids (physics keeps it) and times fewer calls.
 """
@@ -38,7 +38,7 @@ def cases(batches, *, quick: bool, hybrids=HYBRIDS, sizes=HYBRID_SIZES) -> list[
     return out
 
 
-def measure(name: str, size: str | None, batch: int, *, budget_s: float, future: int = common.FUTURE_STEPS,
+def measure(name: str, size: str | None, batch: int, *, seconds: float, future: int = common.FUTURE_STEPS,
             past: int = common.PAST_STEPS) -> dict:
     """One row: windows/s of jit(model.predict) on ``batch`` windows (median over calls)."""
     model = build(name, default_config(name, size=size))
@@ -48,7 +48,7 @@ def measure(name: str, size: str | None, batch: int, *, budget_s: float, future:
     start = time.perf_counter()
     common.block(fn(variables, data))
     compile_s = time.perf_counter() - start
-    times = common.time_budget(lambda: fn(variables, data), min_calls=3, max_calls=200, budget_s=budget_s, warmup=1)
+    times = common.time_within(lambda: fn(variables, data), min_calls=3, max_calls=200, seconds=seconds, warmup=1)
     label = name if size is None else f"{name}@{size}"
     return {"model": label, "name": name, "size": size, "batch": batch,
             "windows_per_s": batch / common.median(times), "ms_per_call": 1e3 * common.median(times),
@@ -60,10 +60,10 @@ COLUMNS = [("model", "model", "s"), ("batch", "batch", "d"), ("windows_per_s", "
 
 
 def run(batches=BATCHES, *, quick: bool = False, hybrids=HYBRIDS, sizes=HYBRID_SIZES,
-        future: int = common.FUTURE_STEPS, past: int = common.PAST_STEPS, budget_s: float | None = None) -> dict:
+        future: int = common.FUTURE_STEPS, past: int = common.PAST_STEPS, seconds: float | None = None) -> dict:
     out = common.window_header(past, future, quick)
-    budget = budget_s if budget_s is not None else (1.0 if quick else 4.0)
-    out["rollouts"] = [measure(n, s, b, budget_s=budget, future=future, past=past)
+    seconds = seconds if seconds is not None else (1.0 if quick else 4.0)
+    out["rollouts"] = [measure(n, s, b, seconds=seconds, future=future, past=past)
                        for n, s, b in cases(batches, quick=quick, hybrids=hybrids, sizes=sizes)]
     return out
 
@@ -83,7 +83,7 @@ def main(argv=None) -> dict:
                         help="seconds of timed calls per case, at least 3 calls (default 4, quick 1)")
     args = parser.parse_args(argv)
     out = run(common.comma_list(args.batches, int), quick=args.quick, hybrids=common.comma_list(args.models),
-              sizes=common.comma_list(args.sizes), future=args.future, past=args.past, budget_s=args.seconds)
+              sizes=common.comma_list(args.sizes), future=args.future, past=args.past, seconds=args.seconds)
     return common.finish(out, report, "rollout_rate", argv, args.json)
 
 

@@ -6,7 +6,7 @@ Each model at the quick recipe's size and batch (one member, P = 64, F = 90, the
 ``quadtcn.train.fit`` runs, compile and one warm-up step excluded), the median of ``steps`` timed
 steps. ``quadtcn.recipes.STEP_SECONDS`` holds these numbers from the 2-core reference host; the
 report prints both, and the steps ``recipes.steps_within`` would give from this run's
-measurements, so a user on another machine sees what the quick budget's time becomes there.
+measurements, so a user on another machine sees what the quick recipe's time becomes there.
 """
 
 from __future__ import annotations

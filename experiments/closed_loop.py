@@ -117,7 +117,7 @@ def main(argv=None) -> int:
     record["closed_loop"] = {"flights": [f"sim_{i:02d}" for i in test], "seconds": samples * setup.dt,
                              "control_hz": 1.0 / (hold * setup.dt), "mppi": dataclasses.asdict(mppi_config),
                              "crash_distance_m": closedloop.CRASH_DISTANCE_M, "machine": provenance.machine(),
-                             "loop_budget": dataclasses.asdict(settings)}
+                             "loop_settings": dataclasses.asdict(settings)}
     if rounds is not None:
         record["aggregation"] = [{k: v for k, v in r.items() if k != "traces"} for r in rounds]
     common.write_outputs(setup, record, tables(record))

@@ -110,7 +110,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--past", default=recipes.PAST, help=f"past window: steps or seconds with an s suffix (default {recipes.PAST})")
     t.add_argument("--future", default=recipes.FUTURE, help=f"horizon: steps or seconds with an s suffix (default {recipes.FUTURE})")
     t.add_argument("--size", help="named size (tiny, quick, 5, 8, 10, 12): End2End-TCN's, and the TCN hybrids' parameter "
-                   f"budget (default: the recipe's: {_by_recipe('end2end_size')})")
+                   f"count (default: the recipe's: {_by_recipe('end2end_size')})")
     t.add_argument("--steps", type=int, help="optimiser steps (default: the recipe's: "
                    + ", ".join(f"{n} {r.steps or 'none'}" for n, r in recipes.RECIPES.items()) + ")")
     t.add_argument("--epochs", type=int, help="training epochs instead of steps (default: the recipe's steps, or its "

@@ -30,7 +30,7 @@ _DEFAULT = recipes.DEFAULT
 
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
-    """How to train; JSON round-trip with ``to_dict`` / ``from_dict``; ``from_recipe`` for a named budget.
+    """How to train; JSON round-trip with ``to_dict`` / ``from_dict``; ``from_recipe`` for a named recipe.
 
     The loss is computed on normalised errors ``(pred - target) / norm["target_std"]`` over all
     F future steps and 6 outputs:

@@ -19,7 +19,7 @@ FUTURE = "0.90s"
 
 # Seconds of one training step (K = 1 member, batch 32, quick sizes, P = 64, F = 90) on the
 # 2-core reference host, quiet, measured by ``python -m benchmarks.step_cost`` (benchmarks/README.md).
-# The quick budget's step count is derived from them (``steps_within``).
+# The quick recipe's step count is derived from them (``steps_within``).
 STEP_SECONDS = {"physics_sysid": 0.011, "end2end_tcn": 0.040, "motor_hybrid": 0.058,
                 "accel_error_hybrid": 0.043, "combined_hybrid": 0.070, "lstm_hybrid": 0.019}
 # Seconds of training the quick main job (Table I, six trained models, one member) may spend on a
@@ -41,7 +41,7 @@ def steps_within(seconds: float, step_seconds: dict[str, float] = STEP_SECONDS, 
 
 @dataclasses.dataclass(frozen=True)
 class Recipe:
-    """Data, model size and training settings of one budget."""
+    """Data, model size and training settings of one recipe."""
 
     name: str
     # Training: AdamW with a cosine schedule on the L1 loss (the paper's best, Table III).

@@ -18,7 +18,7 @@ from .common import PhysicsPrior, vehicle_of, with_dt, with_physics, with_tcn, w
 
 MODEL_NAMES = ("hold", "physics", "physics_sysid", "end2end_tcn", "motor_hybrid", "accel_error_hybrid",
                "combined_hybrid", "lstm_hybrid")
-# Named sizes: "tiny" (tests), "quick" (CPU budgets, ~80 k parameters), and Table II's block counts.
+# Named sizes: "tiny" (tests), "quick" (CPU runs, ~80 k parameters), and Table II's block counts.
 SIZES = tuple(end2end.SIZE_WIDTHS)
 HYBRID_KINDS = {"motor_hybrid": "motor", "accel_error_hybrid": "accel_error", "combined_hybrid": "combined"}
 CONFIG_CLASSES = {
@@ -45,7 +45,7 @@ def _check_name(name: str) -> None:
 def default_config(name: str, size: str | None = None, *, dt_s: float | None = None, vehicle=None):
     """The default config of ``name``; ``size`` in ``SIZES`` picks a named size (TCN models and LSTM).
 
-    Hybrids of a size get the parameter budget and block count of the End2End-TCN of that size.
+    Hybrids of a size get the parameter count and block count of the End2End-TCN of that size.
     Sizeless models (hold, physics, physics_sysid) accept any size and ignore it. ``dt_s`` sets
     the sample interval the physics-based models integrate (a dataset's dt); ``vehicle`` (a
     ``quadtcn.vehicles.Vehicle``, preset name or TOML path) the rigid body they integrate; others ignore both.

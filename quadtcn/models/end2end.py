@@ -88,7 +88,7 @@ class End2EndConfig:
 
 
 # Named sizes. "5" .. "12" follow Table II (blocks, parameter count within 5 %:
-# 298,346 / 1,166,794 / 4,640,266 / 18,517,706); "quick" (~80 k) and "tiny" are for CPU budgets and tests.
+# 298,346 / 1,166,794 / 4,640,266 / 18,517,706); "quick" (~80 k) and "tiny" are for CPU runs and tests.
 SIZE_WIDTHS = {
     "tiny": (8, 8),
     "quick": (28,) * 5,

@@ -4,7 +4,7 @@ Each learned component is a causal TCN reading, at position j, ``[norm state_j, 
 (16 channels), so its output at j drives the transition j -> j+1:
     motor        4 rotor-thrust corrections: T = motor_thrusts(u_{j+1}) + thrust_scale_hover * m g / 4 * net
     accel_error  6 additive accelerations (angular rad/s^2, linear m/s^2) in the state derivative
-    combined     both, each component with half the parameter budget.
+    combined     both, each component with half the parameter count.
 The rigid body, its integration and the output scales are ``HybridConfig.physics`` (a
 ``common.PhysicsPrior``, shared with LSTM-Hybrid). ``physics.step`` integrates one sample interval. Prediction rolls forward freely with
 ``lax.scan``: the TCN cache is warmed on the past window and every step evaluates ONE position
@@ -41,7 +41,7 @@ class HybridConfig:
     # skips. With ``target_params`` > 0 the blocks take one constant width chosen so the
     # components' parameters total ``target_params``, and the widths given only count the blocks
     # (kept as 1s, so configs that build the same networks are equal); with 0 they are
-    # ``tcn.widths`` as given. Default: the budget and 8 blocks of the Table II End2End-TCN.
+    # ``tcn.widths`` as given. Default: the parameter count and 8 blocks of the Table II End2End-TCN.
     tcn: tcn.TCNConfig = tcn.TCNConfig(widths=(1,) * 8)
     target_params: int = 1_166_794
     # How training predicts the F future steps (evaluation always rolls out freely from t0):
@@ -102,7 +102,7 @@ def component_names(kind: str) -> tuple[str, ...]:
 
 @functools.lru_cache(maxsize=128)
 def component_widths(config: HybridConfig, kind: str, name: str) -> tuple[int, ...]:
-    """Block widths of one component: explicit, or a constant width fitting its share of the budget."""
+    """Block widths of one component: explicit, or a constant width fitting its share of the parameter count."""
     blocks = len(config.tcn.widths)
     if not config.target_params:
         return config.tcn.widths
