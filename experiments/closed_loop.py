@@ -31,8 +31,8 @@ from pathlib import Path
 from quadtcn import control, closedloop, provenance, sim
 from quadtcn.errors import ConfigError
 
-from . import aggregation, common
-from .mpc_rows import ENSEMBLE, figure, flyer, mppi_overrides, predictor_for, predictor_name, tables
+from . import aggregation, common, plots
+from .mpc_rows import ENSEMBLE, flyer, mppi_overrides, predictor_for, predictor_name, tables
 
 MPPI_MODELS = ("physics", "physics_sysid", "end2end_tcn", "lstm_hybrid", "motor_hybrid", "accel_error_hybrid",
                "combined_hybrid", ENSEMBLE, ENSEMBLE + "_risk")
@@ -121,7 +121,7 @@ def main(argv=None) -> int:
     if rounds is not None:
         record["aggregation"] = [{k: v for k, v in r.items() if k != "traces"} for r in rounds]
     common.write_outputs(setup, record, tables(record))
-    figure(traces, entries, setup.dt, setup.out_dir / "closed_loop.png")
+    plots.closed_loop(traces, entries, setup.dt, setup.out_dir / "closed_loop.png")
     return 0
 
 
