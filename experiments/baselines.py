@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from quadtcn import metrics
 
-from . import common
+from . import common, records
 from .runner import run_model
 
 MODELS = ("hold", "physics")
@@ -20,7 +20,7 @@ def main(argv=None) -> int:
     args = common.parser("baselines", __doc__).parse_args(argv)
     setup = common.prepare(args, "baselines")
     entries = {name: run_model(setup, name).entry for name in MODELS}
-    common.write_outputs(setup, common.results_record(setup, "baselines", entries),
+    records.write_outputs(setup, records.results_record(setup, "baselines", entries),
                          metrics.markdown_table(entries, dt=setup.dt))
     return 0
 

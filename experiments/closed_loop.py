@@ -31,7 +31,7 @@ from pathlib import Path
 from quadtcn import control, closedloop, provenance, sim
 from quadtcn.errors import ConfigError
 
-from . import aggregation, common, plots
+from . import aggregation, common, plots, records
 from .mpc_rows import ENSEMBLE, flyer, mppi_overrides, predictor_for, predictor_name, tables
 
 MPPI_MODELS = ("physics", "physics_sysid", "end2end_tcn", "lstm_hybrid", "motor_hybrid", "accel_error_hybrid",
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
         entry["row_seconds"] = time.perf_counter() - started  # its training (if here), flights and scoring
         print(f"mppi_{name}: position RMSE {entries[f'mppi_{name}']['position_rmse_m']:.3f} m, "
               f"{entries[f'mppi_{name}']['ms_per_step']:.1f} ms per control step")
-    record = common.results_record(setup, "closed_loop", {})
+    record = records.results_record(setup, "closed_loop", {})
     del record["models"]
     record["controllers"] = entries
     record["closed_loop"] = {"flights": [f"sim_{i:02d}" for i in test], "seconds": samples * setup.dt,
@@ -120,7 +120,7 @@ def main(argv=None) -> int:
                              "loop_settings": dataclasses.asdict(settings)}
     if rounds is not None:
         record["aggregation"] = [{k: v for k, v in r.items() if k != "traces"} for r in rounds]
-    common.write_outputs(setup, record, tables(record))
+    records.write_outputs(setup, record, tables(record))
     plots.closed_loop(traces, entries, setup.dt, setup.out_dir / "closed_loop.png")
     return 0
 

@@ -22,7 +22,7 @@ from quadtcn import ensemble, evaluate, metrics
 from quadtcn.data import windowing
 from quadtcn.data.windowing import WindowSpec
 
-from . import common, floors, seeds
+from . import common, floors, records, seeds
 from .runner import run_model
 
 # Frequency bands (Hz) of the residual's power; the last ends at Nyquist.
@@ -39,9 +39,9 @@ def main(argv=None) -> int:
     one = one_step_residuals(jax.jit(functools.partial(outcome.model.predict, ensemble.member(outcome.variables, 0))),
                              setup.test)
     stats = {**residual_stats(one, setup.dt), **ratio_stats(entries, setup)}
-    record = common.results_record(setup, "plant_residuals", entries)
+    record = records.results_record(setup, "plant_residuals", entries)
     record["residuals"] = stats
-    common.write_outputs(setup, record, "\n".join(stats_table({str(setup.out_dir): record})))
+    records.write_outputs(setup, record, "\n".join(stats_table({str(setup.out_dir): record})))
     return 0
 
 

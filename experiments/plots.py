@@ -129,27 +129,21 @@ def _save(fig, path: Path) -> Path:
 
 
 def closed_loop(traces: Mapping[str, list], entries: Mapping[str, Mapping], dt: float, path: Path) -> Path:
-    """The closed loop: top view of the first flight, position error over time, each predictor's
-    velocity MSE along its flights (``traces``: controller -> its ``closedloop.Trace`` list)."""
+    """The closed loop's traces (controller -> its Traces): first flight from above, tracking error, prediction error."""
     fig, axes = plt.subplots(1, 3, figsize=(16, 4.2), constrained_layout=True)
     first = next(iter(traces.values()))[0]
     axes[0].plot(first["ref"][:, 0], first["ref"][:, 1], "k--", lw=1.5, label="reference")
-    for name, flown in traces.items():
-        t = flown[0]
+    for name, (t, *_) in traces.items():
         axes[0].plot(t["truth"][:, 3], t["truth"][:, 4], lw=1.1, label=name)
-        axes[1].plot(dt * np.arange(len(t["truth"])), np.linalg.norm(t["truth"][:, 3:6] - t["ref"], axis=1),
-                     lw=1.1, label=name)
-    axes[0].set(xlabel="x (m)", ylabel="y (m)", title="first held-out flight, top view")
-    axes[1].set(xlabel="time (s)", ylabel="position error (m)", yscale="log", title="tracking error", ylim=(1e-3, None))
-    for name, entry in entries.items():
-        mse = entry.get("prediction_mse_velocity")
+        error = np.linalg.norm(t["truth"][:, 3:6] - t["ref"], axis=1)
+        axes[1].plot(dt * np.arange(len(error)), error, lw=1.1, label=name)
+    for name, mse in ((n, e.get("prediction_mse_velocity")) for n, e in entries.items()):
         if mse:
             axes[2].plot(dt * np.arange(1, len(mse) + 1), mse, lw=1.1, label=name)
-    axes[2].set(xlabel="time ahead (s)", ylabel="velocity MSE (m/s)$^2$", yscale="log",
-                title="prediction error along the flown flights")
+    axes[0].set(xlabel="x (m)", ylabel="y (m)", title="first held-out flight, top view")
+    axes[1].set(xlabel="time (s)", ylabel="position error (m)", yscale="log", title="tracking error", ylim=(1e-3, None))
+    axes[2].set(xlabel="time ahead (s)", ylabel=LABELS["velocity"], yscale="log", title="prediction error along the flown flights")
     for ax in axes:
         ax.grid(True, alpha=0.3)
     axes[0].legend(fontsize=8)
-    fileio.save_figure(fig, path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path)

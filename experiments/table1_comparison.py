@@ -16,7 +16,7 @@ import functools
 from quadtcn import metrics, runspec, vehicles
 from quadtcn.models import hybrid
 
-from . import common, floors, seeds, table1_figures
+from . import common, floors, records, seeds, table1_figures
 from .runner import run_model
 
 MODELS = ("end2end_tcn", "motor_hybrid", "accel_error_hybrid", "combined_hybrid", "lstm_hybrid",
@@ -53,14 +53,14 @@ def main(argv=None) -> int:
     notes = floors.floor_lines(noise, predictability, setup.dt, gust_blind)
     if notes:
         table += "\n\n" + notes
-    record = common.results_record(setup, "table1_comparison", entries)
+    record = records.results_record(setup, "table1_comparison", entries)
     record["prior_vehicle"] = vehicles.to_dict(prior) if prior else None
     table += "\n\n" + "\n".join(seeds.summary_lines(record))
     if noise is not None:
         record["noise_floor"] = noise
         record["predictability_floor"] = predictability
         record["gust_blind_floor"] = gust_blind
-    common.write_outputs(setup, record, table)
+    records.write_outputs(setup, record, table)
     table1_figures.make_all(setup, record, outcomes, log=print)
     return 0
 

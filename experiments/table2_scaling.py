@@ -22,7 +22,7 @@ from quadtcn import metrics, models
 from quadtcn.recipes import Recipe
 from quadtcn.data.windowing import gather
 
-from . import common
+from . import common, records
 from .runner import run_model
 
 SIZES = ("5", "8", "10", "12")
@@ -74,9 +74,9 @@ def main(argv=None) -> int:
                       "forward_hz_batch1_full_size": hz, "params_trained": entry["params"]})
         entries[f"end2end_tcn_{size}"] = entry
         rows.append(entry)
-    record = common.results_record(setup, "table2_scaling", entries)
+    record = records.results_record(setup, "table2_scaling", entries)
     record["device"] = str(jax.devices()[0])
-    common.write_outputs(setup, record, scaling_table(rows, setup))
+    records.write_outputs(setup, record, scaling_table(rows, setup))
     return 0
 
 

@@ -26,7 +26,7 @@ import dataclasses
 
 from quadtcn import metrics, models
 
-from . import common, configs
+from . import common, configs, records
 from .runner import run_model
 
 WL2_OUTPUT_WEIGHTS = (2.0, 2.0, 2.0, 1.0, 1.0, 1.0)
@@ -66,7 +66,7 @@ def main(argv=None) -> int:
         train_config = dataclasses.replace(base_train, **change["train"])
         outcome = run_model(setup, "end2end_tcn", model_config, train_config, tag=row)
         entries[row] = {**outcome.entry, "model_changes": change["model"], "train_changes": change["train"]}
-    common.write_outputs(setup, common.results_record(setup, "table3_ablation", entries),
+    records.write_outputs(setup, records.results_record(setup, "table3_ablation", entries),
                          metrics.markdown_table(entries, dt=setup.dt))
     return 0
 

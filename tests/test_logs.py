@@ -259,7 +259,7 @@ def test_inspect_lists_cuts_and_body_rate_agreement(tmp_path, capsys):
 def test_flags_and_results_record_groups():
     from types import SimpleNamespace
 
-    from experiments import common
+    from experiments import common, records
 
     args = common.parser("x", "doc").parse_args(["--split-by", "_rep[0-9]+", "--column-map", "m.toml"])
     assert (args.split_by, args.column_map) == ("_rep[0-9]+", "m.toml")
@@ -269,6 +269,6 @@ def test_flags_and_results_record_groups():
     split = windowing.split_flights(list(groups), groups=groups, seed=0)
     setup = SimpleNamespace(source="s", dt=0.01, split=split, groups=groups, train=[], test=[],
                             recipe=SimpleNamespace(test_stride=10))
-    record = common.dataset_record(setup)
+    record = records.dataset_record(setup)
     assert record["groups"] == {"a": ["a_rep1", "a_rep2"], "b": ["b_rep1"], "c": ["c_rep1"]}
     assert sorted(sum(record["group_split"].values(), [])) == ["a", "b", "c"]
