@@ -172,7 +172,7 @@ def train_and_evaluate(spec: RunSpec, workdir, prepared: Prepared | None = None,
 
     Layout of ``workdir``: model/ (``quadtcn.load``), checkpoints/ with run.json (``resume``
     continues there), evaluation.json (the entry with hold's errors and the ratio to them)."""
-    from . import models
+    from . import ensemble, models, tcn
 
     prepared = prepared or prepare(spec)
     workdir = Path(workdir)
@@ -193,13 +193,11 @@ def train_and_evaluate(spec: RunSpec, workdir, prepared: Prepared | None = None,
                                  model_dir=workdir / MODEL_DIR, checkpoint_dir=workdir,
                                  split=prepared.split, extra=extra, resume=resume and (workdir / CHECKPOINT_DIR).exists(),
                                  progress=progress, **fit_options)
-    from . import ensemble, tcn
-
     predict = functools.partial(ensemble.member_predictions, model, result.variables)
     entry, scored = _scored_entry(predict, prepared, spread_scale=scale)
-    entry = {"params": tcn.tree_size(result.variables["params"]) // spec.members, "train_seconds": float(result.train_seconds),
-             "train_steps": int(result.history[-1]["step"]) if result.history else 0,
-             "batch_size": spec.train.batch_size, "members": spec.members, "best_epoch": list(result.best_epoch),
+    entry = {"params": tcn.tree_size(result.variables["params"]) // spec.members,
+             "train_seconds": float(result.train_seconds),
+             "train_steps": int(result.history[-1]["step"]) if result.history else 0, "batch_size": spec.train.batch_size, "members": spec.members, "best_epoch": list(result.best_epoch),
              "initial_val_loss": result.initial_val_loss, "best_val_loss": _best_val(result), **entry}
     _write_evaluation(workdir, entry, prepared)
     return Trained(entry, scored, model, result.variables, vehicle, result, result.notes)
