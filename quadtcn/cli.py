@@ -320,14 +320,14 @@ def _train(args) -> int:
     run = workflows.train_and_evaluate(spec, out, prepared, resume=args.resume, progress=lead and not args.no_progress,
                                        data_parallel=args.data_parallel, shard=args.shard)
     if lead:
-        from .evaluate import beside_hold, hold_entry
+        from .evaluate import beside_hold
 
         _notes(run.notes)
         print(f"trained {args.model} on {len(prepared.train)} windows in {run.entry['train_seconds']:.0f} s; "
               f"saved to {out / workflows.MODEL_DIR}")
         if len(prepared.test):
             print(f"on the {len(prepared.test)} test windows ({out / workflows.EVALUATION_FILE}):")
-            print(beside_hold(args.model, run.entry, hold_entry(prepared.test), dt=prepared.dt))
+            print(beside_hold(args.model, run.entry, run.hold, dt=prepared.dt))
         print(f"load it with: quadtcn.load({str(out / workflows.MODEL_DIR)!r})")
     return 0
 
@@ -340,11 +340,11 @@ def run_spec(args, **fields):
     from . import runspec, sim, workflows
 
     flag = functools.partial(getattr, args)
-    recipe = recipes.recipe(getattr(args, "recipe", None) or recipes.DEFAULT.name)
-    train = {k: getattr(args, k) for k in ("epochs", "batch_size", "learning_rate", "steps") if getattr(args, k, None)}
-    if getattr(args, "epochs", None) and not getattr(args, "steps", None):
+    recipe = recipes.recipe(flag("recipe", None) or recipes.DEFAULT.name)
+    train = {k: flag(k) for k in ("epochs", "batch_size", "learning_rate", "steps") if flag(k, None)}
+    if flag("epochs", None) and not flag("steps", None):
         train["steps"] = None
-    tests = getattr(args, "test_flights", None)
+    tests = flag("test_flights", None)
     split = runspec.SplitSpec(seed=flag("split_seed", 0), split_by=flag("split_by", None),
                               test_names=tuple(tests.split(",")) if tests else None)
     spec = runspec.RunSpec.from_recipe(recipe, split=split, seed=flag("seed", 0), train=train, data=args.data,

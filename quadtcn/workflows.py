@@ -77,7 +77,8 @@ def needs_identification(model_name: str, given: vehicles.Vehicle) -> bool:
     return model_name != "physics" or given.command_unit == "unknown"
 
 
-def model_setup(spec: RunSpec, prepared: Prepared, *, prior_dir, reuse_prior: bool = True, progress: bool = False):
+def model_setup(spec: RunSpec, prepared: Prepared, *, prior_dir, reuse_prior: bool = True, resume: bool = False,
+                progress: bool = False):
     """(config of ``spec.model`` at ``spec.size``, the vehicle it integrates, or the given one): the
     vehicle the model needs (``vehicle_for``: the given one, or its least-squares fit in
     ``prepared``); a hybrid's is ``hybrid_prior``'s."""
@@ -90,25 +91,25 @@ def model_setup(spec: RunSpec, prepared: Prepared, *, prior_dir, reuse_prior: bo
     vehicle = vehicle_for(spec.model, given, identified.vehicle if identified else given)
     if spec.model in HYBRIDS:
         vehicle = hybrid_prior(spec, prepared._replace(identified=identified), prior_dir, reuse=reuse_prior,
-                               progress=progress)
+                               resume=resume, progress=progress)
     config = models.default_config(spec.model, size=spec.size, dt_s=prepared.dt, vehicle=vehicle)
     return config, vehicle or given
 
 
-def hybrid_prior(spec: RunSpec, prepared: Prepared, prior_dir, *, reuse: bool = True,
+def hybrid_prior(spec: RunSpec, prepared: Prepared, prior_dir, *, reuse: bool = True, resume: bool = False,
                  progress: bool = False) -> vehicles.Vehicle:
     """The one rule for the physics a hybrid corrects and starts as: ``physics_sysid`` trained as
     ``spec.train`` on the same data from the least-squares fit (member 0; its members are alike,
     as neither its start nor its data order depends on the member seed), the best physics there is.
 
     The one saved in ``prior_dir`` (a ``train_and_evaluate`` workdir: Table I's physics_sysid row) is
-    taken with ``reuse``; otherwise it is trained there first."""
+    taken with ``reuse``; otherwise it is trained there first (``resume``: continuing its checkpoints)."""
     from . import identify, saving
 
     prior_dir = Path(prior_dir)
     if not (reuse and (prior_dir / MODEL_DIR / saving.MODEL_FILE).is_file()):
         sysid = dataclasses.replace(spec, model="physics_sysid", members=1)
-        train_and_evaluate(sysid, prior_dir, prepared, progress=progress)
+        train_and_evaluate(sysid, prior_dir, prepared, resume=resume, progress=progress)
     loaded = saving.load(prior_dir / MODEL_DIR)
     return identify.vehicle_from_variables(loaded.config.physics.vehicle, loaded.variables, member=0)
 
@@ -144,17 +145,19 @@ def fit_and_save(model, config, data: "train.FitData", train_config: "train.Trai
     return result, scale
 
 
-MODEL_DIR, CHECKPOINT_DIR, EVALUATION_FILE = "model", "checkpoints", "evaluation.json"
+MODEL_DIR, EVALUATION_FILE = "model", "evaluation.json"  # beside train.fit's checkpoints/ and run.json
 
 
 class Trained(NamedTuple):
     """What ``train_and_evaluate`` made: ``entry`` is results.json's model entry (test errors per
     horizon step, parameters, training steps and seconds), ``scored`` the test predictions
-    (``evaluate.Scored``), ``model`` and its stacked ``variables`` (leading member axis), the
-    vehicle it integrates (None: none), its FitResult (None: untrained) and notes."""
+    (``evaluate.Scored``), hold-last-state's errors on the same windows (``evaluate.hold_entry``),
+    ``model`` and its stacked ``variables`` (leading member axis), the vehicle it integrates (None:
+    none), its FitResult (None: untrained) and notes."""
 
     entry: dict
     scored: object
+    hold: dict
     model: object
     variables: dict
     vehicle: vehicles.Vehicle | None
@@ -180,8 +183,8 @@ def train_and_evaluate(spec: RunSpec, workdir, prepared: Prepared | None = None,
         return _evaluate_untrained(spec, prepared, workdir)
     vehicle = None
     if config is None:
-        config, vehicle = model_setup(spec, prepared, prior_dir=prior_dir or workdir / "prior", reuse_prior=resume
-                                      or prior_dir is not None, progress=progress)
+        config, vehicle = model_setup(spec, prepared, prior_dir=prior_dir or workdir / "prior",
+                                      reuse_prior=resume or prior_dir is not None, resume=resume, progress=progress)
     config = configure(config) if configure else config
     physics = getattr(config, "physics", None)
     vehicle = physics.vehicle if physics is not None else vehicle
@@ -191,16 +194,16 @@ def train_and_evaluate(spec: RunSpec, workdir, prepared: Prepared | None = None,
     data = _fit_data(prepared)
     result, scale = fit_and_save(model, None, data, spec.train, seed=spec.seed, members=spec.members,
                                  model_dir=workdir / MODEL_DIR, checkpoint_dir=workdir,
-                                 split=prepared.split, extra=extra, resume=resume and (workdir / CHECKPOINT_DIR).exists(),
-                                 progress=progress, **fit_options)
+                                 split=prepared.split, extra=extra, resume=resume, progress=progress, **fit_options)
     predict = functools.partial(ensemble.member_predictions, model, result.variables)
     entry, scored = _scored_entry(predict, prepared, spread_scale=scale)
     entry = {"params": tcn.tree_size(result.variables["params"]) // spec.members,
              "train_seconds": float(result.train_seconds),
-             "train_steps": int(result.history[-1]["step"]) if result.history else 0, "batch_size": spec.train.batch_size, "members": spec.members, "best_epoch": list(result.best_epoch),
+             "train_steps": int(result.history[-1]["step"]) if result.history else 0,
+             "batch_size": spec.train.batch_size, "members": spec.members, "best_epoch": list(result.best_epoch),
              "initial_val_loss": result.initial_val_loss, "best_val_loss": _best_val(result), **entry}
-    _write_evaluation(workdir, entry, prepared)
-    return Trained(entry, scored, model, result.variables, vehicle, result, result.notes)
+    hold = _write_evaluation(workdir, entry, prepared)
+    return Trained(entry, scored, hold, model, result.variables, vehicle, result, result.notes)
 
 
 def _evaluate_untrained(spec: RunSpec, prepared: Prepared, workdir: Path) -> Trained:
@@ -217,8 +220,8 @@ def _evaluate_untrained(spec: RunSpec, prepared: Prepared, workdir: Path) -> Tra
     predict = functools.partial(jax.jit(model.predict), variables)  # variables an argument, not constants
     entry, scored = _scored_entry(predict, prepared)
     entry = {"params": 0, "train_seconds": 0.0, "train_steps": 0, **entry}
-    _write_evaluation(workdir, entry, prepared)
-    return Trained(entry, scored, model, variables, vehicle, None)
+    hold = _write_evaluation(workdir, entry, prepared)
+    return Trained(entry, scored, hold, model, variables, vehicle, None)
 
 
 def _fit_data(prepared: Prepared) -> "train.FitData":
@@ -238,13 +241,15 @@ def _scored_entry(predict, prepared: Prepared, *, spread_scale=None):
     return {"eval_seconds": time.perf_counter() - start, **scored.entry}, scored
 
 
-def _write_evaluation(workdir: Path, entry: dict, prepared: Prepared) -> None:
+def _write_evaluation(workdir: Path, entry: dict, prepared: Prepared) -> dict:
+    """Write evaluation.json (``entry`` beside hold-last-state on the same test windows); returns hold's entry."""
     from .evaluate import hold_entry, ratio_to
 
     hold = hold_entry(prepared.test)
     workdir.mkdir(parents=True, exist_ok=True)
     fileio.write_json(workdir / EVALUATION_FILE, {**entry, "n_windows": len(prepared.test), "hold": hold,
                                                   "ratio_to_hold": ratio_to(entry, hold, dt=prepared.dt)})
+    return hold
 
 
 def eval_batch_size(prepared: Prepared, most: int = 512) -> int:
